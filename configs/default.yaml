@@ -1,0 +1,52 @@
+# ds_registration default configuration. Every value equals the code default (tests/test_config.py
+# checks this); copy this file and change what you need. Eigenvalue-valued constants use the textbook
+# Laplacian convention w_ij = 1/2 (cot a + cot b): the Deep Shells reference uses twice that.
+# "paper" = Eisenberger et al., Deep Shells, NeurIPS 2020; "reference" = its public implementation.
+seed: 0                      # every random choice (subsampling, ARPACK start vectors) derives from it
+
+preprocess:
+  target_area: 0.44          # total area after normalisation (reference; paper: sqrt(area) = 2/3)
+  num_eigenpairs: 510        # Laplace-Beltrami eigenpairs (reference: refinement to k=499 uses k+8)
+  eigensolver: sliced        # "sliced" spectrum slicing (fast, exact) or "eigsh" (plain scipy baseline)
+  shot_radius: 0.05          # SHOT support radius / sqrt(total area) (reference; paper: 5% of diameter)
+  shot_min_neighbours: 5     # fewer neighbours give a zero descriptor (reference)
+  shot_lrf_weight: linear    # LRF weights r - d (published SHOT) or "reference_quirk" r - d^2 (reference)
+  on_components: largest     # several connected components: largest | fail | keep
+  on_non_manifold: warn      # edges shared by more than two faces: warn | fail
+
+cache:
+  enabled: true              # store preprocessing results on disk, keyed by a content hash
+  directory: ""              # "" = $DS_REGISTRATION_CACHE, else ~/.cache/ds_registration
+
+features:
+  num_eigenpairs: 200        # spectral basis of the feature filter (reference)
+  num_cosines: 16            # cosine terms j = 0..15 of the spectral filter (reference)
+  out_channels: 120          # learned feature dimension (reference)
+  frequency_range: 25000.0   # T, textbook units (reference 5e4 in its 2x units; paper 2e4)
+  nonlinearity: false        # reference: none; paper: a nonlinearity h
+  untrained: shot_spectral   # features without weights: SHOT smoothed in the spectral basis, or raw "shot"
+
+matching:
+  schedule: [6, 7, 8, 10, 12, 14, 17, 21]  # OT-shell levels k (reference: 8 log-spaced values 6..21)
+  sigma: 0.1                 # log K = -D / (2 sigma^2), D normalised by its mean (reference)
+  sinkhorn_iterations: 3     # row/column projections per OT level (reference; paper: 10)
+  feature_sinkhorn_iterations: 10  # projections for the initial feature matching
+  marginals: area            # "uniform" (reference) or "area" (paper; robust to vertex density)
+  fac_spec: 0.3              # spectral channel weight of the product embedding, OT stage (reference)
+  fac_norm: 0.025            # normal channel weight of the product embedding, OT stage (reference)
+  ridge: 1.0e-06             # ridge on the stacked least squares (reference: unregularised float32)
+  max_points: 6000           # farthest-point subsample for the dense OT above this size (reference)
+  memory_budget_mb: 512.0    # bound on the dense OT kernel memory; rows are processed in chunks above it
+
+refinement:
+  enabled: true              # hard-assignment smooth shells after the OT stage (reference)
+  levels: 40                 # number of levels (reference)
+  k_min: 6                   # first spectral resolution (reference)
+  k_max: 499                 # last spectral resolution (reference; paper: 500)
+  fac_spec: 0.25             # spectral channel weight, refinement (reference)
+  fac_norm: 0.04             # normal channel weight, refinement (reference)
+
+remesh:
+  target_vertices: 5000      # the unified resolution scans and templates meet at
+  irregular_inputs: true     # remesh irregularly sampled inputs internally; maps carried back
+  anisotropy_threshold: 3.0  # 90th/10th percentile ratio of vertex areas that counts as irregular

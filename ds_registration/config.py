@@ -1,0 +1,279 @@
+"""Typed, immutable configuration; every constant of the method with its source.
+
+The defaults live here, in code; ``configs/default.yaml`` writes the same values out with a comment per
+key (a test keeps the two equal). :func:`load_config` reads YAML with ``yaml.safe_load`` and rejects an
+unknown key or a value of the wrong type with a :class:`ConfigError` naming the dotted key.
+
+Units: "textbook" Laplacian convention, w_ij = ½(cot α + cot β). The Deep Shells reference uses twice
+that, so its eigenvalue-valued constants are halved here (see METHOD.md §1–2).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+import types
+import typing
+from pathlib import Path
+from typing import Any, Mapping
+
+import yaml
+
+__all__ = [
+    "ConfigError",
+    "PreprocessConfig",
+    "CacheConfig",
+    "FeatureConfig",
+    "MatchingConfig",
+    "RefinementConfig",
+    "RemeshConfig",
+    "Config",
+    "load_config",
+    "config_to_dict",
+]
+
+
+class ConfigError(ValueError):
+    """An unknown key, a value of the wrong type, or an out-of-range value in a configuration."""
+
+
+@dataclasses.dataclass(frozen=True)
+class PreprocessConfig:
+    target_area: float = 0.44  # reference code; the paper says sqrt(area) = 2/3
+    num_eigenpairs: int = 510  # reference: refinement to k = 499 needs k + 8 eigenfunctions
+    eigensolver: str = "sliced"  # "sliced" (fast, exact) or "eigsh" (plain scipy shift-invert)
+    shot_radius: float = 0.05  # SHOT support radius as a fraction of sqrt(total area) (reference)
+    shot_min_neighbours: int = 5  # fewer neighbours: zero descriptor (reference)
+    shot_lrf_weight: str = "linear"  # "linear" (r - d, published SHOT) or "reference_quirk" (r - d^2)
+    on_components: str = "largest"  # several connected components: "largest", "fail" or "keep"
+    on_non_manifold: str = "warn"  # edges shared by > 2 faces: "warn" or "fail"
+
+    def validate(self):
+        _positive(self, "target_area", "num_eigenpairs", "shot_radius", "shot_min_neighbours")
+        _choice(self, "eigensolver", ("sliced", "eigsh"))
+        _choice(self, "shot_lrf_weight", ("linear", "reference_quirk"))
+        _choice(self, "on_components", ("largest", "fail", "keep"))
+        _choice(self, "on_non_manifold", ("warn", "fail"))
+
+
+@dataclasses.dataclass(frozen=True)
+class CacheConfig:
+    enabled: bool = True
+    directory: str = ""  # "" = $DS_REGISTRATION_CACHE, else ~/.cache/ds_registration
+
+    def resolved_directory(self) -> Path:
+        if self.directory:
+            return Path(self.directory).expanduser()
+        env = os.environ.get("DS_REGISTRATION_CACHE")
+        if env:
+            return Path(env).expanduser()
+        return Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache")) / "ds_registration"
+
+
+@dataclasses.dataclass(frozen=True)
+class FeatureConfig:
+    num_eigenpairs: int = 200  # spectral basis of the feature filter (reference)
+    num_cosines: int = 16  # cosine terms j = 0..15 of the spectral filter (reference)
+    out_channels: int = 120  # output feature dimension (reference)
+    frequency_range: float = 2.5e4  # T in textbook units (reference 5e4 in 2x units; paper 2e4)
+    nonlinearity: bool = False  # reference: none; paper: a nonlinearity h
+    untrained: str = "shot_spectral"  # features without weights: "shot_spectral", "shot" or "wks"
+
+    def validate(self):
+        _positive(self, "num_eigenpairs", "num_cosines", "out_channels", "frequency_range")
+        _choice(self, "untrained", ("shot_spectral", "shot", "wks"))
+
+
+@dataclasses.dataclass(frozen=True)
+class MatchingConfig:
+    schedule: tuple[int, ...] = (6, 7, 8, 10, 12, 14, 17, 21)  # OT-shell levels k (reference training)
+    test_schedule: tuple[int, ...] = (6,)  # OT-shell levels at test time (reference: one level at k = 6)
+    init_xyz_weight: float = 0.0  # weight of coarse-geometry distances in the initial matching (0: features only)
+    sigma: float = 0.1  # reference: log K = -D / (2 sigma^2) with D normalised by its mean
+    sinkhorn_iterations: int = 3  # reference: 3 row/column projections (paper: 10)
+    feature_sinkhorn_iterations: int = 10  # initial feature matching
+    marginals: str = "area"  # "uniform" (reference) or "area" (paper; robust to vertex density)
+    fac_spec: float = 0.30  # spectral channel weight in the OT stage (reference)
+    fac_norm: float = 0.025  # normal channel weight in the OT stage (reference)
+    ridge: float = 1e-6  # Tikhonov ridge on the stacked least squares (reference: none, float32)
+    max_points: int = 6000  # farthest-point subsample above this many vertices (reference)
+    memory_budget_mb: float = 512.0  # bound on the dense OT kernel; rows are chunked above it
+
+    def validate(self):
+        _positive(self, "sigma", "sinkhorn_iterations", "feature_sinkhorn_iterations", "max_points", "memory_budget_mb")
+        _choice(self, "marginals", ("uniform", "area"))
+        for name in ("schedule", "test_schedule"):
+            ks = list(getattr(self, name))
+            if not ks or any(k < 2 for k in ks) or ks != sorted(ks):
+                raise ConfigError(f"matching.{name} must be an ascending list of ints >= 2, got {ks}")
+        if self.init_xyz_weight < 0:
+            raise ConfigError(f"matching.init_xyz_weight must be >= 0, got {self.init_xyz_weight}")
+
+
+@dataclasses.dataclass(frozen=True)
+class RefinementConfig:
+    enabled: bool = True
+    levels: int = 40  # hard-assignment shells levels (reference)
+    k_min: int = 6  # first level (reference)
+    k_max: int = 499  # last level; needs k_max + 8 eigenpairs (reference; paper: 500)
+    fac_spec: float = 0.25  # spectral channel weight in the refinement (reference)
+    fac_norm: float = 0.04  # normal channel weight in the refinement (reference)
+    exact_search_max_k: int = 64  # exact nearest neighbours up to this k; above, search the partner's neighbourhood
+    local_candidates: int = 16  # surface neighbours searched per point above exact_search_max_k
+
+    def validate(self):
+        _positive(self, "levels", "k_min", "k_max", "exact_search_max_k", "local_candidates")
+        if self.k_min > self.k_max:
+            raise ConfigError(f"refinement.k_min ({self.k_min}) must not exceed refinement.k_max ({self.k_max})")
+
+
+@dataclasses.dataclass(frozen=True)
+class RemeshConfig:
+    target_vertices: int = 5000  # one unified resolution for scans and templates
+    irregular_inputs: bool = True  # remesh inputs with irregular sampling internally, map carried back
+    anisotropy_threshold: float = 3.0  # ratio of 90th to 10th percentile vertex area that counts as irregular
+
+    def validate(self):
+        _positive(self, "target_vertices", "anisotropy_threshold")
+
+
+@dataclasses.dataclass(frozen=True)
+class Config:
+    preprocess: PreprocessConfig = PreprocessConfig()
+    cache: CacheConfig = CacheConfig()
+    features: FeatureConfig = FeatureConfig()
+    matching: MatchingConfig = MatchingConfig()
+    refinement: RefinementConfig = RefinementConfig()
+    remesh: RemeshConfig = RemeshConfig()
+    seed: int = 0  # every random choice (subsampling, ARPACK start vectors) derives from it
+
+    def validate(self):
+        for field in dataclasses.fields(self):
+            value = getattr(self, field.name)
+            if hasattr(value, "validate"):
+                value.validate()
+        if self.refinement.enabled and self.refinement.k_max + 8 > self.preprocess.num_eigenpairs:
+            raise ConfigError(
+                f"refinement.k_max + 8 = {self.refinement.k_max + 8} exceeds preprocess.num_eigenpairs = "
+                f"{self.preprocess.num_eigenpairs}"
+            )
+        if self.features.num_eigenpairs > self.preprocess.num_eigenpairs:
+            raise ConfigError("features.num_eigenpairs exceeds preprocess.num_eigenpairs")
+        return self
+
+    def replace(self, **sections: Mapping[str, Any]) -> "Config":
+        """A copy with some values changed: ``cfg.replace(matching={"sigma": 0.2})``."""
+        merged = config_to_dict(self)
+        for section, values in sections.items():
+            if isinstance(values, Mapping):
+                if section not in merged or not isinstance(merged[section], dict):
+                    raise ConfigError(f"unknown configuration section {section!r}")
+                merged[section].update(values)
+            else:
+                merged[section] = values
+        return _build(Config, merged, "")
+
+
+def _positive(obj, *names):
+    for name in names:
+        if not getattr(obj, name) > 0:
+            raise ConfigError(f"{_section(obj)}.{name} must be positive, got {getattr(obj, name)!r}")
+
+
+def _choice(obj, name, choices):
+    if getattr(obj, name) not in choices:
+        raise ConfigError(f"{_section(obj)}.{name} must be one of {list(choices)}, got {getattr(obj, name)!r}")
+
+
+def _section(obj) -> str:
+    for field in dataclasses.fields(Config):
+        if field.type in (type(obj).__name__, type(obj)):
+            return field.name
+    return type(obj).__name__
+
+
+def _coerce(value: Any, annotation: Any, key: str) -> Any:
+    origin = typing.get_origin(annotation)
+    if annotation is bool:
+        if not isinstance(value, bool):
+            raise ConfigError(f"{key} must be true or false, got {value!r}")
+        return value
+    if annotation is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise ConfigError(f"{key} must be an integer, got {value!r}")
+        return value
+    if annotation is float:
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise ConfigError(f"{key} must be a number, got {value!r}")
+        return float(value)
+    if annotation is str:
+        if not isinstance(value, str):
+            raise ConfigError(f"{key} must be a string, got {value!r}")
+        return value
+    if origin is tuple:
+        (item_type, _ellipsis) = typing.get_args(annotation)
+        if not isinstance(value, (list, tuple)):
+            raise ConfigError(f"{key} must be a list, got {value!r}")
+        return tuple(_coerce(v, item_type, f"{key}[{i}]") for i, v in enumerate(value))
+    if dataclasses.is_dataclass(annotation):
+        if not isinstance(value, Mapping):
+            raise ConfigError(f"{key} must be a mapping of settings, got {value!r}")
+        return _build(annotation, value, key)
+    if origin in (typing.Union, types.UnionType):
+        raise ConfigError(f"{key}: union types are not supported in configs")
+    raise ConfigError(f"{key}: unsupported annotation {annotation!r}")
+
+
+def _build(cls, values: Mapping[str, Any], prefix: str):
+    hints = typing.get_type_hints(cls)
+    names = {f.name for f in dataclasses.fields(cls)}
+    unknown = sorted(set(values) - names)
+    if unknown:
+        where = f" in {prefix}" if prefix else ""
+        raise ConfigError(f"unknown configuration key {'.'.join(filter(None, [prefix, unknown[0]]))!r}{where}; known: {sorted(names)}")
+    kwargs = {name: _coerce(value, hints[name], f"{prefix}.{name}" if prefix else name) for name, value in values.items()}
+    obj = cls(**kwargs)
+    if hasattr(obj, "validate"):
+        obj.validate()
+    return obj
+
+
+def load_config(source: "str | os.PathLike | Mapping[str, Any] | Config | None" = None) -> Config:
+    """Build a :class:`Config` from a YAML file, a mapping, an existing config, or ``None`` (defaults).
+
+    Keys left out keep their defaults. Raises :class:`ConfigError` naming the first bad key.
+    """
+    if source is None:
+        return Config().validate()
+    if isinstance(source, Config):
+        return source.validate()
+    if isinstance(source, (str, os.PathLike)):
+        path = Path(source)
+        if not path.is_file():
+            raise ConfigError(f"{path}: configuration file not found")
+        with open(path, encoding="utf-8") as fh:
+            try:
+                data = yaml.safe_load(fh)
+            except yaml.YAMLError as exc:
+                raise ConfigError(f"{path}: not valid YAML: {exc}") from exc
+        data = {} if data is None else data
+        if not isinstance(data, Mapping):
+            raise ConfigError(f"{path}: the top level must be a mapping of sections")
+        return _build(Config, data, "")
+    if isinstance(source, Mapping):
+        return _build(Config, source, "")
+    raise ConfigError(f"cannot build a configuration from {type(source).__name__}")
+
+
+def config_to_dict(config: Any) -> dict:
+    """Plain nested dict (lists for tuples), suitable for YAML/JSON and for hashing."""
+    out = dataclasses.asdict(config)
+
+    def fix(value):
+        if isinstance(value, dict):
+            return {k: fix(v) for k, v in value.items()}
+        if isinstance(value, tuple):
+            return [fix(v) for v in value]
+        return value
+
+    return fix(out)

@@ -1,0 +1,328 @@
+"""Non-rigid registration with Deep Shells, shaped like ``open3d.pipelines.registration.registration_icp``.
+
+    import open3d as o3d, ds_registration as dsr
+    result = dsr.registration_deep_shells(source_mesh, target_mesh)
+    result.correspondence_set      # (n_source, 2) int64 [source vertex, target vertex]
+    result.deformed_source_mesh()  # the source deformed onto the target, in the target's units
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import time
+from typing import Any
+
+import numpy as np
+import scipy.spatial
+import torch
+
+from . import features as _features
+from .config import Config, load_config
+from .preprocess import PreparedShape, preprocess
+from .shells import SpectralShape, ot_shells, refine_hard, refinement_schedule
+from .sinkhorn import sinkhorn, squared_distances
+
+logger = logging.getLogger(__name__)
+
+__all__ = ["DeepShellsResult", "registration_deep_shells", "farthest_point_sampling"]
+
+
+@dataclasses.dataclass
+class DeepShellsResult:
+    """The outcome of :func:`registration_deep_shells`. Indices refer to the caller's input vertices.
+
+    Attributes
+    ----------
+    correspondence_set : (n_source, 2) int64
+        ``[source_vertex, target_vertex]`` for every source vertex (as Open3D's ``correspondence_set``).
+    inverse_correspondence_set : (n_target, 2) int64
+        ``[target_vertex, source_vertex]`` for every target vertex.
+    deformed_source_vertices : (n_source, 3) float64
+        The source deformed onto the target, in the target's input units.
+    source_faces : (m, 3) int64
+        Faces of the source (for :meth:`deformed_source_mesh`).
+    fitness : float
+        Fraction of source vertices whose deformed position lies within ``max_correspondence_distance``
+        of their corresponding target vertex.
+    inlier_rmse : float
+        RMS of those distances over the inliers (target units).
+    residuals : (n_source,) float64
+        Distance from each deformed source vertex to its corresponding target vertex (target units).
+    confidence : (n_source,) float64 in [0, 1]
+        How distinct each match is among its target neighbourhood in the final product embedding
+        (a soft assignment); 0 for vertices dropped by cleaning (matched through a kept neighbour).
+    timings : dict
+        Seconds per stage.
+    """
+
+    correspondence_set: np.ndarray
+    inverse_correspondence_set: np.ndarray
+    deformed_source_vertices: np.ndarray
+    source_faces: np.ndarray
+    fitness: float
+    inlier_rmse: float
+    residuals: np.ndarray
+    confidence: np.ndarray
+    timings: dict
+    max_correspondence_distance: float
+
+    @property
+    def source_to_target(self) -> np.ndarray:
+        """(n_source,) target vertex of each source vertex."""
+        return self.correspondence_set[:, 1]
+
+    @property
+    def target_to_source(self) -> np.ndarray:
+        """(n_target,) source vertex of each target vertex."""
+        return self.inverse_correspondence_set[:, 1]
+
+    def transfer_to_target(self, values: np.ndarray) -> np.ndarray:
+        """Carry per-source-vertex data (labels, colours, ...) to every target vertex along the map."""
+        values = np.asarray(values)
+        if values.shape[0] != self.correspondence_set.shape[0]:
+            raise ValueError(f"expected one value per source vertex ({self.correspondence_set.shape[0]}), got {values.shape[0]}")
+        return values[self.target_to_source]
+
+    def transfer_to_source(self, values: np.ndarray) -> np.ndarray:
+        """Carry per-target-vertex data to every source vertex along the map."""
+        values = np.asarray(values)
+        if values.shape[0] != self.inverse_correspondence_set.shape[0]:
+            raise ValueError(f"expected one value per target vertex ({self.inverse_correspondence_set.shape[0]}), got {values.shape[0]}")
+        return values[self.source_to_target]
+
+    def transfer_landmarks_to_target(self, source_indices) -> np.ndarray:
+        """Target vertex indices of the given source landmark vertices."""
+        return self.source_to_target[np.asarray(source_indices, dtype=np.int64)]
+
+    def deformed_source_mesh(self):
+        """The deformed source as an ``open3d.geometry.TriangleMesh`` (target units)."""
+        from .shape import Shape
+
+        return Shape(self.deformed_source_vertices, self.source_faces).to_open3d()
+
+    def __repr__(self) -> str:
+        return (
+            f"DeepShellsResult(source vertices={len(self.correspondence_set)}, target vertices="
+            f"{len(self.inverse_correspondence_set)}, fitness={self.fitness:.4f}, inlier_rmse={self.inlier_rmse:.4g}, "
+            f"seconds={sum(self.timings.values()):.2f})"
+        )
+
+
+def farthest_point_sampling(points: np.ndarray, count: int, seed: int = 0) -> np.ndarray:
+    """Indices of ``count`` points chosen greedily, each the farthest from those already chosen."""
+    n = points.shape[0]
+    if count >= n:
+        return np.arange(n)
+    rng = np.random.default_rng(seed)
+    chosen = np.empty(count, dtype=np.int64)
+    chosen[0] = rng.integers(n)
+    dist = np.sum((points - points[chosen[0]]) ** 2, axis=1)
+    for i in range(1, count):
+        chosen[i] = int(np.argmax(dist))
+        np.minimum(dist, np.sum((points - points[chosen[i]]) ** 2, axis=1), out=dist)
+    return chosen
+
+
+def _spectral_shape(prepared: PreparedShape, k: int, max_points: int, seed: int) -> SpectralShape:
+    dtype = torch.float32
+    shape = SpectralShape(
+        vertices=torch.as_tensor(prepared.vertices, dtype=dtype),
+        evecs=torch.as_tensor(prepared.evecs[:, :k], dtype=dtype),
+        evals=torch.as_tensor(prepared.evals[:k], dtype=dtype),
+        mass=torch.as_tensor(prepared.mass, dtype=dtype),
+        faces=torch.as_tensor(prepared.shape.faces, dtype=torch.long),
+    )
+    if prepared.n_vertices > max_points:
+        sample = farthest_point_sampling(prepared.vertices, max_points, seed)
+        # Each sample carries the area of the vertices nearest to it, so marginals stay area-true.
+        _, owner = scipy.spatial.cKDTree(prepared.vertices[sample]).query(prepared.vertices)
+        weights = np.bincount(owner, weights=prepared.mass, minlength=max_points)
+        shape.sample = torch.as_tensor(sample, dtype=torch.long)
+        shape.sample_weights = torch.as_tensor(weights, dtype=dtype)
+    return shape
+
+
+def _features_for(prepared: PreparedShape, config: Config, model) -> np.ndarray:
+    fc = config.features
+    k = fc.num_eigenpairs
+    if model is not None:
+        with torch.no_grad():
+            out = model(
+                torch.as_tensor(prepared.shot, dtype=torch.float32),
+                torch.as_tensor(prepared.evals[:k], dtype=torch.float32),
+                torch.as_tensor(prepared.evecs[:, :k], dtype=torch.float32),
+                torch.as_tensor(prepared.mass, dtype=torch.float32),
+            )
+        return out.numpy()
+    if fc.untrained == "shot":
+        return prepared.shot
+    if fc.untrained == "wks":
+        return _features.wave_kernel_signature(prepared.evals[:k], prepared.evecs[:, :k])
+    return _features.spectral_lowpass(prepared.shot, prepared.evecs[:, :k], prepared.mass)
+
+
+def _initial_cost(fx, fy, x: SpectralShape, y: SpectralShape, config: Config) -> torch.Tensor:
+    ix, iy = x.idx(), y.idx()
+    cost = squared_distances(torch.as_tensor(fx, dtype=torch.float32)[ix], torch.as_tensor(fy, dtype=torch.float32)[iy])
+    cost = cost / cost.mean().clamp_min(1e-30)
+    w = config.matching.init_xyz_weight
+    if w > 0:
+        # Poses are assumed roughly aligned (a rigid pre-alignment ran, or the data is canonical):
+        # the coarse geometry breaks the intrinsic symmetries that descriptors alone cannot.
+        k = config.matching.schedule[0]
+        from .shells import smooth_source, smooth_target
+
+        geo = squared_distances(smooth_source(x, k)[ix], smooth_target(y, k)[iy])
+        cost = cost + w * geo / geo.mean().clamp_min(1e-30)
+    return cost
+
+
+def _to_prepared(obj: Any, config: Config) -> PreparedShape:
+    if isinstance(obj, PreparedShape):
+        return obj
+    return preprocess(obj, config, cache=config.cache.enabled)
+
+
+def registration_deep_shells(
+    source: Any,
+    target: Any,
+    max_correspondence_distance: float | None = None,
+    config: Any = None,
+    weights: Any = None,
+) -> DeepShellsResult:
+    r"""Register ``source`` onto ``target`` non-rigidly with Deep Shells (Eisenberger et al., NeurIPS 2020).
+
+    Pipeline (METHOD.md §2–5): per-shape preprocessing (cached); features — the learned spectral
+    convolution when ``weights`` is given, else the axiomatic features of ``config.features.untrained``;
+    an initial soft correspondence by Sinkhorn on feature distances; the OT smooth-shells levels of
+    ``config.matching.test_schedule``; nearest-neighbour hand-over to full resolution; hard-assignment
+    smooth shells up to ``config.refinement.k_max``.
+
+    Parameters
+    ----------
+    source, target : open3d.geometry.TriangleMesh, trimesh.Trimesh, (V, F) pair, Shape or PreparedShape
+    max_correspondence_distance : float, optional
+        Inlier threshold for ``fitness``/``inlier_rmse``, in the target's units; default 2 % of
+        :math:`\sqrt{\mathrm{area}(Y)}`.
+    config : Config, mapping, YAML path or None
+    weights : path, SpectralConvFeatures or None
+        Trained feature weights (``torch.load(..., weights_only=True)``); ``None`` = untrained mode.
+
+    Returns
+    -------
+    DeepShellsResult
+    """
+    cfg = load_config(config)
+    timings: dict[str, float] = {}
+    torch.manual_seed(cfg.seed)
+    t = time.perf_counter()
+    px, py = _to_prepared(source, cfg), _to_prepared(target, cfg)
+    timings["preprocess"] = time.perf_counter() - t
+
+    model = None
+    if weights is not None:
+        model = weights if isinstance(weights, _features.SpectralConvFeatures) else _features.load_weights(
+            weights, expected={"in_channels": 352, "out_channels": cfg.features.out_channels}
+        )
+    t = time.perf_counter()
+    fx, fy = _features_for(px, cfg, model), _features_for(py, cfg, model)
+    timings["features"] = time.perf_counter() - t
+
+    mc, rc = cfg.matching, cfg.refinement
+    k_needed = max(rc.k_max + 8 if rc.enabled else 0, max(mc.test_schedule) + 8, cfg.features.num_eigenpairs)
+    k_needed = min(k_needed, px.evecs.shape[1], py.evecs.shape[1])
+    x = _spectral_shape(px, k_needed, mc.max_points, cfg.seed)
+    y = _spectral_shape(py, k_needed, mc.max_points, cfg.seed + 1)
+    area = mc.marginals == "area"
+
+    t = time.perf_counter()
+    with torch.no_grad():
+        cost = _initial_cost(fx, fy, x, y, cfg)
+        plan = sinkhorn(cost, 2.0 * mc.sigma**2, mc.feature_sinkhorn_iterations, x.weights(area), y.weights(area))
+        del cost
+        ot = ot_shells(
+            x, y, plan, mc.test_schedule, sigma=mc.sigma, iterations=mc.sinkhorn_iterations, area_marginals=area,
+            fac_spec=mc.fac_spec, fac_norm=mc.fac_norm, ridge=mc.ridge,
+        )
+        del plan
+    timings["ot_shells"] = time.perf_counter() - t
+
+    t = time.perf_counter()
+    map_xy, map_yx = _hand_over(x, y, ot, mc)
+    schedule = refinement_schedule(rc.k_min, rc.k_max, rc.levels) if rc.enabled else [ot.k]
+    refined = refine_hard(
+        x, y, map_xy, map_yx, schedule, fac_spec=rc.fac_spec, fac_norm=rc.fac_norm, ridge=mc.ridge,
+        area_weights=area, exact_search_max_k=rc.exact_search_max_k, local_candidates=rc.local_candidates,
+    )
+    timings["refinement"] = time.perf_counter() - t
+
+    t = time.perf_counter()
+    result = _assemble(px, py, refined, max_correspondence_distance, timings)
+    timings["assemble"] = time.perf_counter() - t
+    logger.info("%r", result)
+    return result
+
+
+def _hand_over(x: SpectralShape, y: SpectralShape, ot, mc) -> tuple[torch.Tensor, torch.Tensor]:
+    """Full-resolution hard maps from the OT stage's deformation (valid at every vertex: it is spectral)."""
+    from .shells import _embedding, _nearest, _scales, smooth_source, smooth_target, vertex_normals_torch
+
+    with torch.no_grad():
+        k = ot.k
+        phi_x, phi_y = x.evecs[:, :k], y.evecs[:, :k]
+        x_star = smooth_source(x, k) + phi_x @ ot.tau
+        y_k = smooth_target(y, k)
+        n_x, n_y = vertex_normals_torch(x_star, x.faces), vertex_normals_torch(y_k, y.faces)
+        alpha, beta = _scales(y_k, phi_y, n_y, mc.fac_spec, mc.fac_norm)
+        e_x = _embedding(x_star, phi_x @ ot.C, n_x, alpha, beta)
+        e_y = _embedding(y_k, phi_y, n_y, alpha, beta)
+        return _nearest(e_x, e_y), _nearest(e_y, e_x)
+
+
+def _follow_nearest_kept(input_vertices: np.ndarray, vertex_map: np.ndarray) -> np.ndarray:
+    """For every input vertex, the cleaned vertex standing in for it (itself if kept, else the nearest)."""
+    stand_in = np.full(input_vertices.shape[0], -1, dtype=np.int64)
+    stand_in[vertex_map] = np.arange(vertex_map.size)
+    dropped = np.flatnonzero(stand_in < 0)
+    if dropped.size:
+        _, nearest = scipy.spatial.cKDTree(input_vertices[vertex_map]).query(input_vertices[dropped])
+        stand_in[dropped] = nearest
+    return stand_in
+
+
+def _assemble(px: PreparedShape, py: PreparedShape, refined, max_distance, timings) -> DeepShellsResult:
+    # Cleaning may have dropped vertices (small components, unreferenced points): they follow the
+    # nearest kept vertex, with confidence 0, so every input vertex gets an answer.
+    src_stand_in = _follow_nearest_kept(px.input_vertices, px.report.vertex_map)
+    tgt_stand_in = _follow_nearest_kept(py.input_vertices, py.report.vertex_map)
+    kept_x = np.zeros(src_stand_in.size, dtype=bool)
+    kept_x[px.report.vertex_map] = True
+
+    k = refined.k
+    displacement = px.evecs[:, :k] @ refined.tau  # on the full-detail source, not the smoothed one
+    # Source input vertex -> target input vertex: through the stand-ins and the cleaned map.
+    map_src = py.report.vertex_map[refined.map_xy[src_stand_in]]
+    map_tgt = px.report.vertex_map[refined.map_yx[tgt_stand_in]]
+    source_norm = px.transform.apply(px.input_vertices)
+    deformed = py.transform.inverse(source_norm + displacement[src_stand_in])
+    confidence = np.where(kept_x, refined.confidence[src_stand_in], 0.0)
+
+    residuals = np.linalg.norm(deformed - py.input_vertices[map_src], axis=1)
+    if max_distance is None:
+        max_distance = 0.02 * np.sqrt(py.shape.area) / py.transform.scale
+    inliers = residuals <= max_distance
+    fitness = float(inliers.mean())
+    rmse = float(np.sqrt(np.mean(residuals[inliers] ** 2))) if inliers.any() else 0.0
+    return DeepShellsResult(
+        correspondence_set=np.stack([np.arange(src_stand_in.size), map_src], axis=1),
+        inverse_correspondence_set=np.stack([np.arange(tgt_stand_in.size), map_tgt], axis=1),
+        deformed_source_vertices=deformed,
+        source_faces=px.input_faces,
+        fitness=fitness,
+        inlier_rmse=rmse,
+        residuals=residuals,
+        confidence=confidence,
+        timings=timings,
+        max_correspondence_distance=float(max_distance),
+    )
