@@ -24,10 +24,12 @@ features:
   out_channels: 120          # learned feature dimension (reference)
   frequency_range: 25000.0   # T, textbook units (reference 5e4 in its 2x units; paper 2e4)
   nonlinearity: false        # reference: none; paper: a nonlinearity h
-  untrained: shot_spectral   # features without weights: SHOT smoothed in the spectral basis, or raw "shot"
+  untrained: shot_spectral   # features without weights: SHOT low-passed in the spectral basis, raw "shot", or "wks"
 
 matching:
   schedule: [6, 7, 8, 10, 12, 14, 17, 21]  # OT-shell levels k (reference: 8 log-spaced values 6..21)
+  test_schedule: [6]         # OT-shell levels at test time (reference: one level at k = 6)
+  init_xyz_weight: 0.0       # weight of coarse-geometry distances in the initial matching (0: features only)
   sigma: 0.1                 # log K = -D / (2 sigma^2), D normalised by its mean (reference)
   sinkhorn_iterations: 3     # row/column projections per OT level (reference; paper: 10)
   feature_sinkhorn_iterations: 10  # projections for the initial feature matching
@@ -45,6 +47,8 @@ refinement:
   k_max: 499                 # last spectral resolution (reference; paper: 500)
   fac_spec: 0.25             # spectral channel weight, refinement (reference)
   fac_norm: 0.04             # normal channel weight, refinement (reference)
+  exact_search_max_k: 64     # exact nearest neighbours up to this k; above, search the partner's neighbourhood
+  local_candidates: 16       # surface neighbours searched per point above exact_search_max_k
 
 remesh:
   target_vertices: 5000      # the unified resolution scans and templates meet at

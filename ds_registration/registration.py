@@ -127,11 +127,11 @@ def farthest_point_sampling(points: np.ndarray, count: int, seed: int = 0) -> np
 def _spectral_shape(prepared: PreparedShape, k: int, max_points: int, seed: int) -> SpectralShape:
     dtype = torch.float32
     shape = SpectralShape(
-        vertices=torch.as_tensor(prepared.vertices, dtype=dtype),
+        vertices=torch.tensor(prepared.vertices, dtype=dtype),
         evecs=torch.as_tensor(prepared.evecs[:, :k], dtype=dtype),
         evals=torch.as_tensor(prepared.evals[:k], dtype=dtype),
         mass=torch.as_tensor(prepared.mass, dtype=dtype),
-        faces=torch.as_tensor(prepared.shape.faces, dtype=torch.long),
+        faces=torch.tensor(prepared.shape.faces, dtype=torch.long),
     )
     if prepared.n_vertices > max_points:
         sample = farthest_point_sampling(prepared.vertices, max_points, seed)

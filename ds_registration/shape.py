@@ -97,9 +97,9 @@ class Shape:
         import open3d as o3d
 
         mesh = o3d.geometry.TriangleMesh(
-            o3d.utility.Vector3dVector(self.vertices), o3d.utility.Vector3iVector(self.faces.astype(np.int32))
+            o3d.utility.Vector3dVector(np.array(self.vertices)), o3d.utility.Vector3iVector(self.faces.astype(np.int32))
         )
-        mesh.vertex_normals = o3d.utility.Vector3dVector(self.normals)
+        mesh.vertex_normals = o3d.utility.Vector3dVector(np.array(self.normals))
         return mesh
 
     def to_trimesh(self):

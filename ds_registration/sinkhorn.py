@@ -161,8 +161,10 @@ def _stabilised_kernel(cost: torch.Tensor, epsilon: float):
     r""":math:`\tilde K = \exp(-(D_{ij} - r_i - c_j)/\varepsilon)` with :math:`r_i = \min_j D_{ij}`,
     :math:`c_j = \min_i (D_{ij} - r_i)`: every entry is at most one and every row and column holds a one,
     so no scaling update can overflow or divide by an underflowed sum."""
-    r = cost.detach().min(dim=1).values
-    c = (cost.detach() - r[:, None]).min(dim=0).values
+    # Not detached: the starting potentials depend on the cost, and after a finite number of
+    # iterations so does the plan (min is differentiable almost everywhere).
+    r = cost.min(dim=1).values
+    c = (cost - r[:, None]).min(dim=0).values
     return torch.exp((cost - r[:, None] - c[None, :]) / (-epsilon)), r, c
 
 
