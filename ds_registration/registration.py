@@ -25,7 +25,7 @@ from .sinkhorn import sinkhorn, squared_distances
 
 logger = logging.getLogger(__name__)
 
-__all__ = ["DeepShellsResult", "registration_deep_shells", "farthest_point_sampling"]
+__all__ = ["DeepShellsResult", "registration_deep_shells", "farthest_point_sampling", "weighted_kabsch"]
 
 
 @dataclasses.dataclass
@@ -178,6 +178,47 @@ def _initial_cost(fx, fy, x: SpectralShape, y: SpectralShape, config: Config) ->
     return cost
 
 
+def weighted_kabsch(source: np.ndarray, target: np.ndarray, weights: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    r"""The rotation R and translation t minimising :math:`\sum_i w_i \lVert R s_i + t - q_i\rVert^2`.
+
+    Kabsch (1976) / Umeyama (1991), without scaling, reflections excluded.
+    """
+    w = weights / weights.sum()
+    mu_s, mu_t = w @ source, w @ target
+    cov = ((target - mu_t) * w[:, None]).T @ (source - mu_s)
+    u, _, vt = np.linalg.svd(cov)
+    d = np.sign(np.linalg.det(u @ vt))
+    rotation = u @ np.diag([1.0, 1.0, d]) @ vt
+    return rotation, mu_t - rotation @ mu_s
+
+
+def _rigid_alignment(fx, fy, x: SpectralShape, y: SpectralShape, config: Config, rounds: int = 6):
+    """Rigidly align X to Y from the feature soft map, then refine with features plus geometry.
+
+    A weighted Procrustes fit to the soft correspondence (the barycentric targets of every source
+    point), repeated with the geometric term switched on: feature-guided ICP. Returns (R, t).
+    """
+    ix, iy = x.idx(), y.idx()
+    mc = config.matching
+    area = mc.marginals == "area"
+    a, b = x.weights(area), y.weights(area)
+    feat = squared_distances(torch.as_tensor(fx, dtype=torch.float32)[ix], torch.as_tensor(fy, dtype=torch.float32)[iy])
+    feat = feat / feat.mean().clamp_min(1e-30)
+    src = x.vertices[ix].double().numpy()
+    tgt = y.vertices[iy]
+    rotation, translation = np.eye(3), np.zeros(3)
+    for r in range(rounds):
+        cost = feat
+        if r > 0:
+            moved = torch.as_tensor(src @ rotation.T + translation, dtype=torch.float32)
+            geo = squared_distances(moved, tgt)
+            cost = feat + max(mc.init_xyz_weight, 1.0) * geo / geo.mean().clamp_min(1e-30)
+        plan = sinkhorn(cost, 2.0 * mc.sigma**2, mc.feature_sinkhorn_iterations, a, b)
+        soft_targets = plan.rows(tgt).double().numpy()
+        rotation, translation = weighted_kabsch(src, soft_targets, a.double().numpy())
+    return rotation, translation
+
+
 def _to_prepared(obj: Any, config: Config) -> PreparedShape:
     if isinstance(obj, PreparedShape):
         return obj
@@ -237,6 +278,13 @@ def registration_deep_shells(
     area = mc.marginals == "area"
 
     t = time.perf_counter()
+    rotation, translation = np.eye(3), np.zeros(3)
+    if mc.rigid_alignment == "features":
+        with torch.no_grad():
+            rotation, translation = _rigid_alignment(fx, fy, x, y, cfg)
+        x.vertices = torch.as_tensor(x.vertices.double().numpy() @ rotation.T + translation, dtype=x.vertices.dtype)
+        timings["rigid_alignment"] = time.perf_counter() - t
+        t = time.perf_counter()
     with torch.no_grad():
         cost = _initial_cost(fx, fy, x, y, cfg)
         plan = sinkhorn(cost, 2.0 * mc.sigma**2, mc.feature_sinkhorn_iterations, x.weights(area), y.weights(area))
@@ -258,7 +306,7 @@ def registration_deep_shells(
     timings["refinement"] = time.perf_counter() - t
 
     t = time.perf_counter()
-    result = _assemble(px, py, refined, max_correspondence_distance, timings)
+    result = _assemble(px, py, refined, max_correspondence_distance, timings, rotation, translation)
     timings["assemble"] = time.perf_counter() - t
     logger.info("%r", result)
     return result
@@ -291,7 +339,7 @@ def _follow_nearest_kept(input_vertices: np.ndarray, vertex_map: np.ndarray) -> 
     return stand_in
 
 
-def _assemble(px: PreparedShape, py: PreparedShape, refined, max_distance, timings) -> DeepShellsResult:
+def _assemble(px: PreparedShape, py: PreparedShape, refined, max_distance, timings, rotation, translation) -> DeepShellsResult:
     # Cleaning may have dropped vertices (small components, unreferenced points): they follow the
     # nearest kept vertex, with confidence 0, so every input vertex gets an answer.
     src_stand_in = _follow_nearest_kept(px.input_vertices, px.report.vertex_map)
@@ -304,7 +352,7 @@ def _assemble(px: PreparedShape, py: PreparedShape, refined, max_distance, timin
     # Source input vertex -> target input vertex: through the stand-ins and the cleaned map.
     map_src = py.report.vertex_map[refined.map_xy[src_stand_in]]
     map_tgt = px.report.vertex_map[refined.map_yx[tgt_stand_in]]
-    source_norm = px.transform.apply(px.input_vertices)
+    source_norm = px.transform.apply(px.input_vertices) @ rotation.T + translation
     deformed = py.transform.inverse(source_norm + displacement[src_stand_in])
     confidence = np.where(kept_x, refined.confidence[src_stand_in], 0.0)
 

@@ -182,7 +182,7 @@ def solve_deformation_hard(
     ridge: float,
     row_weights: tuple[torch.Tensor, torch.Tensor] | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor]:
-    """:func:`solve_deformation` for hard maps, without stacking the rows.
+    r""":func:`solve_deformation` for hard maps, without stacking the rows.
 
     The rows :math:`\Phi_x[\pi_{yx}]` of the second block repeat rows of :math:`\Phi_x`, so
     :math:`S_x^\top W S_x = \Phi_x^\top \mathrm{diag}(w_x + \textstyle\sum_{j:\pi_{yx}(j)=i} w_j)\Phi_x` and the

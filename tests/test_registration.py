@@ -1,0 +1,106 @@
+"""Registration on generated shapes with exact ground truth (no data files needed)."""
+
+import numpy as np
+import pytest
+
+from conftest import SMALL, mean_euclidean_error
+from ds_registration import ShapeError, synthetic
+from ds_registration.features import SpectralConvFeatures, WeightsError, save_weights
+from ds_registration.registration import registration_deep_shells, weighted_kabsch
+
+CONFIG = {**SMALL, "cache": {"enabled": False}}
+
+
+@pytest.fixture(scope="module")
+def blob():
+    return synthetic.blob(4, seed=0)
+
+
+def test_identity_pair_gives_identity_map(blob):
+    v, f = blob
+    result = registration_deep_shells((v, f), (v, f), config=CONFIG)
+    np.testing.assert_array_equal(result.source_to_target, np.arange(len(v)))
+    np.testing.assert_array_equal(result.target_to_source, np.arange(len(v)))
+    assert result.correspondence_set.shape == (len(v), 2) and result.correspondence_set.dtype == np.int64
+    np.testing.assert_allclose(result.deformed_source_vertices, v, atol=0.02 * np.sqrt(synthetic_area(v, f)))
+    assert result.fitness > 0.99
+
+
+def test_vertex_permuted_copy_gives_the_permutation(blob):
+    v, f = blob
+    perm = np.random.default_rng(1).permutation(len(v))
+    inverse = np.argsort(perm)
+    result = registration_deep_shells((v, f), (v[perm], inverse[f]), config=CONFIG)
+    assert np.mean(result.source_to_target == inverse) > 0.999
+
+
+def test_rigidly_moved_retriangulated_copy(blob):
+    v, f = blob
+    v2, f2 = synthetic.blob(4, seed=0, tessellation_seed=5)
+    moved = synthetic.rigid_motion(v2, seed=3, max_angle_deg=60, translation=2.0)
+    truth = synthetic.nearest_vertex_map(v, v2)
+    config = {**CONFIG, "matching": {"rigid_alignment": "features"}}
+    result = registration_deep_shells((v, f), (moved, f2), config=config)
+    # Mean error below one mean edge length (~0.03 of sqrt(area) at this resolution).
+    assert mean_euclidean_error((moved, f2), result.source_to_target, truth) < 0.03
+
+
+def test_non_rigid_bend_with_known_correspondence(blob):
+    v, f = blob
+    bent = synthetic.bend(v, angle=0.8)
+    result = registration_deep_shells((v, f), (bent, f), config=CONFIG)
+    assert mean_euclidean_error((bent, f), result.source_to_target, np.arange(len(v))) < 0.06
+    # The deformed source lands on the target surface.
+    assert np.median(result.residuals) < 0.03 * np.sqrt(synthetic_area(bent, f))
+
+
+def test_density_varying_remesh_matches_original(blob):
+    v, f = blob
+    dense_v, dense_f = synthetic.refine_region(v, f, rounds=1)
+    result = registration_deep_shells((dense_v, dense_f), (v, f), config=CONFIG)
+    # Original vertices keep their indices in the refined mesh.
+    assert mean_euclidean_error((v, f), result.source_to_target[: len(v)], np.arange(len(v))) < 0.03
+
+
+def test_transfer_helpers(blob):
+    v, f = blob
+    result = registration_deep_shells((v, f), (v, f), config=CONFIG)
+    labels = np.arange(len(v)) % 7
+    np.testing.assert_array_equal(result.transfer_to_target(labels), labels)
+    np.testing.assert_array_equal(result.transfer_to_source(labels), labels)
+    with pytest.raises(ValueError, match="one value per source vertex"):
+        result.transfer_to_target(labels[:-1])
+    mesh = result.deformed_source_mesh()
+    assert len(mesh.vertices) == len(v)
+
+
+def test_invalid_inputs_give_clear_errors(blob, tmp_path):
+    v, f = blob
+    bad = v.copy()
+    bad[0] = np.nan
+    with pytest.raises(ShapeError, match="non-finite"):
+        registration_deep_shells((bad, f), (v, f), config=CONFIG)
+    with pytest.raises(ShapeError, match="no faces"):
+        registration_deep_shells((v, np.zeros((0, 3), int)), (v, f), config=CONFIG)
+    with pytest.raises(WeightsError, match="not found"):
+        registration_deep_shells((v, f), (v, f), config=CONFIG, weights=tmp_path / "none.pt")
+    small = SpectralConvFeatures(out_channels=8)
+    save_weights(small, tmp_path / "small.pt")
+    with pytest.raises(WeightsError, match="out_channels"):
+        registration_deep_shells((v, f), (v, f), config=CONFIG, weights=tmp_path / "small.pt")
+    tiny_v, tiny_f = synthetic.blob(1)
+    with pytest.raises(ValueError, match="num_eigenpairs"):
+        registration_deep_shells((tiny_v, tiny_f), (v, f), config=CONFIG)
+
+
+def test_weighted_kabsch_recovers_a_rotation():
+    rng = np.random.default_rng(0)
+    pts = rng.normal(size=(50, 3))
+    rot = synthetic.random_rotation(4)
+    r, t = weighted_kabsch(pts, pts @ rot.T + [1, 2, 3], np.ones(50))
+    np.testing.assert_allclose(r, rot, atol=1e-10)
+    np.testing.assert_allclose(t, [1, 2, 3], atol=1e-10)
+
+
+def synthetic_area(v, f):
+    return 0.5 * np.linalg.norm(np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]]), axis=1).sum()
