@@ -190,7 +190,10 @@ def _cache_path(cache_dir: Path, key: str) -> Path:
 
 def _read_cache(cache_dir: Path, key: str, n: int, config: PreprocessConfig) -> dict[str, np.ndarray] | None:
     path = _cache_path(cache_dir, key)
-    if not path.exists():
+    try:
+        if not path.is_file():
+            return None
+    except OSError:  # e.g. a file where a cache folder should be
         return None
     try:
         with np.load(path, allow_pickle=False) as data:
@@ -222,4 +225,7 @@ def _write_cache(cache_dir: Path, key: str, arrays: dict[str, np.ndarray]) -> No
     except OSError as exc:
         # A read-only or full cache must not fail the registration; the result is still returned.
         logger.warning("could not write cache file %s: %s", path, exc)
-        tmp.unlink(missing_ok=True)
+        try:
+            tmp.unlink(missing_ok=True)
+        except OSError:
+            pass
