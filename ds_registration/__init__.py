@@ -4,6 +4,7 @@ Public API::
 
     import ds_registration as dsr
     prepared = dsr.preprocess(mesh)                      # eigenpairs, SHOT, normalisation (cached)
+    result = dsr.registration_deep_shells(source, target) # dense maps, deformed source, fitness
 """
 
 import logging
@@ -11,6 +12,7 @@ import logging
 from .config import Config, ConfigError, load_config
 from .io import MeshFileError, read_mesh, read_point_cloud, write_mesh
 from .preprocess import PreparedShape, preprocess
+from .registration import DeepShellsResult, registration_deep_shells
 from .shape import CleanupReport, Shape, ShapeError, SimilarityTransform, as_shape, normalise
 
 __version__ = "0.1.0"
@@ -25,6 +27,8 @@ __all__ = [
     "read_mesh",
     "read_point_cloud",
     "write_mesh",
+    "DeepShellsResult",
+    "registration_deep_shells",
     "PreparedShape",
     "preprocess",
     "CleanupReport",
