@@ -29,7 +29,8 @@ features:
 matching:
   schedule: [6, 7, 8, 10, 12, 14, 17, 21]  # OT-shell levels k (reference: 8 log-spaced values 6..21)
   test_schedule: [6]         # OT-shell levels at test time (reference: one level at k = 6)
-  init_xyz_weight: 0.5       # weight of coarse-geometry distances in the initial matching (0: features only)
+  init_xyz_weights: [0.0, 0.5]  # candidate weights of coarse geometry in the initial matching; lowest energy wins
+  selection_points: 1500     # subsample on which the candidates' OT-shells energies are compared
   rigid_alignment: none      # "none" (poses already aligned) or "features" (feature-guided Procrustes/ICP)
   sigma: 0.1                 # log K = -D / (2 sigma^2), D normalised by its mean (reference)
   sinkhorn_iterations: 3     # row/column projections per OT level (reference; paper: 10)

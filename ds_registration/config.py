@@ -88,7 +88,8 @@ class FeatureConfig:
 class MatchingConfig:
     schedule: tuple[int, ...] = (6, 7, 8, 10, 12, 14, 17, 21)  # OT-shell levels k (reference training)
     test_schedule: tuple[int, ...] = (6,)  # OT-shell levels at test time (reference: one level at k = 6)
-    init_xyz_weight: float = 0.5  # weight of coarse-geometry distances in the initial matching (0: features only)
+    init_xyz_weights: tuple[float, ...] = (0.0, 0.5)  # candidate weights of coarse geometry in the initial matching
+    selection_points: int = 1500  # subsample on which the candidates' OT-shells energies are compared
     rigid_alignment: str = "none"  # "none" (poses already aligned) or "features" (feature-guided Procrustes/ICP)
     sigma: float = 0.1  # reference: log K = -D / (2 sigma^2) with D normalised by its mean
     sinkhorn_iterations: int = 3  # reference: 3 row/column projections (paper: 10)
@@ -101,15 +102,15 @@ class MatchingConfig:
     memory_budget_mb: float = 512.0  # bound on the dense OT kernel; rows are chunked above it
 
     def validate(self):
-        _positive(self, "sigma", "sinkhorn_iterations", "feature_sinkhorn_iterations", "max_points", "memory_budget_mb")
+        _positive(self, "sigma", "selection_points", "sinkhorn_iterations", "feature_sinkhorn_iterations", "max_points", "memory_budget_mb")
         _choice(self, "marginals", ("uniform", "area"))
         _choice(self, "rigid_alignment", ("none", "features"))
         for name in ("schedule", "test_schedule"):
             ks = list(getattr(self, name))
             if not ks or any(k < 2 for k in ks) or ks != sorted(ks):
                 raise ConfigError(f"matching.{name} must be an ascending list of ints >= 2, got {ks}")
-        if self.init_xyz_weight < 0:
-            raise ConfigError(f"matching.init_xyz_weight must be >= 0, got {self.init_xyz_weight}")
+        if not self.init_xyz_weights or min(self.init_xyz_weights) < 0:
+            raise ConfigError(f"matching.init_xyz_weights must be a non-empty list of weights >= 0, got {list(self.init_xyz_weights)}")
 
 
 @dataclasses.dataclass(frozen=True)

@@ -20,7 +20,7 @@ import torch
 from . import features as _features
 from .config import Config, load_config
 from .preprocess import PreparedShape, preprocess
-from .shells import SpectralShape, ot_shells, refine_hard, refinement_schedule
+from .shells import SpectralShape, ot_shells, refine_hard, refinement_schedule, smooth_source, smooth_target
 from .sinkhorn import sinkhorn, squared_distances
 
 logger = logging.getLogger(__name__)
@@ -162,20 +162,46 @@ def _features_for(prepared: PreparedShape, config: Config, model) -> np.ndarray:
     return _features.spectral_lowpass(prepared.shot, prepared.evecs[:, :k], prepared.mass)
 
 
-def _initial_cost(fx, fy, x: SpectralShape, y: SpectralShape, config: Config) -> torch.Tensor:
+def _initial_cost(fx, fy, x: SpectralShape, y: SpectralShape, xyz_weight: float, k: int) -> torch.Tensor:
+    r"""Cost of the initial matching: :math:`D/\bar D` of the features, plus ``xyz_weight`` times the
+    same for the coarse (k-smoothed) geometry, which presumes roughly aligned poses and breaks the
+    intrinsic symmetries that descriptors alone cannot."""
     ix, iy = x.idx(), y.idx()
     cost = squared_distances(torch.as_tensor(fx, dtype=torch.float32)[ix], torch.as_tensor(fy, dtype=torch.float32)[iy])
     cost = cost / cost.mean().clamp_min(1e-30)
-    w = config.matching.init_xyz_weight
-    if w > 0:
-        # Poses are assumed roughly aligned (a rigid pre-alignment ran, or the data is canonical):
-        # the coarse geometry breaks the intrinsic symmetries that descriptors alone cannot.
-        k = config.matching.schedule[0]
-        from .shells import smooth_source, smooth_target
-
+    if xyz_weight > 0:
         geo = squared_distances(smooth_source(x, k)[ix], smooth_target(y, k)[iy])
-        cost = cost + w * geo / geo.mean().clamp_min(1e-30)
+        cost = cost + xyz_weight * geo / geo.mean().clamp_min(1e-30)
     return cost
+
+
+def _select_init_weight(fx, fy, px: PreparedShape, py: PreparedShape, config: Config) -> tuple[float, list[float]]:
+    """Pick the initialisation whose OT-shells energy at the end of the training schedule is lowest.
+
+    Each candidate weight of the geometric term is run through the full differentiable schedule on
+    a farthest-point subsample (cheap); a wrong initialisation (a flipped or misaligned start) ends
+    in a visibly higher energy. Returns (chosen weight, energies).
+    """
+    mc = config.matching
+    weights = list(mc.init_xyz_weights)
+    if len(weights) == 1:
+        return weights[0], []
+    k = max(mc.schedule) + 8
+    xs = _spectral_shape(px, k, mc.selection_points, config.seed)
+    ys = _spectral_shape(py, k, mc.selection_points, config.seed + 1)
+    area = mc.marginals == "area"
+    energies = []
+    for w in weights:
+        cost = _initial_cost(fx, fy, xs, ys, w, mc.schedule[0])
+        plan = sinkhorn(cost, 2.0 * mc.sigma**2, mc.feature_sinkhorn_iterations, xs.weights(area), ys.weights(area))
+        ot = ot_shells(
+            xs, ys, plan, mc.schedule, sigma=mc.sigma, iterations=mc.sinkhorn_iterations, area_marginals=area,
+            fac_spec=mc.fac_spec, fac_norm=mc.fac_norm, ridge=mc.ridge,
+        )
+        energies.append(float(ot.energies[-1]))
+    best = int(np.argmin(energies))
+    logger.debug("initialisation energies %s for xyz weights %s", energies, weights)
+    return weights[best], energies
 
 
 def weighted_kabsch(source: np.ndarray, target: np.ndarray, weights: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -212,7 +238,7 @@ def _rigid_alignment(fx, fy, x: SpectralShape, y: SpectralShape, config: Config,
         if r > 0:
             moved = torch.as_tensor(src @ rotation.T + translation, dtype=torch.float32)
             geo = squared_distances(moved, tgt)
-            cost = feat + max(mc.init_xyz_weight, 1.0) * geo / geo.mean().clamp_min(1e-30)
+            cost = feat + max(max(mc.init_xyz_weights), 1.0) * geo / geo.mean().clamp_min(1e-30)
         plan = sinkhorn(cost, 2.0 * mc.sigma**2, mc.feature_sinkhorn_iterations, a, b)
         soft_targets = plan.rows(tgt).double().numpy()
         rotation, translation = weighted_kabsch(src, soft_targets, a.double().numpy())
@@ -286,7 +312,10 @@ def registration_deep_shells(
         timings["rigid_alignment"] = time.perf_counter() - t
         t = time.perf_counter()
     with torch.no_grad():
-        cost = _initial_cost(fx, fy, x, y, cfg)
+        xyz_weight, _ = _select_init_weight(fx, fy, px, py, cfg) if mc.rigid_alignment == "none" else (max(mc.init_xyz_weights), [])
+        timings["init_selection"] = time.perf_counter() - t
+        t = time.perf_counter()
+        cost = _initial_cost(fx, fy, x, y, xyz_weight, mc.schedule[0])
         plan = sinkhorn(cost, 2.0 * mc.sigma**2, mc.feature_sinkhorn_iterations, x.weights(area), y.weights(area))
         del cost
         ot = ot_shells(
