@@ -175,7 +175,7 @@ def _initial_cost(fx, fy, x: SpectralShape, y: SpectralShape, xyz_weight: float,
     return cost
 
 
-def _select_init_weight(fx, fy, px: PreparedShape, py: PreparedShape, config: Config) -> tuple[float, list[float]]:
+def _select_init_weight(fx, fy, xs: SpectralShape, ys: SpectralShape, config: Config) -> tuple[float, list[float]]:
     """Pick the initialisation whose OT-shells energy at the end of the training schedule is lowest.
 
     Each candidate weight of the geometric term is run through the full differentiable schedule on
@@ -186,9 +186,6 @@ def _select_init_weight(fx, fy, px: PreparedShape, py: PreparedShape, config: Co
     weights = list(mc.init_xyz_weights)
     if len(weights) == 1:
         return weights[0], []
-    k = max(mc.schedule) + 8
-    xs = _spectral_shape(px, k, mc.selection_points, config.seed)
-    ys = _spectral_shape(py, k, mc.selection_points, config.seed + 1)
     area = mc.marginals == "area"
     energies = []
     for w in weights:
@@ -303,16 +300,20 @@ def registration_deep_shells(
     y = _spectral_shape(py, k_needed, mc.max_points, cfg.seed + 1)
     area = mc.marginals == "area"
 
+    # Global decisions (rigid pose, which initialisation) are taken on a farthest-point subsample.
     t = time.perf_counter()
+    k_select = max(mc.schedule) + 8
+    xs = _spectral_shape(px, k_select, mc.selection_points, cfg.seed)
+    ys = _spectral_shape(py, k_select, mc.selection_points, cfg.seed + 1)
     rotation, translation = np.eye(3), np.zeros(3)
-    if mc.rigid_alignment == "features":
-        with torch.no_grad():
-            rotation, translation = _rigid_alignment(fx, fy, x, y, cfg)
-        x.vertices = torch.as_tensor(x.vertices.double().numpy() @ rotation.T + translation, dtype=x.vertices.dtype)
-        timings["rigid_alignment"] = time.perf_counter() - t
-        t = time.perf_counter()
     with torch.no_grad():
-        xyz_weight, _ = _select_init_weight(fx, fy, px, py, cfg) if mc.rigid_alignment == "none" else (max(mc.init_xyz_weights), [])
+        if mc.rigid_alignment == "features":
+            rotation, translation = _rigid_alignment(fx, fy, xs, ys, cfg)
+            for shape in (x, xs):
+                shape.vertices = torch.as_tensor(shape.vertices.double().numpy() @ rotation.T + translation, dtype=shape.vertices.dtype)
+            timings["rigid_alignment"] = time.perf_counter() - t
+            t = time.perf_counter()
+        xyz_weight, _ = _select_init_weight(fx, fy, xs, ys, cfg)
         timings["init_selection"] = time.perf_counter() - t
         t = time.perf_counter()
         cost = _initial_cost(fx, fy, x, y, xyz_weight, mc.schedule[0])
