@@ -174,7 +174,8 @@ def _compute(shape: Shape, config: PreprocessConfig, timings: dict) -> dict[str,
     t = time.perf_counter()
     radius = config.shot_radius * np.sqrt(shape.area)
     shot = _shot.shot_descriptors(
-        shape.vertices, shape.normals, radius, min_neighbours=config.shot_min_neighbours, lrf_weight=config.shot_lrf_weight
+        shape.vertices, shape.normals, radius, min_neighbours=config.shot_min_neighbours, lrf_weight=config.shot_lrf_weight,
+        point_weights=shape.vertex_areas if config.shot_area_weighted else None,
     )
     timings["shot"] = time.perf_counter() - t
     logger.info(

@@ -57,6 +57,7 @@ def shot_descriptors(
     min_neighbours: int = 5,
     lrf_weight: str = "linear",
     keypoints: np.ndarray | None = None,
+    point_weights: np.ndarray | None = None,
 ) -> np.ndarray:
     r"""
     Compute 352-d SHOT descriptors of a point set with normals.
@@ -122,6 +123,12 @@ def shot_descriptors(
         it the *caller* must pass vertices (and radius) in that scale.  Note
         :math:`r - d^2` can be negative; the covariance is still divided by
         the (signed) weight sum as written above.
+    point_weights : array-like, shape (n,), optional
+        A mass per input point, e.g. its lumped vertex area. Each neighbour's
+        contribution to the LRF covariance and to the histogram is multiplied
+        by it, so the descriptor measures surface area rather than vertex
+        counts and does not change with the local sampling density (a
+        remedy for irregular meshes; the published SHOT counts points).
     keypoints : array-like of int, shape (m,), optional
         Indices into ``vertices`` of the feature points.  Default: all points.
 
@@ -210,6 +217,12 @@ def shot_descriptors(
         kp = kp_in.astype(np.intp).reshape(-1)
         if kp.size and (kp.min() < 0 or kp.max() >= n):
             raise ValueError(f"keypoints must lie in [0, {n}), got out-of-range indices")
+    pw_all = None
+    if point_weights is not None:
+        pw_all = np.asarray(point_weights, dtype=np.float64).reshape(-1)
+        if pw_all.shape != (n,) or not np.all(np.isfinite(pw_all)) or np.any(pw_all < 0):
+            raise ValueError(f"point_weights must be {n} finite non-negative values, got shape {pw_all.shape}")
+        pw_all = pw_all / pw_all.mean()  # scale-free: the descriptor is normalised anyway
     m = kp.size
     desc = np.zeros((m, SHOT_DIM), dtype=np.float64)
     if m == 0 or n < 2:
@@ -234,7 +247,7 @@ def shot_descriptors(
         rows = stack.pop()
         out = _shot_chunk(
             V, N, tree, kp[rows], radius, min_neighbours, lrf_weight,
-            max_pairs=4 * _PAIR_BUDGET if rows.size > 1 else None,
+            max_pairs=4 * _PAIR_BUDGET if rows.size > 1 else None, point_weights=pw_all,
         )
         if out is None:
             half = rows.size // 2
@@ -259,7 +272,7 @@ def _chunk_size(tree, points, r):
     return int(max(1, min(m, _MAX_CHUNK_FEATURES, _PAIR_BUDGET // per_point)))
 
 
-def _shot_chunk(V, N, tree, feat, r, min_neighbours, lrf_weight, max_pairs=None):
+def _shot_chunk(V, N, tree, feat, r, min_neighbours, lrf_weight, max_pairs=None, point_weights=None):
     """SHOT rows for the feature points ``V[feat]``: (rows, n_zero_rows).
 
     Returns None, to ask for a split, when there are more than ``max_pairs``
@@ -283,6 +296,9 @@ def _shot_chunk(V, N, tree, feat, r, min_neighbours, lrf_weight, max_pairs=None)
 
     # --- local reference frame -------------------------------------------
     w = r - d if lrf_weight == "linear" else r - d * d
+    pw = None if point_weights is None else point_weights[nj]
+    if pw is not None:
+        w = w * pw
     wsum = np.bincount(fi, weights=w, minlength=c)
     cov = np.empty((c, 3, 3))
     for a in range(3):
@@ -316,6 +332,8 @@ def _shot_chunk(V, N, tree, feat, r, min_neighbours, lrf_weight, max_pairs=None)
     ie, we = _soft_bins((elev + np.pi / 2) * (N_ELEVATION / np.pi), N_ELEVATION, circular=False)
     ir, wr = _soft_bins(d * (N_RADIAL / r), N_RADIAL, circular=False)
     del cos_t, azim, elev, d
+    if pw is not None:
+        wc = (wc[0] * pw, wc[1] * pw)
 
     size = c * SHOT_DIM
     hist = np.zeros(size)

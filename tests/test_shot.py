@@ -266,3 +266,22 @@ def test_faust_real_shape():
     frac = (np.linalg.norm(a - b, axis=1) < np.linalg.norm(a - d2[rand], axis=1)).mean()
     log.info("FAUST_r 080 vs 081, true correspondent beats random: %.3f", frac)
     assert frac > 0.8, frac
+
+
+def test_area_weights_make_shot_robust_to_sampling_density():
+    from ds_registration import synthetic
+    from ds_registration.shape import Shape
+
+    v, f = synthetic.blob(4, seed=1)
+    dense_v, dense_f = synthetic.refine_region(v, f, rounds=1)
+    diffs = {}
+    for weighted in (False, True):
+        out = []
+        for vv, ff in ((v, f), (dense_v, dense_f)):
+            sh = Shape(vv, ff)
+            weights = sh.vertex_areas if weighted else None
+            out.append(shot_descriptors(vv, sh.normals, 0.08 * np.sqrt(sh.area), point_weights=weights)[: len(v)])
+        diffs[weighted] = np.linalg.norm(out[0] - out[1], axis=1).mean()
+    assert diffs[True] < 0.75 * diffs[False]
+    with pytest.raises(ValueError, match="point_weights"):
+        shot_descriptors(v, Shape(v, f).normals, 0.1, point_weights=np.ones(3))
