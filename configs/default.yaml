@@ -57,3 +57,9 @@ remesh:
   target_vertices: 5000      # the unified resolution scans and templates meet at
   irregular_inputs: true     # remesh irregularly sampled inputs internally; maps carried back
   anisotropy_threshold: 3.0  # 90th/10th percentile ratio of vertex areas that counts as irregular
+
+scan:
+  poisson_depth: 8           # Open3D Poisson octree depth: 2^depth cells across the object
+  density_quantile: 0.02     # lowest-density Poisson vertices trimmed (open parts of the scan)
+  prealign: ransac           # template-to-scan rigid step: "ransac" (FPFH), "fgr", or "none" (poses known)
+  min_overlap: 0.5           # fraction of the aligned template that must lie near the scan

@@ -10,9 +10,7 @@ import argparse
 import json
 import logging
 import os
-import shutil
 import sys
-import tempfile
 import time
 from pathlib import Path
 
@@ -29,34 +27,6 @@ def _setup_logging(verbose: int) -> None:
 
 def _stage(message: str) -> None:
     print(f"[ds-registration] {message}", flush=True)
-
-
-class OutputFolder:
-    """Write into a hidden sibling folder; rename onto ``path`` only when everything is written."""
-
-    def __init__(self, path: str | os.PathLike, overwrite: bool = False):
-        self.path = Path(path)
-        self.overwrite = overwrite
-
-    def __enter__(self) -> Path:
-        parent = self.path.resolve().parent
-        if self.path.exists() and not self.overwrite and any(self.path.iterdir()):
-            raise FileExistsError(f"{self.path}: output folder exists and is not empty (use --overwrite)")
-        try:
-            parent.mkdir(parents=True, exist_ok=True)
-            self.tmp = Path(tempfile.mkdtemp(prefix=f".{self.path.name}.", dir=parent))
-        except OSError as exc:
-            raise PermissionError(f"{self.path}: cannot write the output folder: {exc.strerror or exc}") from exc
-        return self.tmp
-
-    def __exit__(self, exc_type, exc, tb):
-        if exc_type is not None:
-            shutil.rmtree(self.tmp, ignore_errors=True)
-            return False
-        if self.path.exists():
-            shutil.rmtree(self.path)
-        os.replace(self.tmp, self.path)
-        return False
 
 
 def _cmd_preprocess(args) -> int:
@@ -89,42 +59,40 @@ def _cmd_preprocess(args) -> int:
     return 0
 
 
-def _write_registration(out: Path, result, source, target, extra: dict | None = None) -> None:
-    from .io import write_mesh
+def _read_scan(path: str):
+    """A scan file: a mesh (faces present) is used as a mesh, anything else as a point cloud."""
+    from .io import MESH_SUFFIXES, MeshFileError, mesh_suffix, read_mesh, read_point_cloud
 
-    write_mesh(out / "deformed_source.ply", result.deformed_source_vertices, result.source_faces)
-    np.savez(
-        out / "correspondences.npz",
-        source_to_target=result.source_to_target,
-        target_to_source=result.target_to_source,
-        confidence=result.confidence,
-        residuals=result.residuals,
-    )
-    summary = {
-        "source": str(source),
-        "target": str(target),
-        "fitness": result.fitness,
-        "inlier_rmse": result.inlier_rmse,
-        "max_correspondence_distance": result.max_correspondence_distance,
-        "timings": result.timings,
-        **(extra or {}),
-    }
-    with open(out / "result.json", "w") as fh:
-        json.dump(summary, fh, indent=2)
+    suffix = mesh_suffix(path)
+    if suffix in MESH_SUFFIXES and suffix != ".ply":
+        return read_mesh(path), None
+    if suffix == ".ply":
+        try:
+            return read_mesh(path), None
+        except MeshFileError:
+            pass  # a .ply without faces is a point cloud
+    points, normals = read_point_cloud(path)
+    return points, normals
 
 
 def _cmd_register(args) -> int:
     from .io import read_mesh
-    from .registration import registration_deep_shells
+    from .outputs import OutputFolder, write_scan_registration
+    from .scan_pipeline import register_scan_to_template
 
-    source, target = read_mesh(args.source), read_mesh(args.target)
+    scan, normals = _read_scan(args.scan)
+    template = read_mesh(args.template)
     with OutputFolder(args.output, overwrite=args.overwrite) as out:
-        _stage(f"registering {args.source} -> {args.target}")
-        result = registration_deep_shells(source, target, config=args.config, weights=args.weights)
+        _stage(f"registering template {args.template} onto scan {args.scan}")
+        result = register_scan_to_template(scan, template, normals=normals, config=args.config, weights=args.weights, progress=_stage)
         for stage, seconds in result.timings.items():
-            _stage(f"  {stage:<16s} {seconds:7.2f} s")
-        _write_registration(out, result, args.source, args.target)
-    _stage(f"fitness {result.fitness:.3f}, inlier rmse {result.inlier_rmse:.4g}; wrote {args.output}")
+            if "." not in stage:
+                _stage(f"  {stage:<16s} {seconds:7.2f} s")
+        points = scan[0] if isinstance(scan, tuple) else scan
+        write_scan_registration(out, result, np.asarray(points), np.asarray(template[0]), config=args.config,
+                                extra={"scan": str(args.scan), "template": str(args.template)})
+    flags = "ok" if result.quality["ok"] else "; ".join(result.quality["warnings"])
+    _stage(f"fitness {result.quality['fitness']:.3f}, median residual {result.quality['residual_median']:.4g} ({flags}); wrote {args.output}")
     return 0
 
 
@@ -160,9 +128,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-cache", action="store_true")
     p.set_defaults(func=_cmd_preprocess)
 
-    p = sub.add_parser("register", help="register SOURCE mesh onto TARGET mesh")
-    p.add_argument("source")
-    p.add_argument("target")
+    p = sub.add_parser("register", help="register TEMPLATE (a mesh) onto SCAN (a point cloud or mesh)")
+    p.add_argument("scan", help="point cloud (.ply .pcd .xyz .npy) or mesh (.ply .off .obj .stl)")
+    p.add_argument("template", help="template mesh")
     p.add_argument("-o", "--output", required=True, help="output folder")
     p.add_argument("--config")
     p.add_argument("--weights")
@@ -186,7 +154,7 @@ def main(argv: list[str] | None = None) -> int:
 
     try:
         return int(args.func(args) or 0)
-    except (MeshFileError, ShapeError, ConfigError, WeightsError, FileExistsError, PermissionError, ValueError) as exc:
+    except (MeshFileError, ShapeError, ConfigError, WeightsError, FileExistsError, PermissionError, OSError, ValueError) as exc:
         print(f"ds-registration: error: {exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:

@@ -27,6 +27,7 @@ __all__ = [
     "MatchingConfig",
     "RefinementConfig",
     "RemeshConfig",
+    "ScanConfig",
     "Config",
     "load_config",
     "config_to_dict",
@@ -142,6 +143,23 @@ class RemeshConfig:
 
 
 @dataclasses.dataclass(frozen=True)
+class ScanConfig:
+    poisson_depth: int = 8  # Open3D Poisson octree depth: 2^depth cells across the object
+    density_quantile: float = 0.02  # lowest-density Poisson vertices trimmed (open parts of the scan)
+    prealign: str = "ransac"  # template-to-scan rigid step: "ransac" (FPFH), "fgr", or "none" (poses known)
+    min_overlap: float = 0.5  # fraction of the aligned template that must lie near the scan
+
+    def validate(self):
+        if not 5 <= self.poisson_depth <= 12:
+            raise ConfigError(f"scan.poisson_depth must be in 5..12, got {self.poisson_depth}")
+        if not 0 <= self.density_quantile < 1:
+            raise ConfigError(f"scan.density_quantile must be in [0, 1), got {self.density_quantile}")
+        if not 0 <= self.min_overlap <= 1:
+            raise ConfigError(f"scan.min_overlap must be in [0, 1], got {self.min_overlap}")
+        _choice(self, "prealign", ("ransac", "fgr", "none"))
+
+
+@dataclasses.dataclass(frozen=True)
 class Config:
     preprocess: PreprocessConfig = PreprocessConfig()
     cache: CacheConfig = CacheConfig()
@@ -149,6 +167,7 @@ class Config:
     matching: MatchingConfig = MatchingConfig()
     refinement: RefinementConfig = RefinementConfig()
     remesh: RemeshConfig = RemeshConfig()
+    scan: ScanConfig = ScanConfig()
     seed: int = 0  # every random choice (subsampling, ARPACK start vectors) derives from it
 
     def validate(self):
