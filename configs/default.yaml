@@ -55,7 +55,7 @@ refinement:
 
 remesh:
   target_vertices: 5000      # the unified resolution scans and templates meet at
-  irregular_inputs: true     # remesh irregularly sampled inputs internally; maps carried back
+  irregular_inputs: false    # remesh irregularly sampled inputs internally, maps carried back (see README)
   anisotropy_threshold: 3.0  # 90th/10th percentile ratio of vertex areas that counts as irregular
 
 scan:

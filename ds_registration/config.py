@@ -135,7 +135,7 @@ class RefinementConfig:
 @dataclasses.dataclass(frozen=True)
 class RemeshConfig:
     target_vertices: int = 5000  # one unified resolution for scans and templates
-    irregular_inputs: bool = True  # remesh inputs with irregular sampling internally, map carried back
+    irregular_inputs: bool = False  # remesh irregularly sampled inputs internally, maps carried back (see README)
     anisotropy_threshold: float = 3.0  # ratio of 90th to 10th percentile vertex area that counts as irregular
 
     def validate(self):

@@ -248,7 +248,83 @@ def _to_prepared(obj: Any, config: Config) -> PreparedShape:
     return preprocess(obj, config, cache=config.cache.enabled)
 
 
+def _regularised(obj: Any, config: Config):
+    """An irregularly sampled input is remeshed to the unified resolution (SHOT and the marginals
+    depend on vertex density); returns (what to match, input (V, F), map input vertex -> remeshed
+    vertex) — the last two None when the input is used as it is."""
+    rc = config.remesh
+    if not rc.irregular_inputs or isinstance(obj, PreparedShape):
+        return obj, None, None
+    from .remesh import remesh, sampling_irregularity, transfer_map
+    from .shape import as_shape, mesh_arrays
+
+    vertices, faces = (np.asarray(a) for a in mesh_arrays(obj))
+    shape, _ = as_shape((vertices, faces), on_components=config.preprocess.on_components)
+    irregularity = sampling_irregularity(shape.vertices, shape.faces)
+    if irregularity <= rc.anisotropy_threshold:
+        return obj, None, None
+    logger.info("input sampling is irregular (area ratio %.1f > %.1f): remeshing to %d vertices", irregularity, rc.anisotropy_threshold, rc.target_vertices)
+    rv, rf = remesh(shape.vertices, shape.faces, rc.target_vertices, seed=config.seed)
+    return (rv, rf), (np.asarray(vertices, dtype=np.float64), np.asarray(faces, dtype=np.int64)), transfer_map(vertices, rv, rf)
+
+
+def _carry_back(result: DeepShellsResult, matched_target_vertices, source_input, source_back, target_input, target_back, max_distance) -> DeepShellsResult:
+    """Express a result computed on remeshed stand-ins in the caller's original vertices.
+
+    ``*_input`` is the caller's (V, F) and ``*_back`` maps each of its vertices to its stand-in (both
+    None when that side was matched as given). A stand-in's deformed position and match are those of
+    every input vertex it represents; each original target vertex takes the source vertex whose
+    deformed position is nearest.
+    """
+    s2t, deformed, confidence, faces = result.source_to_target, result.deformed_source_vertices, result.confidence, result.source_faces
+    if source_back is not None:
+        s2t, deformed, confidence, faces = s2t[source_back], deformed[source_back], confidence[source_back], source_input[1]
+    target_vertices = np.asarray(matched_target_vertices, dtype=np.float64)
+    if target_back is not None:
+        s2t = scipy.spatial.cKDTree(target_input[0]).query(target_vertices)[1][s2t]
+        target_vertices = target_input[0]
+    t2s = scipy.spatial.cKDTree(deformed).query(target_vertices)[1]
+    residuals = np.linalg.norm(deformed - target_vertices[s2t], axis=1)
+    threshold = result.max_correspondence_distance if max_distance is None else max_distance
+    inliers = residuals <= threshold
+    return dataclasses.replace(
+        result,
+        correspondence_set=np.stack([np.arange(len(s2t)), s2t], axis=1).astype(np.int64),
+        inverse_correspondence_set=np.stack([np.arange(len(t2s)), t2s], axis=1).astype(np.int64),
+        deformed_source_vertices=deformed,
+        source_faces=faces,
+        residuals=residuals,
+        confidence=confidence,
+        fitness=float(inliers.mean()),
+        inlier_rmse=float(np.sqrt(np.mean(residuals[inliers] ** 2))) if inliers.any() else 0.0,
+    )
+
+
 def registration_deep_shells(
+    source: Any,
+    target: Any,
+    max_correspondence_distance: float | None = None,
+    config: Any = None,
+    weights: Any = None,
+) -> DeepShellsResult:
+    """Register ``source`` onto ``target``; see :func:`_register` for the method. Irregularly sampled
+    inputs are remeshed internally (``config.remesh``) and the result carried back to their vertices."""
+    cfg = load_config(config)
+    t = time.perf_counter()
+    src, tgt = _regularised(source, cfg), _regularised(target, cfg)
+    remesh_seconds = time.perf_counter() - t
+    result = _register(src[0], tgt[0], max_correspondence_distance, cfg, weights)
+    if src[2] is None and tgt[2] is None:
+        return result
+    from .shape import mesh_arrays
+
+    matched = tgt[0].input_vertices if isinstance(tgt[0], PreparedShape) else mesh_arrays(tgt[0])[0]
+    result = _carry_back(result, matched, src[1], src[2], tgt[1], tgt[2], max_correspondence_distance)
+    result.timings["remesh_irregular"] = remesh_seconds
+    return result
+
+
+def _register(
     source: Any,
     target: Any,
     max_correspondence_distance: float | None = None,

@@ -58,8 +58,9 @@ def test_density_varying_remesh_matches_original(blob):
     v, f = blob
     dense_v, dense_f = synthetic.refine_region(v, f, rounds=1)
     result = registration_deep_shells((dense_v, dense_f), (v, f), config=CONFIG)
-    # Original vertices keep their indices in the refined mesh.
-    assert mean_euclidean_error((v, f), result.source_to_target[: len(v)], np.arange(len(v))) < 0.03
+    # Original vertices keep their indices in the refined mesh. Area-weighted SHOT and marginals make
+    # the density change nearly invisible (measured 0.0025; 0.017 with the reference's counts).
+    assert mean_euclidean_error((v, f), result.source_to_target[: len(v)], np.arange(len(v))) < 0.01
 
 
 def test_transfer_helpers(blob):
@@ -104,3 +105,16 @@ def test_weighted_kabsch_recovers_a_rotation():
 
 def synthetic_area(v, f):
     return 0.5 * np.linalg.norm(np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]]), axis=1).sum()
+
+
+def test_internal_remesh_of_irregular_input_carries_the_map_back(blob):
+    v, f = blob
+    dense_v, dense_f = synthetic.refine_region(v, f, rounds=1)
+    config = {**CONFIG, "remesh": {"irregular_inputs": True, "target_vertices": 2500}}
+    result = registration_deep_shells((dense_v, dense_f), (v, f), config=config)
+    assert "remesh_irregular" in result.timings
+    assert result.correspondence_set.shape == (len(dense_v), 2)
+    assert result.inverse_correspondence_set.shape == (len(v), 2)
+    assert result.deformed_source_vertices.shape == dense_v.shape
+    np.testing.assert_array_equal(result.source_faces, dense_f)
+    assert mean_euclidean_error((v, f), result.source_to_target[: len(v)], np.arange(len(v))) < 0.03
