@@ -1,0 +1,238 @@
+r"""Benchmark shape collections: where the data lives and how its ground truth is read.
+
+Only :class:`FaustR` (FAUST remeshed to about 5k vertices, Ren et al. 2018) for now. The data is
+**not** shipped with the package (the MPI-FAUST licence forbids redistribution): it is looked up at
+run time by :func:`data_root`, and code that needs it should test :func:`faust_r_available` first.
+
+Layout expected under ``<root>/FAUST_r`` (as in ``shared/data/FAUST_r/SOURCE.md``)::
+
+    off/tr_reg_XXX.off       ASCII OFF, 4996-5004 vertices, XXX = 000..099
+    corres/tr_reg_XXX.vts    5000 lines of 1-based vertex indices into that shape
+
+Line :math:`k` of every ``.vts`` is the same point of the FAUST template, so the ground truth of an
+ordered pair :math:`(A, B)` is :math:`A[\mathrm{gt}_A[k]] \leftrightarrow B[\mathrm{gt}_B[k]]`,
+:math:`k = 0 \dots 4999` (0-based after :meth:`FaustR.gt`). Shape ``i`` shows subject ``i // 10`` in
+pose ``i % 10``; shapes 000-079 are the usual training split and 080-099 the test split.
+
+References
+----------
+.. [1] Bogo, Romero, Loper, Black, "FAUST: Dataset and evaluation for 3D mesh registration", CVPR 2014.
+.. [2] Ren, Poulenard, Wonka, Ovsjanikov, "Continuous and orientation-preserving correspondences via
+   functional maps", SIGGRAPH Asia 2018 (the ~5k-vertex remeshing and the ``.vts`` files).
+"""
+
+from __future__ import annotations
+
+import functools
+import logging
+import os
+from pathlib import Path
+
+import numpy as np
+
+from .io import read_mesh
+
+logger = logging.getLogger(__name__)
+
+__all__ = [
+    "DATA_ENV",
+    "data_root",
+    "faust_r_available",
+    "FaustR",
+    "FAUST_R_TEST_IDS",
+    "FAUST_R_TRAIN_IDS",
+    "faust_r_test_pairs",
+    "faust_r_all_test_pairs",
+    "faust_r_pair_kind",
+]
+
+DATA_ENV = "DS_REGISTRATION_DATA"
+FAUST_R_TRAIN_IDS: tuple[int, ...] = tuple(range(0, 80))
+FAUST_R_TEST_IDS: tuple[int, ...] = tuple(range(80, 100))
+_FAUST_R_N_GT = 5000
+
+
+def _candidate_roots(explicit: "str | os.PathLike | None") -> list[tuple[str, Path]]:
+    if explicit is not None:
+        return [("explicit argument", Path(explicit).expanduser())]
+    out = []
+    env = os.environ.get(DATA_ENV)
+    if env:
+        out.append((f"${DATA_ENV}", Path(env).expanduser()))
+    out.append(("beside the repository", Path(__file__).resolve().parents[2] / "shared" / "data"))
+    out.append(("relative to the working directory", Path.cwd() / ".." / "shared" / "data"))
+    return out
+
+
+def data_root(explicit: "str | os.PathLike | None" = None) -> Path:
+    """The folder that holds the benchmark data sets (``FAUST_r/``, ...).
+
+    Looked up in this order, the first existing folder wins:
+
+    1. ``explicit`` (when given, it is the only place tried);
+    2. the environment variable ``$DS_REGISTRATION_DATA``;
+    3. ``<repository>/../shared/data`` (next to the source checkout);
+    4. ``./../shared/data`` relative to the current working directory.
+
+    Raises
+    ------
+    FileNotFoundError
+        Naming every place tried and the environment variable to set.
+    """
+    tried = _candidate_roots(explicit)
+    for label, path in tried:
+        if path.is_dir():
+            return path.resolve()
+        if label.startswith("$"):
+            logger.warning("$%s=%s is not a folder; trying the default places", DATA_ENV, path)
+    places = "; ".join(f"{path} ({label})" for label, path in tried)
+    raise FileNotFoundError(
+        f"no benchmark data folder found; tried: {places}. Pass the folder explicitly "
+        f"(e.g. --data-root DIR) or set ${DATA_ENV}."
+    )
+
+
+def _faust_r_dir(root: "str | os.PathLike | None") -> Path:
+    base = data_root(root)
+    # Accept both the data root and the FAUST_r folder itself.
+    for cand in (base / "FAUST_r", base):
+        if (cand / "off").is_dir() and (cand / "corres").is_dir():
+            return cand
+    raise FileNotFoundError(f"{base}: no FAUST_r/off and FAUST_r/corres folders inside")
+
+
+def faust_r_available(root: "str | os.PathLike | None" = None) -> bool:
+    """Whether FAUST_r (all 20 test shapes with their ``.vts``) can be found; never raises."""
+    try:
+        folder = _faust_r_dir(root)
+    except FileNotFoundError:
+        return False
+    return all(
+        (folder / "off" / f"tr_reg_{i:03d}.off").is_file() and (folder / "corres" / f"tr_reg_{i:03d}.vts").is_file()
+        for i in FAUST_R_TEST_IDS
+    )
+
+
+def faust_r_pair_kind(source: int, target: int) -> str:
+    """``"intra"`` when both shapes show the same subject (``i // 10``), else ``"inter"``."""
+    return "intra" if source // 10 == target // 10 else "inter"
+
+
+def faust_r_test_pairs(limit: int | None = None) -> list[tuple[int, int]]:
+    r"""The fixed benchmark list: 24 ordered (source, target) pairs of FAUST_r test shapes.
+
+    The test split has subject 8 (shapes 080-089) and subject 9 (090-099) in poses 0-9. For
+    :math:`p = 0, \dots, 5` the list holds, in this order, the four pairs
+
+    ====================  ======================  =================================
+    ``(80 + p, 84 + p)``  intra-subject, subj. 8   pose :math:`p \to p + 4`
+    ``(90 + p, 94 + p)``  intra-subject, subj. 9   pose :math:`p \to p + 4`
+    ``(80 + p, 99 - p)``  inter-subject, 8 → 9     pose :math:`p \to 9 - p`
+    ``(90 + p, 89 - p)``  inter-subject, 9 → 8     pose :math:`p \to 9 - p`
+    ====================  ======================  =================================
+
+    so 12 intra- and 12 inter-subject pairs, every one of the 20 test shapes used, no pair repeated
+    and no two pairs in the same pose. Any prefix (``limit``) is balanced: ``limit=4`` gives one pair
+    of each kind. Deterministic by construction (no random draw); the full protocol of
+    GeomFmaps / Deep Shells uses all 380 ordered pairs (:func:`faust_r_all_test_pairs`).
+
+    Parameters
+    ----------
+    limit : int, optional
+        Keep the first ``limit`` pairs.
+    """
+    pairs: list[tuple[int, int]] = []
+    for p in range(6):
+        pairs += [(80 + p, 84 + p), (90 + p, 94 + p), (80 + p, 99 - p), (90 + p, 89 - p)]
+    if limit is not None:
+        if limit < 0:
+            raise ValueError(f"limit must be >= 0, got {limit}")
+        pairs = pairs[:limit]
+    return pairs
+
+
+def faust_r_all_test_pairs() -> list[tuple[int, int]]:
+    """All 20 × 19 = 380 ordered pairs ``(i, j)``, ``i != j``, of test shapes, in lexicographic order."""
+    return [(i, j) for i in FAUST_R_TEST_IDS for j in FAUST_R_TEST_IDS if i != j]
+
+
+class FaustR:
+    """FAUST remeshed (~5k vertices) with its template ground truth.
+
+    Parameters
+    ----------
+    root : path, optional
+        The data root (holding ``FAUST_r/``) or the ``FAUST_r`` folder itself; default
+        :func:`data_root`. Raises :class:`FileNotFoundError` when it cannot be found.
+
+    Examples
+    --------
+    >>> ds = FaustR()                                    # doctest: +SKIP
+    >>> (va, fa), (vb, fb) = ds.shape(80), ds.shape(84)  # doctest: +SKIP
+    >>> ga, gb = ds.gt(80), ds.gt(84)                    # va[ga[k]] <-> vb[gb[k]]
+    """
+
+    train_ids = FAUST_R_TRAIN_IDS
+    test_ids = FAUST_R_TEST_IDS
+    test_pairs = staticmethod(faust_r_test_pairs)
+    all_test_pairs = staticmethod(faust_r_all_test_pairs)
+    pair_kind = staticmethod(faust_r_pair_kind)
+
+    def __init__(self, root: "str | os.PathLike | None" = None):
+        self.root = _faust_r_dir(root)
+
+    def __repr__(self) -> str:
+        return f"FaustR(root={str(self.root)!r})"
+
+    @staticmethod
+    def name(i: int) -> str:
+        if not 0 <= int(i) <= 99:
+            raise IndexError(f"FAUST_r shape ids are 0..99, got {i}")
+        return f"tr_reg_{int(i):03d}"
+
+    def mesh_path(self, i: int) -> Path:
+        return self.root / "off" / f"{self.name(i)}.off"
+
+    def gt_path(self, i: int) -> Path:
+        return self.root / "corres" / f"{self.name(i)}.vts"
+
+    @functools.lru_cache(maxsize=64)
+    def shape(self, i: int) -> tuple[np.ndarray, np.ndarray]:
+        """``(V (n, 3) float64, F (m, 3) int64)`` of shape ``i``, in file order (read-only arrays)."""
+        vertices, faces = read_mesh(self.mesh_path(i))
+        vertices.setflags(write=False)
+        faces.setflags(write=False)
+        return vertices, faces
+
+    def gt_sym_path(self, i: int) -> Path:
+        return self.root / "corres" / f"{self.name(i)}.sym.vts"
+
+    @functools.lru_cache(maxsize=128)
+    def gt(self, i: int) -> np.ndarray:
+        """(5000,) int64, 0-based vertex of shape ``i`` at each template point (read-only)."""
+        return _read_vts(self.gt_path(i))
+
+    @functools.lru_cache(maxsize=128)
+    def gt_sym(self, i: int) -> np.ndarray:
+        """(5000,) int64, like :meth:`gt` but at the left-right mirrored template point (``.sym.vts``).
+
+        A map that matches ``gt(A)`` to ``gt_sym(B)`` is the intrinsic-symmetry flip of the true one;
+        a low error against it flags a flipped (not a wrong) correspondence.
+        """
+        return _read_vts(self.gt_sym_path(i))
+
+
+def _read_vts(path: Path) -> np.ndarray:
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: no such file")
+    try:
+        idx = np.loadtxt(path, dtype=np.int64, ndmin=1)
+    except ValueError as exc:
+        raise ValueError(f"{path}: not a list of integer vertex indices: {exc}") from exc
+    if idx.shape != (_FAUST_R_N_GT,):
+        raise ValueError(f"{path}: expected {_FAUST_R_N_GT} indices, found {idx.shape[0]}")
+    if idx.min() < 1:
+        raise ValueError(f"{path}: indices are 1-based, found {idx.min()}")
+    idx = idx - 1
+    idx.setflags(write=False)
+    return idx

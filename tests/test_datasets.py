@@ -1,0 +1,133 @@
+"""Tests for ds_registration.datasets: the fixed pair list always; FAUST_r reading when the data is there."""
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from ds_registration import datasets as dsets
+from ds_registration.datasets import FaustR, faust_r_available
+
+needs_faust = pytest.mark.skipif(not faust_r_available(), reason="FAUST_r not found (set $DS_REGISTRATION_DATA)")
+
+
+def test_pair_list_is_fixed_and_valid():
+    pairs = dsets.faust_r_test_pairs()
+    assert len(pairs) == 24
+    assert pairs == FaustR.test_pairs()
+    assert pairs[:4] == [(80, 84), (90, 94), (80, 99), (90, 89)]
+    assert pairs[-4:] == [(85, 89), (95, 99), (85, 94), (95, 84)]
+    assert len(set(pairs)) == 24
+    test = set(dsets.FAUST_R_TEST_IDS)
+    assert all(a in test and b in test and a != b for a, b in pairs)
+    assert {i for p in pairs for i in p} == test
+    kinds = [dsets.faust_r_pair_kind(a, b) for a, b in pairs]
+    assert kinds.count("intra") == kinds.count("inter") == 12
+    assert dsets.faust_r_test_pairs(limit=5) == pairs[:5]
+    with pytest.raises(ValueError):
+        dsets.faust_r_test_pairs(limit=-1)
+
+
+def test_all_test_pairs():
+    pairs = dsets.faust_r_all_test_pairs()
+    assert len(pairs) == 380 == len(set(pairs))
+    assert set(dsets.faust_r_test_pairs()) <= set(pairs)
+    assert set(dsets.FAUST_R_TRAIN_IDS).isdisjoint({i for p in pairs for i in p})
+
+
+def test_data_root_explicit_missing_names_places(tmp_path):
+    missing = tmp_path / "nope"
+    with pytest.raises(FileNotFoundError, match="DS_REGISTRATION_DATA") as info:
+        dsets.data_root(missing)
+    assert str(missing) in str(info.value)
+    assert dsets.data_root(tmp_path) == tmp_path.resolve()
+    assert not faust_r_available(tmp_path)
+    with pytest.raises(FileNotFoundError):
+        FaustR(tmp_path)
+
+
+def test_data_root_env(monkeypatch, tmp_path):
+    monkeypatch.setenv("DS_REGISTRATION_DATA", str(tmp_path))
+    assert dsets.data_root() == tmp_path.resolve()
+
+
+def test_faust_r_layout_on_fake_data(tmp_path):
+    """The reader on a tiny fake FAUST_r layout (two tetrahedra), so it is tested without the data."""
+    off, corres = tmp_path / "FAUST_r" / "off", tmp_path / "FAUST_r" / "corres"
+    off.mkdir(parents=True)
+    corres.mkdir()
+    tet = "OFF\n4 4 0\n0 0 0\n1 0 0\n0 1 0\n0 0 1\n3 0 2 1\n3 0 1 3\n3 0 3 2\n3 1 2 3\n"
+    for i in (80, 81):
+        (off / f"tr_reg_{i:03d}.off").write_text(tet)
+        (corres / f"tr_reg_{i:03d}.vts").write_text("".join(f"{1 + k % 4}\n" for k in range(5000)))
+    ds = FaustR(tmp_path)
+    v, f = ds.shape(80)
+    assert v.shape == (4, 3) and f.shape == (4, 3)
+    gt = ds.gt(81)
+    assert gt.dtype == np.int64 and gt.shape == (5000,) and gt.min() == 0 and gt.max() == 3
+    assert not faust_r_available(tmp_path)  # the other 18 test shapes are missing
+    (corres / "tr_reg_081.vts").write_text("0\n" * 5000)
+    ds2 = FaustR(tmp_path / "FAUST_r")
+    with pytest.raises(ValueError, match="1-based"):
+        ds2.gt(81)
+
+
+@needs_faust
+def test_gt_indices_in_range():
+    ds = FaustR()
+    for i in ds.test_ids:
+        v, f = ds.shape(i)
+        gt = ds.gt(i)
+        assert gt.shape == (5000,) and gt.dtype == np.int64
+        assert 0 <= gt.min() and gt.max() < v.shape[0]
+        assert f.max() < v.shape[0]
+
+
+@needs_faust
+def test_gt_map_same_subject_is_close_after_centring():
+    ds = FaustR()
+    (va, _), (vb, _) = ds.shape(80), ds.shape(81)
+    pa, pb = va[ds.gt(80)], vb[ds.gt(81)]
+    pa, pb = pa - pa.mean(0), pb - pb.mean(0)
+    matched = np.linalg.norm(pa - pb, axis=1).mean()
+    rng = np.random.default_rng(0)
+    random = np.linalg.norm(pa - pb[rng.permutation(len(pb))], axis=1).mean()
+    assert matched < 0.3 * random
+
+
+def _fake_faust(root: Path, ids=(80, 84)) -> None:
+    import trimesh
+
+    off, corres = root / "FAUST_r" / "off", root / "FAUST_r" / "corres"
+    off.mkdir(parents=True)
+    corres.mkdir()
+    rng = np.random.default_rng(0)
+    for i in ids:
+        m = trimesh.creation.icosphere(subdivisions=2)
+        v = m.vertices * (1.0 + 0.05 * rng.normal(size=(1, 3))) + rng.normal(size=3)
+        lines = [f"OFF\n{len(v)} {len(m.faces)} 0\n"] + [f"{x:.9f} {y:.9f} {z:.9f}\n" for x, y, z in v]
+        lines += [f"3 {a} {b} {c}\n" for a, b, c in m.faces]
+        (off / f"tr_reg_{i:03d}.off").write_text("".join(lines))
+        (corres / f"tr_reg_{i:03d}.vts").write_text("".join(f"{1 + k % len(v)}\n" for k in range(5000)))
+
+
+def test_bench_harness_with_stand_in_map(tmp_path):
+    """The benchmark loop end to end (worker subprocess, errors, resume, outputs) with the xyz-NN map."""
+    from ds_registration import bench_registration as bench
+
+    _fake_faust(tmp_path / "data")
+    out = tmp_path / "out"
+    argv = ["--data-root", str(tmp_path / "data"), "--pairs", "1", "--method", "xyz_nn", "--out", str(out),
+            "--allow-code-change"]  # others may edit the package while this runs
+    assert bench.main(argv) == 0
+    res = json.loads((out / "results.json").read_text())
+    rec = res["pairs"]["080-084"]
+    assert rec["kind"] == "intra" and rec["peak_mb"] > 0 and rec["baseline_mb"] <= rec["peak_mb"]
+    assert rec["mean_error_x100"] == pytest.approx(rec["nn_xyz_mean_error_x100"])
+    assert res["summary"]["pairs_done"] == 1 and res["machine"]["numpy"] == np.__version__
+    assert (out / "results.md").read_text().count("080→084") == 1
+    assert (out / "cumulative.png").read_bytes()[:4] == b"\x89PNG"
+    finished = rec["finished"]
+    assert bench.main(argv) == 0  # resumed: nothing rerun
+    assert json.loads((out / "results.json").read_text())["pairs"]["080-084"]["finished"] == finished
