@@ -28,8 +28,9 @@ logger = logging.getLogger(__name__)
 __all__ = ["PreparedShape", "preprocess", "cache_key"]
 
 # Bump when the stored arrays or their meaning change: old cache files then read as stale.
-CACHE_FORMAT = 1
+CACHE_FORMAT = 2
 _CACHED_ARRAYS = ("evals", "evecs", "mass", "shot")
+MASS_FLOOR = 1e-3  # relative to the mean vertex area
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -167,6 +168,10 @@ def _compute(shape: Shape, config: PreprocessConfig, timings: dict) -> dict[str,
     t = time.perf_counter()
     stiffness = spectral.cotangent_stiffness(shape.vertices, shape.faces)
     mass = spectral.lumped_mass(shape.vertices, shape.faces)
+    # A vertex surrounded by slivers has almost no area; such a row makes W - sigma A nearly singular
+    # for every shift and costs the eigen-solve its accuracy (seen on Poisson scan meshes). A floor
+    # far below any real vertex's share leaves well-shaped meshes untouched.
+    mass = np.maximum(mass, MASS_FLOOR * mass.mean())
     timings["laplacian"] = time.perf_counter() - t
     t = time.perf_counter()
     evals, evecs = spectral.laplacian_eigenpairs(stiffness, mass, config.num_eigenpairs, method=config.eigensolver)
