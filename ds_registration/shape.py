@@ -277,8 +277,9 @@ def as_shape(
     mean_area = area[~repeated].mean() if (~repeated).any() else 0.0
     degenerate = repeated | (area <= area_epsilon * mean_area)
     faces = faces[~degenerate]
-    # Duplicate faces: the same vertex set, whatever the order or orientation.
-    _, first = np.unique(np.sort(faces, axis=1), axis=0, return_index=True)
+    # Duplicate faces: the same vertex set, whatever the order or orientation. (Integer keys: np.unique
+    # over rows is ~50x slower.)
+    _, first = np.unique(_row_keys(np.sort(faces, axis=1), n_in), return_index=True)
     n_dup = faces.shape[0] - first.size
     faces = faces[np.sort(first)]
     if faces.shape[0] == 0:
@@ -351,7 +352,7 @@ def _orient_outward(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray
     depend on it). The check is cheap; trimesh's repair runs only when needed.
     """
     directed = np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]])
-    _, counts = np.unique(directed, axis=0, return_counts=True)
+    _, counts = np.unique(_row_keys(directed, int(faces.max()) + 1), return_counts=True)
     consistent = not (counts > 1).any()
     fixed = faces
     if not consistent:
@@ -373,8 +374,16 @@ def _orient_outward(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray
 def _edge_counts(faces: np.ndarray) -> tuple[int, int]:
     """(number of edges with more than two faces, number of boundary edges)."""
     edges = np.sort(np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]]), axis=1)
-    _, counts = np.unique(edges, axis=0, return_counts=True)
+    _, counts = np.unique(_row_keys(edges, int(faces.max()) + 1), return_counts=True)
     return int((counts > 2).sum()), int((counts == 1).sum())
+
+
+def _row_keys(rows: np.ndarray, n: int) -> np.ndarray:
+    """One int64 per row of small non-negative ints (< n), equal iff the rows are equal."""
+    keys = np.zeros(rows.shape[0], dtype=np.int64)
+    for c in range(rows.shape[1]):
+        keys = keys * n + rows[:, c]
+    return keys
 
 
 def normalise(shape: Shape, target_area: float = 0.44) -> tuple[Shape, SimilarityTransform]:
