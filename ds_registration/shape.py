@@ -379,7 +379,9 @@ def _edge_counts(faces: np.ndarray) -> tuple[int, int]:
 
 
 def _row_keys(rows: np.ndarray, n: int) -> np.ndarray:
-    """One int64 per row of small non-negative ints (< n), equal iff the rows are equal."""
+    """One key per row of small non-negative ints (< n), equal iff the rows are equal."""
+    if float(n) ** rows.shape[1] >= 2.0**63:  # too many vertices for an int64 key: structured rows
+        return np.ascontiguousarray(rows).view([("", rows.dtype)] * rows.shape[1]).ravel()
     keys = np.zeros(rows.shape[0], dtype=np.int64)
     for c in range(rows.shape[1]):
         keys = keys * n + rows[:, c]
