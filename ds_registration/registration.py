@@ -21,7 +21,7 @@ from . import features as _features
 from .config import Config, load_config
 from .preprocess import PreparedShape, preprocess
 from .shells import SpectralShape, ot_shells, refine_hard, refinement_schedule, smooth_source, smooth_target
-from .sinkhorn import sinkhorn, squared_distances
+from .sinkhorn import flush_denormals, sinkhorn, squared_distances
 
 logger = logging.getLogger(__name__)
 
@@ -310,6 +310,11 @@ def registration_deep_shells(
     """Register ``source`` onto ``target``; see :func:`_register` for the method. Irregularly sampled
     inputs are remeshed internally (``config.remesh``) and the result carried back to their vertices."""
     cfg = load_config(config)
+    with flush_denormals():
+        return _register_regularised(source, target, max_correspondence_distance, cfg, weights)
+
+
+def _register_regularised(source, target, max_correspondence_distance, cfg: Config, weights) -> DeepShellsResult:
     t = time.perf_counter()
     src, tgt = _regularised(source, cfg), _regularised(target, cfg)
     remesh_seconds = time.perf_counter() - t
