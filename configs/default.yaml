@@ -50,8 +50,8 @@ refinement:
   k_max: 499                 # last spectral resolution (reference; paper: 500)
   fac_spec: 0.25             # spectral channel weight, refinement (reference)
   fac_norm: 0.04             # normal channel weight, refinement (reference)
-  exact_search_max_k: 64     # exact nearest neighbours up to this k; above, search the partner's neighbourhood
-  local_candidates: 16       # surface neighbours searched per point above exact_search_max_k
+  exact_search_max_k: 6      # exact nearest neighbours up to this k; above, search the partner's neighbourhood
+  local_candidates: 24       # surface neighbours searched per point above exact_search_max_k
 
 remesh:
   target_vertices: 5000      # the unified resolution scans and templates meet at

@@ -123,8 +123,8 @@ class RefinementConfig:
     k_max: int = 499  # last level; needs k_max + 8 eigenpairs (reference; paper: 500)
     fac_spec: float = 0.25  # spectral channel weight in the refinement (reference)
     fac_norm: float = 0.04  # normal channel weight in the refinement (reference)
-    exact_search_max_k: int = 64  # exact nearest neighbours up to this k; above, search the partner's neighbourhood
-    local_candidates: int = 16  # surface neighbours searched per point above exact_search_max_k
+    exact_search_max_k: int = 6  # exact nearest neighbours up to this k; above, search the partner's neighbourhood
+    local_candidates: int = 24  # surface neighbours searched per point above exact_search_max_k
 
     def validate(self):
         _positive(self, "levels", "k_min", "k_max", "exact_search_max_k", "local_candidates")

@@ -115,7 +115,10 @@ def squared_distances(x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
     r""":math:`D_{ij} = \lVert x_i - y_j \rVert^2` via one matrix product, clamped at zero."""
     xx = (x * x).sum(dim=1, keepdim=True)
     yy = (y * y).sum(dim=1)[None, :]
-    return (xx + yy - 2.0 * (x @ y.T)).clamp_min(0.0)
+    if torch.is_grad_enabled() and (x.requires_grad or y.requires_grad):
+        return (xx + yy - 2.0 * (x @ y.T)).clamp_min(0.0)
+    # Inference: one fused product and in-place updates, no n × m temporaries.
+    return torch.addmm(yy, x, y.T, alpha=-2.0).add_(xx).clamp_min_(0.0)
 
 
 def sinkhorn(
@@ -183,6 +186,11 @@ def _stabilised_kernel(cost: torch.Tensor, epsilon: float):
     # Not detached: the starting potentials depend on the cost, and after a finite number of
     # iterations so does the plan (min is differentiable almost everywhere).
     r = cost.min(dim=1).values
+    if not (torch.is_grad_enabled() and cost.requires_grad):
+        # Inference: the same arithmetic in place on one copy (a 5k × 5k kernel is 100 MB a pass).
+        work = cost - r[:, None]
+        c = work.min(dim=0).values
+        return work.sub_(c[None, :]).div_(-epsilon).clamp_(min=_MIN_EXPONENT).exp_(), r, c
     c = (cost - r[:, None]).min(dim=0).values
     # The exponent is floored at -60: exp(-60) ~ 1e-26 is negligible next to the ones in every row and
     # column, and it keeps the kernel out of float32's subnormal range, where every later product

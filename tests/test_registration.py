@@ -118,3 +118,18 @@ def test_internal_remesh_of_irregular_input_carries_the_map_back(blob):
     assert result.deformed_source_vertices.shape == dense_v.shape
     np.testing.assert_array_equal(result.source_faces, dense_f)
     assert mean_euclidean_error((v, f), result.source_to_target[: len(v)], np.arange(len(v))) < 0.03
+
+
+def test_local_search_equals_brute_force_on_its_candidates():
+    import torch
+
+    from ds_registration.shells import _nearest_local
+
+    g = torch.Generator().manual_seed(0)
+    e_q, e_db = torch.randn(300, 40, generator=g), torch.randn(200, 40, generator=g)
+    neighbours = torch.randint(0, 200, (200, 7), generator=g)
+    start = torch.randint(0, 200, (300,), generator=g)
+    best, d, cand = _nearest_local(e_q, e_db, start, neighbours)
+    brute = ((e_q[:, None, :] - e_db[neighbours[start]]) ** 2).sum(-1)
+    torch.testing.assert_close(d, brute, atol=1e-4, rtol=1e-4)
+    assert torch.equal(best, neighbours[start].gather(1, brute.argmin(1, keepdim=True))[:, 0])
