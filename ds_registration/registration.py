@@ -169,10 +169,11 @@ def _initial_cost(fx, fy, x: SpectralShape, y: SpectralShape, xyz_weight: float,
     intrinsic symmetries that descriptors alone cannot."""
     ix, iy = x.idx(), y.idx()
     cost = squared_distances(torch.as_tensor(fx, dtype=torch.float32)[ix], torch.as_tensor(fy, dtype=torch.float32)[iy])
-    cost = cost / cost.mean().clamp_min(1e-30)
+    cost.div_(cost.mean().clamp_min(1e-30))  # in place: at 5k × 5k every copy is 100 MB
     if xyz_weight > 0:
         geo = squared_distances(smooth_source(x, k)[ix], smooth_target(y, k)[iy])
-        cost = cost + xyz_weight * geo / geo.mean().clamp_min(1e-30)
+        cost.add_(geo.mul_(xyz_weight / geo.mean().clamp_min(1e-30)))
+        del geo
     return cost
 
 
@@ -226,8 +227,7 @@ def _rigid_alignment(fx, fy, x: SpectralShape, y: SpectralShape, config: Config,
     mc = config.matching
     area = mc.marginals == "area"
     a, b = x.weights(area), y.weights(area)
-    feat = squared_distances(torch.as_tensor(fx, dtype=torch.float32)[ix], torch.as_tensor(fy, dtype=torch.float32)[iy])
-    feat = feat / feat.mean().clamp_min(1e-30)
+    feat = _initial_cost(fx, fy, x, y, 0.0, 0)
     src = x.vertices[ix].double().numpy()
     tgt = y.vertices[iy]
     rotation, translation = np.eye(3), np.zeros(3)

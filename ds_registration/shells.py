@@ -270,7 +270,10 @@ def ot_shells(
         e_x = _embedding(x_star[ix], (phi_x @ C)[ix], n_x[ix], alpha, beta)
         e_y = _embedding(y_k[iy], phi_y[iy], n_y[iy], alpha, beta)
         cost = squared_distances(e_x, e_y)
-        plan = sinkhorn(cost / cost.mean().detach().clamp_min(1e-30), 2.0 * sigma**2, iterations, a, b)
+        scale = cost.mean().detach().clamp_min(1e-30)
+        cost = cost / scale if cost.requires_grad else cost.div_(scale)
+        plan = sinkhorn(cost, 2.0 * sigma**2, iterations, a, b)
+        del cost
         xs, ys = x_star[ix], y_k[iy]
         energies.append(((xs - plan.rows(ys)) ** 2).sum() + ((plan.cols(xs) - ys) ** 2).sum())
     return OTShellsResult(energies=energies, C=C, tau=tau, plan=plan, k=k)
