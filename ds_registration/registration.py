@@ -308,8 +308,29 @@ def registration_deep_shells(
     config: Any = None,
     weights: Any = None,
 ) -> DeepShellsResult:
-    """Register ``source`` onto ``target``; see :func:`_register` for the method. Irregularly sampled
-    inputs are remeshed internally (``config.remesh``) and the result carried back to their vertices."""
+    r"""Register ``source`` onto ``target`` non-rigidly with Deep Shells (Eisenberger et al., NeurIPS 2020).
+
+    Pipeline (METHOD.md §2–5): per-shape preprocessing (cached); features — the learned spectral
+    convolution when ``weights`` is given, else the axiomatic features of ``config.features.untrained``;
+    an initial soft correspondence by Sinkhorn on feature distances; the OT smooth-shells levels of
+    ``config.matching.test_schedule``; nearest-neighbour hand-over to full resolution; hard-assignment
+    smooth shells up to ``config.refinement.k_max``. With ``config.remesh.irregular_inputs``, an
+    irregularly sampled input is remeshed internally and the result carried back to its vertices.
+
+    Parameters
+    ----------
+    source, target : open3d.geometry.TriangleMesh, trimesh.Trimesh, (V, F) pair, Shape or PreparedShape
+    max_correspondence_distance : float, optional
+        Inlier threshold for ``fitness``/``inlier_rmse``, in the target's units; default 2 % of
+        :math:`\sqrt{\mathrm{area}(Y)}`.
+    config : Config, mapping, YAML path or None
+    weights : path, SpectralConvFeatures or None
+        Trained feature weights (``torch.load(..., weights_only=True)``); ``None`` = untrained mode.
+
+    Returns
+    -------
+    DeepShellsResult
+    """
     cfg = load_config(config)
     with flush_denormals():
         return _register_regularised(source, target, max_correspondence_distance, cfg, weights)
@@ -330,36 +351,8 @@ def _register_regularised(source, target, max_correspondence_distance, cfg: Conf
     return result
 
 
-def _register(
-    source: Any,
-    target: Any,
-    max_correspondence_distance: float | None = None,
-    config: Any = None,
-    weights: Any = None,
-) -> DeepShellsResult:
-    r"""Register ``source`` onto ``target`` non-rigidly with Deep Shells (Eisenberger et al., NeurIPS 2020).
-
-    Pipeline (METHOD.md §2–5): per-shape preprocessing (cached); features — the learned spectral
-    convolution when ``weights`` is given, else the axiomatic features of ``config.features.untrained``;
-    an initial soft correspondence by Sinkhorn on feature distances; the OT smooth-shells levels of
-    ``config.matching.test_schedule``; nearest-neighbour hand-over to full resolution; hard-assignment
-    smooth shells up to ``config.refinement.k_max``.
-
-    Parameters
-    ----------
-    source, target : open3d.geometry.TriangleMesh, trimesh.Trimesh, (V, F) pair, Shape or PreparedShape
-    max_correspondence_distance : float, optional
-        Inlier threshold for ``fitness``/``inlier_rmse``, in the target's units; default 2 % of
-        :math:`\sqrt{\mathrm{area}(Y)}`.
-    config : Config, mapping, YAML path or None
-    weights : path, SpectralConvFeatures or None
-        Trained feature weights (``torch.load(..., weights_only=True)``); ``None`` = untrained mode.
-
-    Returns
-    -------
-    DeepShellsResult
-    """
-    cfg = load_config(config)
+def _register(source: Any, target: Any, max_correspondence_distance: float | None, cfg: Config, weights: Any) -> DeepShellsResult:
+    """The pipeline on inputs used as they are (see :func:`registration_deep_shells`)."""
     timings: dict[str, float] = {}
     torch.manual_seed(cfg.seed)
     t = time.perf_counter()

@@ -21,7 +21,7 @@ import scipy.spatial
 from .config import Config, load_config
 from .registration import DeepShellsResult, registration_deep_shells
 from .scan import ScanError, ScanMesh, mesh_point_cloud, rigid_prealign
-from .shape import as_shape, mesh_arrays
+from .shape import Shape, as_shape, mesh_arrays
 
 logger = logging.getLogger(__name__)
 
@@ -158,7 +158,7 @@ def register_scan_to_template(
     t = time.perf_counter()
     deformed = result.deformed_source_vertices
     distance, nearest_point = scipy.spatial.cKDTree(scan_points).query(deformed)
-    scale = np.sqrt(_area(scan_mesh.vertices, scan_mesh.faces))
+    scale = np.sqrt(Shape(scan_mesh.vertices, scan_mesh.faces).area)
     quality = {
         "fitness": result.fitness,
         "inlier_rmse": result.inlier_rmse,
@@ -186,10 +186,6 @@ def register_scan_to_template(
         quality=quality,
         timings=timings,
     )
-
-
-def _area(v: np.ndarray, f: np.ndarray) -> float:
-    return float(0.5 * np.linalg.norm(np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]]), axis=1).sum())
 
 
 def _check_overlap(template_vertices: np.ndarray, scan_vertices: np.ndarray, min_overlap: float) -> None:
