@@ -11,7 +11,7 @@ preprocess:
   shot_radius: 0.05          # SHOT support radius / sqrt(total area) (reference; paper: 5% of diameter)
   shot_min_neighbours: 5     # fewer neighbours give a zero descriptor (reference)
   shot_lrf_weight: linear    # LRF weights r - d (published SHOT) or "reference_quirk" r - d^2 (reference)
-  shot_area_weighted: false  # weight neighbours by vertex area (robust to sampling density); reference: counts
+  shot_area_weighted: true   # weight neighbours by vertex area (robust to sampling density); reference: counts
   on_components: largest     # several connected components: largest | fail | keep
   on_non_manifold: warn      # edges shared by more than two faces: warn | fail
 

@@ -46,7 +46,7 @@ class PreprocessConfig:
     shot_radius: float = 0.05  # SHOT support radius as a fraction of sqrt(total area) (reference)
     shot_min_neighbours: int = 5  # fewer neighbours: zero descriptor (reference)
     shot_lrf_weight: str = "linear"  # "linear" (r - d, published SHOT) or "reference_quirk" (r - d^2)
-    shot_area_weighted: bool = False  # weight neighbours by vertex area (robust to sampling density); reference: counts
+    shot_area_weighted: bool = True  # weight neighbours by vertex area (robust to sampling density); reference: counts
     on_components: str = "largest"  # several connected components: "largest", "fail" or "keep"
     on_non_manifold: str = "warn"  # edges shared by > 2 faces: "warn" or "fail"
 

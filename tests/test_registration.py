@@ -57,12 +57,12 @@ def test_non_rigid_bend_with_known_correspondence(blob):
 def test_density_varying_remesh_matches_original(blob):
     v, f = blob
     dense_v, dense_f = synthetic.refine_region(v, f, rounds=1)
-    # Original vertices keep their indices in the refined mesh. Area-weighted SHOT (with the default
+    # Original vertices keep their indices in the refined mesh. Area-weighted SHOT (the default, with
     # area marginals) makes the density change nearly invisible: measured 0.0025, against 0.017 with
-    # the reference's point counts (the default, which measures better on FAUST_r).
-    weighted = {**CONFIG, "preprocess": {**CONFIG["preprocess"], "shot_area_weighted": True}}
+    # the reference's point counts.
+    counts = {**CONFIG, "preprocess": {**CONFIG["preprocess"], "shot_area_weighted": False}}
     errors = {}
-    for name, config in (("counts", CONFIG), ("area", weighted)):
+    for name, config in (("counts", counts), ("area", CONFIG)):
         result = registration_deep_shells((dense_v, dense_f), (v, f), config=config)
         errors[name] = mean_euclidean_error((v, f), result.source_to_target[: len(v)], np.arange(len(v)))
     assert errors["counts"] < 0.03
