@@ -201,17 +201,7 @@ def config_hash(config_dict: dict, weights: "str | None", method: str, code: "st
 
 def _atomic_write_text(path: Path, text: str) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name + ".", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8") as fh:
-            fh.write(text)
-        os.replace(tmp, path)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except OSError:
-            pass
-        raise
+    ev._atomic_write(path, text.encode("utf-8"))
 
 
 def _pair_key(a: int, b: int) -> str:
