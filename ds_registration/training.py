@@ -1,0 +1,166 @@
+r"""Unsupervised training of the spectral-convolution features (Deep Shells, METHOD.md §4).
+
+For a pair (X, Y) of prepared shapes the features :math:`G_x, G_y` give an initial plan by Sinkhorn on
+:math:`\lVert G_x(i) - G_y(j)\rVert^2`; the differentiable OT shells run the schedule
+:math:`k \in [6, 7, 8, 10, 12, 14, 17, 21]` on ``samples`` vertices drawn per shape, and the loss is the mean
+level energy :math:`\frac1L\sum_k E_k`. No labels are used. Gradients flow through every Sinkhorn
+iteration and least-squares solve; geometry, eigenpairs and SHOT are constants.
+
+The loop is resumable: a checkpoint (model, optimiser, step) is written atomically every
+``checkpoint_every`` steps, and the pairs and samples of step ``s`` depend only on ``(seed, s)``, so a
+killed run restarted with the same arguments continues exactly where its last checkpoint left it.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import logging
+import os
+import time
+from pathlib import Path
+from typing import Sequence
+
+import numpy as np
+import torch
+
+from .config import Config, load_config
+from .features import SpectralConvFeatures
+from .preprocess import PreparedShape
+from .shells import SpectralShape, ot_shells
+from .sinkhorn import flush_denormals, sinkhorn, squared_distances
+
+logger = logging.getLogger(__name__)
+
+__all__ = ["TrainSettings", "pair_loss", "train"]
+
+CHECKPOINT_FORMAT = 1
+
+
+@dataclasses.dataclass(frozen=True)
+class TrainSettings:
+    steps: int = 2000  # optimiser steps
+    pairs_per_step: int = 8  # gradients summed over this many pairs per step (reference: 53)
+    samples: int = 2000  # vertices drawn per shape per pair (reference)
+    learning_rate: float = 1e-4  # Adam (reference)
+    checkpoint_every: int = 20  # steps between atomic checkpoints
+    seed: int = 0
+
+
+def _sampled(prepared: PreparedShape, k: int, count: int, rng: np.random.Generator) -> SpectralShape:
+    n = prepared.n_vertices
+    sample = np.sort(rng.choice(n, size=min(count, n), replace=False))
+    return SpectralShape(
+        vertices=torch.tensor(prepared.vertices, dtype=torch.float32),
+        evecs=torch.tensor(prepared.evecs[:, :k], dtype=torch.float32),
+        evals=torch.tensor(prepared.evals[:k], dtype=torch.float32),
+        mass=torch.tensor(prepared.mass, dtype=torch.float32),
+        faces=torch.tensor(prepared.shape.faces, dtype=torch.long),
+        sample=torch.as_tensor(sample, dtype=torch.long),
+        sample_weights=torch.tensor(prepared.mass[sample], dtype=torch.float32),
+    )
+
+
+def pair_loss(model: SpectralConvFeatures, x: PreparedShape, y: PreparedShape, config: Config, rng: np.random.Generator, samples: int) -> torch.Tensor:
+    """The unsupervised loss of one pair: mean OT-shells level energy from the learned features."""
+    mc, fc = config.matching, config.features
+    k = max(max(mc.schedule) + 8, fc.num_eigenpairs)
+    xs, ys = _sampled(x, k, samples, rng), _sampled(y, k, samples, rng)
+    area = mc.marginals == "area"
+
+    def feats(p: PreparedShape, s: SpectralShape) -> torch.Tensor:
+        kf = fc.num_eigenpairs
+        g = model(torch.tensor(p.shot, dtype=torch.float32), s.evals[:kf], s.evecs[:, :kf], s.mass)
+        return g[s.sample]
+
+    cost = squared_distances(feats(x, xs), feats(y, ys))
+    cost = cost / cost.mean().detach().clamp_min(1e-30)
+    plan = sinkhorn(cost, 2.0 * mc.sigma**2, mc.feature_sinkhorn_iterations, xs.weights(area), ys.weights(area))
+    result = ot_shells(
+        xs, ys, plan, mc.schedule, sigma=mc.sigma, iterations=mc.sinkhorn_iterations, area_marginals=area,
+        fac_spec=mc.fac_spec, fac_norm=mc.fac_norm, ridge=mc.ridge,
+    )
+    return torch.stack(result.energies).mean()
+
+
+def _save_checkpoint(path: Path, step: int, model, optimiser, metrics_offset: int) -> None:
+    tmp = path.with_name(f".{path.name}.tmp")
+    torch.save(
+        {"format": CHECKPOINT_FORMAT, "step": step, "model": model.state_dict(), "optimiser": optimiser.state_dict(),
+         "hyperparameters": model.hyperparameters(), "metrics_lines": metrics_offset},
+        tmp,
+    )
+    os.replace(tmp, path)
+
+
+def train(
+    shapes: Sequence[PreparedShape],
+    out_dir: str | os.PathLike,
+    settings: TrainSettings = TrainSettings(),
+    config=None,
+    progress: bool = True,
+    stop_after: int | None = None,
+) -> SpectralConvFeatures:
+    """Train on all ordered pairs of ``shapes`` (self-pairs included, as the reference); resumable.
+
+    Writes ``out_dir/checkpoint.pt`` (every ``checkpoint_every`` steps and at the end) and
+    ``out_dir/metrics.jsonl`` (one line per step: step, loss, seconds). ``stop_after`` ends the call
+    after that many steps of this call (for tests and time-boxed bursts); calling again resumes.
+    """
+    from tqdm import tqdm
+
+    cfg = load_config(config)
+    if len(shapes) < 1:
+        raise ValueError("training needs at least one prepared shape")
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    ckpt_path, metrics_path = out / "checkpoint.pt", out / "metrics.jsonl"
+    fc = cfg.features
+    torch.manual_seed(settings.seed)
+    model = SpectralConvFeatures(352, fc.out_channels, fc.num_cosines, fc.frequency_range, fc.nonlinearity)
+    optimiser = torch.optim.Adam(model.parameters(), lr=settings.learning_rate)
+    start = 0
+    if ckpt_path.is_file():
+        blob = torch.load(ckpt_path, map_location="cpu", weights_only=True)
+        if blob.get("format") != CHECKPOINT_FORMAT or blob.get("hyperparameters") != model.hyperparameters():
+            raise ValueError(f"{ckpt_path}: checkpoint of another format or architecture; move it away to start afresh")
+        model.load_state_dict(blob["model"])
+        optimiser.load_state_dict(blob["optimiser"])
+        start = int(blob["step"])
+        _truncate_lines(metrics_path, int(blob["metrics_lines"]))  # steps after the checkpoint are redone
+        logger.info("resuming from step %d", start)
+    pairs = [(i, j) for i in range(len(shapes)) for j in range(len(shapes))]
+    end = settings.steps if stop_after is None else min(settings.steps, start + stop_after)
+    bar = tqdm(range(start, end), initial=start, total=settings.steps, desc="training", unit="step", disable=not progress)
+    with flush_denormals(), open(metrics_path, "a", encoding="utf-8") as log:
+        for step in bar:
+            rng = np.random.default_rng([settings.seed, step])
+            t = time.perf_counter()
+            optimiser.zero_grad()
+            total = 0.0
+            for p in rng.choice(len(pairs), size=min(settings.pairs_per_step, len(pairs)), replace=False):
+                i, j = pairs[p]
+                loss = pair_loss(model, shapes[i], shapes[j], cfg, rng, settings.samples)
+                loss.backward()  # summed over the pairs of the step, as the reference
+                total += float(loss.detach())
+            optimiser.step()
+            log.write(json.dumps({"step": step + 1, "loss": total / settings.pairs_per_step, "seconds": time.perf_counter() - t}) + "\n")
+            log.flush()
+            bar.set_postfix(loss=f"{total / settings.pairs_per_step:.4g}")
+            if (step + 1) % settings.checkpoint_every == 0 or step + 1 == end:
+                _save_checkpoint(ckpt_path, step + 1, model, optimiser, _count_lines(metrics_path))
+    return model
+
+
+def _count_lines(path: Path) -> int:
+    with open(path, encoding="utf-8") as fh:
+        return sum(1 for _ in fh)
+
+
+def _truncate_lines(path: Path, keep: int) -> None:
+    if not path.is_file():
+        return
+    lines = path.read_text(encoding="utf-8").splitlines(keepends=True)[:keep]
+    tmp = path.with_name(f".{path.name}.tmp")
+    tmp.write_text("".join(lines), encoding="utf-8")
+    os.replace(tmp, path)
