@@ -148,7 +148,7 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     _setup_logging(0 if args.quiet else args.verbose)
     from .config import ConfigError
-    from .features import WeightsError
+    from .weights import WeightsError
     from .io import MeshFileError
     from .shape import ShapeError
 

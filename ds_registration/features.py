@@ -20,21 +20,14 @@ surface is sampled.
 from __future__ import annotations
 
 import logging
-import os
-from pathlib import Path
 
 import numpy as np
 import torch
 
 logger = logging.getLogger(__name__)
 
-__all__ = ["SpectralConvFeatures", "WeightsError", "spectral_lowpass", "wave_kernel_signature", "load_weights", "save_weights"]
+__all__ = ["SpectralConvFeatures", "spectral_lowpass", "wave_kernel_signature"]
 
-WEIGHTS_FORMAT = 1
-
-
-class WeightsError(ValueError):
-    """Weights that are missing, of another format version, or of another architecture."""
 
 
 class SpectralConvFeatures(torch.nn.Module):
@@ -82,47 +75,6 @@ class SpectralConvFeatures(torch.nn.Module):
         out_spectrum = torch.einsum("il,ilm->im", spectrum.to(gamma.dtype), gamma)
         out = evecs.to(gamma.dtype) @ out_spectrum
         return torch.relu(out) if self.nonlinearity else out
-
-
-def save_weights(model: SpectralConvFeatures, path: str | os.PathLike, **metadata) -> None:
-    """Save weights with their architecture and format version (atomic write)."""
-    path = Path(path)
-    tmp = path.with_name(f".{path.name}.tmp")
-    torch.save(
-        {"format": WEIGHTS_FORMAT, "hyperparameters": model.hyperparameters(), "state_dict": model.state_dict(), "metadata": metadata},
-        tmp,
-    )
-    os.replace(tmp, path)
-
-
-def load_weights(path: str | os.PathLike, expected: dict | None = None) -> SpectralConvFeatures:
-    """Load a :class:`SpectralConvFeatures` saved by :func:`save_weights` (``weights_only=True``).
-
-    ``expected`` (e.g. ``{"in_channels": 352}``) names hyperparameters that must match; a mismatch,
-    a missing file, another format version or a malformed file raises :class:`WeightsError`.
-    """
-    path = Path(path)
-    if not path.is_file():
-        raise WeightsError(f"{path}: weights file not found")
-    try:
-        blob = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as exc:
-        raise WeightsError(f"{path}: not a readable weights file: {exc}") from exc
-    if not isinstance(blob, dict) or "state_dict" not in blob or "hyperparameters" not in blob:
-        raise WeightsError(f"{path}: not a ds_registration weights file (no state_dict/hyperparameters)")
-    if blob.get("format") != WEIGHTS_FORMAT:
-        raise WeightsError(f"{path}: weights format {blob.get('format')!r}, this version reads {WEIGHTS_FORMAT}")
-    hyper = dict(blob["hyperparameters"])
-    for name, value in (expected or {}).items():
-        if hyper.get(name) != value:
-            raise WeightsError(f"{path}: weights were trained with {name}={hyper.get(name)!r}, the config asks for {value!r}")
-    model = SpectralConvFeatures(**hyper)
-    try:
-        model.load_state_dict(blob["state_dict"])
-    except RuntimeError as exc:
-        raise WeightsError(f"{path}: weights do not fit the architecture: {exc}") from exc
-    model.eval()
-    return model
 
 
 def spectral_lowpass(signal: np.ndarray, evecs: np.ndarray, mass: np.ndarray) -> np.ndarray:

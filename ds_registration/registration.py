@@ -18,6 +18,7 @@ import scipy.spatial
 import torch
 
 from . import features as _features
+from .weights import load_weights
 from .config import Config, load_config
 from .preprocess import PreparedShape, preprocess
 from .shells import SpectralShape, ot_shells, refine_hard, refinement_schedule, smooth_source, smooth_target
@@ -361,7 +362,7 @@ def _register(source: Any, target: Any, max_correspondence_distance: float | Non
 
     model = None
     if weights is not None:
-        model = weights if isinstance(weights, _features.SpectralConvFeatures) else _features.load_weights(
+        model = weights if isinstance(weights, _features.SpectralConvFeatures) else load_weights(
             weights, expected={"in_channels": 352, "out_channels": cfg.features.out_channels}
         )
     t = time.perf_counter()

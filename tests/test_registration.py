@@ -5,7 +5,8 @@ import pytest
 
 from conftest import SMALL, mean_euclidean_error
 from ds_registration import ShapeError, synthetic
-from ds_registration.features import SpectralConvFeatures, WeightsError, save_weights
+from ds_registration.features import SpectralConvFeatures
+from ds_registration.weights import WeightsError, save_weights
 from ds_registration.registration import registration_deep_shells, weighted_kabsch
 
 CONFIG = {**SMALL, "cache": {"enabled": False}}
@@ -139,3 +140,23 @@ def test_local_search_equals_brute_force_on_its_candidates():
     brute = ((e_q[:, None, :] - e_db[neighbours[start]]) ** 2).sum(-1)
     torch.testing.assert_close(d, brute, atol=1e-4, rtol=1e-4)
     assert torch.equal(best, neighbours[start].gather(1, brute.argmin(1, keepdim=True))[:, 0])
+
+
+def test_weights_round_trip_and_version_check(tmp_path):
+    import torch
+
+    from ds_registration.weights import WEIGHTS_FORMAT, load_weights
+
+    model = SpectralConvFeatures(352, 8, 4, 2.5e4)
+    save_weights(model, tmp_path / "w.pt", note="test")
+    again = load_weights(tmp_path / "w.pt", expected={"out_channels": 8})
+    for name, value in model.state_dict().items():
+        assert torch.equal(again.state_dict()[name], value)
+    blob = torch.load(tmp_path / "w.pt", weights_only=True)
+    blob["format"] = WEIGHTS_FORMAT + 1
+    torch.save(blob, tmp_path / "future.pt")
+    with pytest.raises(WeightsError, match="format"):
+        load_weights(tmp_path / "future.pt")
+    (tmp_path / "junk.pt").write_bytes(b"not a checkpoint")
+    with pytest.raises(WeightsError, match="not a readable weights file"):
+        load_weights(tmp_path / "junk.pt")
