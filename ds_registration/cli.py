@@ -104,6 +104,29 @@ def _cmd_demo(args) -> int:
     return 0
 
 
+def _cmd_train(args) -> int:
+    from . import preprocess
+    from .config import load_config
+    from .datasets import FaustR
+    from .training import load_train_settings, plot_loss_curve, train
+
+    settings, data, method = load_train_settings(args.config)
+    if args.steps is not None:
+        settings = type(settings)(**{**settings.__dict__, "steps": args.steps})
+    if data.get("dataset", "faust_r") != "faust_r":
+        raise ValueError(f"data.dataset {data.get('dataset')!r} is not supported yet (faust_r is)")
+    cfg = load_config(method)
+    ds = FaustR(args.data_root or data.get("root") or None)
+    ids = data.get("shapes") or ds.train_ids
+    _stage(f"preparing {len(ids)} training shapes (cached)")
+    shapes = [preprocess(ds.shape(i), cfg) for i in ids]
+    _stage(f"training {settings.steps} steps x {settings.pairs_per_step} pairs; checkpoints in {args.output}")
+    train(shapes, args.output, settings, config=cfg)
+    plot_loss_curve(Path(args.output) / "metrics.jsonl", Path(args.output) / "loss_curve.png")
+    _stage(f"wrote {args.output}/checkpoint.pt, metrics.jsonl, loss_curve.png")
+    return 0
+
+
 def _cmd_bench(args) -> int:
     from . import bench
 
@@ -136,6 +159,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--weights")
     p.add_argument("--overwrite", action="store_true")
     p.set_defaults(func=_cmd_register)
+
+    p = sub.add_parser("train", help="unsupervised training of the features (resumes from OUT/checkpoint.pt)")
+    p.add_argument("--config", default="configs/train_faust_r.yaml")
+    p.add_argument("-o", "--output", default="runs/faust_r")
+    p.add_argument("--data-root")
+    p.add_argument("--steps", type=int)
+    p.set_defaults(func=_cmd_train)
 
     p = sub.add_parser("bench", help="benchmarks: preprocess | registration")
     p.add_argument("what", choices=["preprocess", "registration"])

@@ -32,7 +32,7 @@ from .sinkhorn import flush_denormals, sinkhorn, squared_distances
 
 logger = logging.getLogger(__name__)
 
-__all__ = ["TrainSettings", "pair_loss", "train"]
+__all__ = ["TrainSettings", "load_train_settings", "pair_loss", "train", "plot_loss_curve"]
 
 CHECKPOINT_FORMAT = 1
 
@@ -45,6 +45,53 @@ class TrainSettings:
     learning_rate: float = 1e-4  # Adam (reference)
     checkpoint_every: int = 20  # steps between atomic checkpoints
     seed: int = 0
+
+
+def load_train_settings(path: str | os.PathLike) -> tuple[TrainSettings, dict, dict]:
+    """Read a training YAML (``configs/train_faust_r.yaml``): ``train`` (TrainSettings fields),
+    ``data`` (``dataset``, ``root``, ``shapes``) and ``method`` (overrides of the method config).
+    Unknown keys and wrong types are a :class:`~ds_registration.config.ConfigError` naming the key."""
+    import yaml
+
+    from .config import ConfigError, _coerce
+
+    with open(path, encoding="utf-8") as fh:
+        data = yaml.safe_load(fh) or {}
+    unknown = sorted(set(data) - {"train", "data", "method"})
+    if unknown:
+        raise ConfigError(f"{path}: unknown section {unknown[0]!r}; known: train, data, method")
+    fields = {f.name: f.type for f in dataclasses.fields(TrainSettings)}
+    values = {}
+    for key, value in (data.get("train") or {}).items():
+        if key not in fields:
+            raise ConfigError(f"{path}: unknown key 'train.{key}'; known: {sorted(fields)}")
+        values[key] = _coerce(value, {"int": int, "float": float}[fields[key]], f"train.{key}")
+    data_section = dict(data.get("data") or {})
+    for key in data_section:
+        if key not in ("dataset", "root", "shapes"):
+            raise ConfigError(f"{path}: unknown key 'data.{key}'; known: dataset, root, shapes")
+    return TrainSettings(**values), data_section, dict(data.get("method") or {})
+
+
+def plot_loss_curve(metrics_path: str | os.PathLike, png_path: str | os.PathLike) -> None:
+    """Loss per step from ``metrics.jsonl`` as a PNG (matplotlib, Agg)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    rows = [json.loads(line) for line in Path(metrics_path).read_text(encoding="utf-8").splitlines() if line.strip()]
+    fig, ax = plt.subplots(figsize=(6, 3.5), dpi=100)
+    ax.plot([r["step"] for r in rows], [r["loss"] for r in rows], lw=1)
+    ax.set_xlabel("step")
+    ax.set_ylabel("mean OT-shells energy")
+    ax.set_yscale("log")
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    tmp = Path(png_path).with_name(f".{Path(png_path).stem}.tmp.png")
+    fig.savefig(tmp)
+    plt.close(fig)
+    os.replace(tmp, png_path)
 
 
 def _sampled(prepared: PreparedShape, k: int, count: int, rng: np.random.Generator) -> SpectralShape:

@@ -68,3 +68,30 @@ def test_killed_run_resumes_from_the_last_checkpoint(shapes, tmp_path, monkeypat
         torch.testing.assert_close(resumed.state_dict()[name], value, rtol=1e-5, atol=1e-7)
     steps = [json.loads(line)["step"] for line in (tmp_path / "killed" / "metrics.jsonl").read_text().splitlines()]
     assert steps == [1, 2, 3, 4]  # every step logged exactly once
+
+
+def test_training_config_file_is_valid_and_strict(tmp_path):
+    from pathlib import Path
+
+    from ds_registration.config import ConfigError
+    from ds_registration.training import load_train_settings
+
+    settings, data, method = load_train_settings(Path(__file__).resolve().parents[1] / "configs" / "train_faust_r.yaml")
+    assert settings.samples == 2000 and settings.learning_rate == 1e-4 and data["dataset"] == "faust_r"
+    (tmp_path / "bad.yaml").write_text("train:\n  stpes: 3\n")
+    with pytest.raises(ConfigError, match="train.stpes"):
+        load_train_settings(tmp_path / "bad.yaml")
+    (tmp_path / "bad2.yaml").write_text("train:\n  steps: many\n")
+    with pytest.raises(ConfigError, match="train.steps must be an integer"):
+        load_train_settings(tmp_path / "bad2.yaml")
+
+
+def test_train_command_on_two_faust_shapes(shared_data, tmp_path):
+    from ds_registration.cli import main
+
+    cfg = tmp_path / "t.yaml"
+    cfg.write_text("train:\n  steps: 1\n  pairs_per_step: 1\n  samples: 500\ndata:\n  shapes: [0, 1]\n")
+    out = tmp_path / "run"
+    assert main(["-q", "train", "--config", str(cfg), "-o", str(out), "--data-root", str(shared_data)]) == 0
+    assert (out / "checkpoint.pt").is_file() and (out / "loss_curve.png").is_file()
+    assert len((out / "metrics.jsonl").read_text().splitlines()) == 1
