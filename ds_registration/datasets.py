@@ -1,6 +1,7 @@
 r"""Benchmark shape collections: where the data lives and how its ground truth is read.
 
-Only :class:`FaustR` (FAUST remeshed to about 5k vertices, Ren et al. 2018) for now. The data is
+:class:`FaustR` (FAUST remeshed to about 5k vertices, Ren et al. 2018) and :class:`ScapeRemeshed`
+(SCAPE remeshed here, with the ground truth carried through). The data is
 **not** shipped with the package (the MPI-FAUST licence forbids redistribution): it is looked up at
 run time by :func:`data_root`, and code that needs it should test :func:`faust_r_available` first.
 
@@ -44,6 +45,9 @@ __all__ = [
     "faust_r_test_pairs",
     "faust_r_all_test_pairs",
     "faust_r_pair_kind",
+    "ScapeRemeshed",
+    "SCAPE_TRAIN_IDS",
+    "SCAPE_TEST_IDS",
 ]
 
 DATA_ENV = "DS_REGISTRATION_DATA"
@@ -236,3 +240,79 @@ def _read_vts(path: Path) -> np.ndarray:
     idx = idx - 1
     idx.setflags(write=False)
     return idx
+
+
+SCAPE_TRAIN_IDS: tuple[int, ...] = tuple(range(0, 51))
+SCAPE_TEST_IDS: tuple[int, ...] = tuple(range(52, 72))
+
+
+class ScapeRemeshed:
+    """SCAPE (71 poses, 12,500 vertices, one template) remeshed by this project to ~5k vertices per shape.
+
+    SCAPE_r itself could not be obtained (see ``SCAPE_original/SOURCE.md``), so each original mesh is
+    remeshed on its own with :func:`ds_registration.remesh.remesh` — independent triangulations, as in
+    SCAPE_r — and the ground truth is carried through: the originals share vertex ids, so template point
+    ``k`` is original vertex ``template_ids[k]`` (5000 farthest-point samples of mesh000), and on a
+    remeshed shape it is the remeshed vertex :func:`~ds_registration.remesh.transfer_map` gives for that
+    original vertex. Remeshed shapes are cached under ``cache_dir`` (derived research data: never
+    commit or ship it). Split: train mesh000–050, test mesh052–071 (mesh051 does not exist).
+    """
+
+    train_ids = SCAPE_TRAIN_IDS
+    test_ids = SCAPE_TEST_IDS
+
+    def __init__(self, root: "str | os.PathLike | None" = None, cache_dir: "str | os.PathLike | None" = None,
+                 target_vertices: int = 5000, n_gt: int = 5000):
+        base = data_root(root) if root is None or not (Path(root) / "off_gz").is_dir() else Path(root).parent
+        self.root = base / "SCAPE_original" if (base / "SCAPE_original").is_dir() else base
+        if not (self.root / "off_gz").is_dir():
+            raise FileNotFoundError(f"{self.root}: no SCAPE_original/off_gz folder")
+        if cache_dir is None:
+            from .config import CacheConfig
+
+            cache_dir = CacheConfig().resolved_directory() / "scape_remeshed"
+        self.cache_dir = Path(cache_dir)
+        self.target_vertices = int(target_vertices)
+        self.n_gt = int(n_gt)
+
+    def original(self, i: int) -> tuple[np.ndarray, np.ndarray]:
+        """The original 12,500-vertex mesh ``i`` (vertex ids shared by all poses)."""
+        if int(i) == 51 or not 0 <= int(i) <= 71:
+            raise IndexError(f"SCAPE shape ids are 0..71 without 51, got {i}")
+        return read_mesh(self.root / "off_gz" / f"mesh{int(i):03d}.off.gz")
+
+    @functools.cached_property
+    def template_ids(self) -> np.ndarray:
+        from .registration import farthest_point_sampling
+
+        return farthest_point_sampling(self.original(0)[0], self.n_gt, seed=0)
+
+    @functools.lru_cache(maxsize=32)
+    def _remeshed(self, i: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        from .remesh import remesh, transfer_map
+
+        path = self.cache_dir / f"mesh{int(i):03d}_{self.target_vertices}.npz"
+        if path.is_file():
+            try:
+                with np.load(path, allow_pickle=False) as data:
+                    return data["vertices"], data["faces"], data["original_to_remeshed"]
+            except Exception as exc:  # a damaged cache entry is recomputed
+                logger.warning("SCAPE cache file %s unusable (%s); recomputing", path, exc)
+        v, f = self.original(i)
+        rv, rf = remesh(v, f, self.target_vertices, seed=0)
+        back = transfer_map(v, rv, rf)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+        with open(tmp, "wb") as fh:
+            np.savez(fh, vertices=rv, faces=rf, original_to_remeshed=back)
+        os.replace(tmp, path)
+        return rv, rf, back
+
+    def shape(self, i: int) -> tuple[np.ndarray, np.ndarray]:
+        """``(V, F)`` of remeshed shape ``i`` (~``target_vertices`` vertices)."""
+        v, f, _ = self._remeshed(int(i))
+        return v, f
+
+    def gt(self, i: int) -> np.ndarray:
+        """(n_gt,) int64: the remeshed vertex of shape ``i`` at each template point."""
+        return np.asarray(self._remeshed(int(i))[2][self.template_ids], dtype=np.int64)

@@ -131,3 +131,21 @@ def test_bench_harness_with_stand_in_map(tmp_path):
     finished = rec["finished"]
     assert bench.main(argv) == 0  # resumed: nothing rerun
     assert json.loads((out / "results.json").read_text())["pairs"]["080-084"]["finished"] == finished
+
+
+def test_scape_remeshed_carries_ground_truth(shared_data, tmp_path):
+    from ds_registration.datasets import ScapeRemeshed
+
+    ds = ScapeRemeshed(shared_data, cache_dir=tmp_path / "scape")
+    v, f = ds.shape(52)
+    assert abs(len(v) - 5000) <= 500
+    gt = ds.gt(52)
+    original = ds.original(52)[0]
+    edge = np.linalg.norm(v[f[:, 0]] - v[f[:, 1]], axis=1).mean()
+    # Each template point lands on a remeshed vertex within about an edge of where it really is.
+    assert np.linalg.norm(v[gt] - original[ds.template_ids], axis=1).mean() < edge
+    # Cached: a second instance reads the same remesh back.
+    again = ScapeRemeshed(shared_data, cache_dir=tmp_path / "scape")
+    np.testing.assert_array_equal(again.shape(52)[0], v)
+    with pytest.raises(IndexError):
+        ds.original(51)
