@@ -250,6 +250,17 @@ def _to_prepared(obj: Any, config: Config) -> PreparedShape:
     return preprocess(obj, config, cache=config.cache.enabled)
 
 
+@dataclasses.dataclass
+class _Carry:
+    """How a remeshed stand-in speaks for the caller's vertices: nearest stand-in vertex, the
+    barycentric position on the stand-in surface, and which input vertices cleaning kept."""
+
+    nearest: np.ndarray  # (n_input,)
+    corners: np.ndarray  # (n_input, 3)
+    weights: np.ndarray  # (n_input, 3)
+    kept: np.ndarray  # (n_input,) bool
+
+
 def _regularised(obj: Any, config: Config):
     """An irregularly sampled input is remeshed to the unified resolution (SHOT and the marginals
     depend on vertex density); returns (what to match, input (V, F), map input vertex -> remeshed
@@ -257,33 +268,44 @@ def _regularised(obj: Any, config: Config):
     rc = config.remesh
     if not rc.irregular_inputs or isinstance(obj, PreparedShape):
         return obj, None, None
-    from .remesh import remesh, sampling_irregularity, transfer_map
+    from .remesh import remesh, sampling_irregularity, surface_barycentric, transfer_map
     from .shape import as_shape, mesh_arrays
 
     vertices, faces = (np.asarray(a) for a in mesh_arrays(obj))
-    shape, _ = as_shape((vertices, faces), on_components=config.preprocess.on_components)
+    shape, report = as_shape((vertices, faces), on_components=config.preprocess.on_components)
     irregularity = sampling_irregularity(shape.vertices, shape.faces)
     if irregularity <= rc.anisotropy_threshold:
         return obj, None, None
     logger.info("input sampling is irregular (area ratio %.1f > %.1f): remeshing to %d vertices", irregularity, rc.anisotropy_threshold, rc.target_vertices)
     rv, rf = remesh(shape.vertices, shape.faces, rc.target_vertices, seed=config.seed)
-    return (rv, rf), (np.asarray(vertices, dtype=np.float64), np.asarray(faces, dtype=np.int64)), transfer_map(vertices, rv, rf)
+    vertices = np.asarray(vertices, dtype=np.float64)
+    kept = np.zeros(len(vertices), dtype=bool)
+    kept[report.vertex_map] = True
+    carry = _Carry(transfer_map(vertices, rv, rf), *surface_barycentric(vertices, rv, rf), kept)
+    return (rv, rf), (vertices, np.asarray(faces, dtype=np.int64)), carry
 
 
-def _carry_back(result: DeepShellsResult, matched_target_vertices, source_input, source_back, target_input, target_back, max_distance) -> DeepShellsResult:
+def _carry_back(result: DeepShellsResult, matched_target_vertices, source_input, source_carry, target_input, target_carry, max_distance) -> DeepShellsResult:
     """Express a result computed on remeshed stand-ins in the caller's original vertices.
 
-    ``*_input`` is the caller's (V, F) and ``*_back`` maps each of its vertices to its stand-in (both
-    None when that side was matched as given). A stand-in's deformed position and match are those of
-    every input vertex it represents; each original target vertex takes the source vertex whose
-    deformed position is nearest.
+    ``*_input`` is the caller's (V, F) and ``*_carry`` how the stand-in represents it (None when that
+    side was matched as given). Deformed positions are interpolated barycentrically over the stand-in
+    surface (so the deformed mesh keeps its shape); matches and confidence come from the nearest
+    stand-in vertex (confidence 0 for vertices cleaning dropped); each original target vertex takes
+    the source vertex whose deformed position is nearest.
     """
     s2t, deformed, confidence, faces = result.source_to_target, result.deformed_source_vertices, result.confidence, result.source_faces
-    if source_back is not None:
-        s2t, deformed, confidence, faces = s2t[source_back], deformed[source_back], confidence[source_back], source_input[1]
+    if source_carry is not None:
+        sc = source_carry
+        s2t = s2t[sc.nearest]
+        deformed = np.einsum("nj,njk->nk", sc.weights, deformed[sc.corners])
+        confidence = np.where(sc.kept, confidence[sc.nearest], 0.0)
+        faces = source_input[1]
     target_vertices = np.asarray(matched_target_vertices, dtype=np.float64)
-    if target_back is not None:
-        s2t = scipy.spatial.cKDTree(target_input[0]).query(target_vertices)[1][s2t]
+    if target_carry is not None:
+        # Matches go to the nearest original target vertex that cleaning kept (never a stray one).
+        kept_idx = np.flatnonzero(target_carry.kept)
+        s2t = kept_idx[scipy.spatial.cKDTree(target_input[0][kept_idx]).query(target_vertices)[1]][s2t]
         target_vertices = target_input[0]
     t2s = scipy.spatial.cKDTree(deformed).query(target_vertices)[1]
     residuals = np.linalg.norm(deformed - target_vertices[s2t], axis=1)
@@ -371,7 +393,12 @@ def _register(source: Any, target: Any, max_correspondence_distance: float | Non
 
     mc, rc = cfg.matching, cfg.refinement
     k_needed = max(rc.k_max + 8 if rc.enabled else 0, max(mc.test_schedule) + 8, cfg.features.num_eigenpairs)
-    k_needed = min(k_needed, px.evecs.shape[1], py.evecs.shape[1])
+    for name, prepared in (("source", px), ("target", py)):
+        if prepared.evecs.shape[1] < k_needed:
+            raise ValueError(
+                f"the {name} was prepared with {prepared.evecs.shape[1]} eigenpairs; this configuration needs "
+                f"{k_needed} (refinement.k_max + 8, features.num_eigenpairs): prepare it with the same config"
+            )
     x = _spectral_shape(px, k_needed, mc.max_points, cfg.seed)
     y = _spectral_shape(py, k_needed, mc.max_points, cfg.seed + 1)
     area = mc.marginals == "area"
@@ -453,7 +480,7 @@ def _assemble(px: PreparedShape, py: PreparedShape, refined, max_distance, timin
     kept_x = np.zeros(src_stand_in.size, dtype=bool)
     kept_x[px.report.vertex_map] = True
 
-    k = refined.k
+    k = refined.tau.shape[0]
     displacement = px.evecs[:, :k] @ refined.tau  # on the full-detail source, not the smoothed one
     # Source input vertex -> target input vertex: through the stand-ins and the cleaned map.
     map_src = py.report.vertex_map[refined.map_xy[src_stand_in]]

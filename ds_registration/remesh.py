@@ -854,7 +854,6 @@ def transfer_map(original_vertices: np.ndarray, remeshed_vertices: np.ndarray, r
     every vertex to itself. Carry a per-vertex result back with ``result_on_original =
     result_on_remesh[transfer_map(V, RV, RF)]``.
     """
-    import open3d as o3d
 
     ov = np.asarray(original_vertices, dtype=np.float64)
     rv = np.asarray(remeshed_vertices, dtype=np.float64)
@@ -867,16 +866,43 @@ def transfer_map(original_vertices: np.ndarray, remeshed_vertices: np.ndarray, r
         raise RemeshError("vertices contain NaN or inf")
     if rf.min() < 0 or rf.max() >= rv.shape[0]:
         raise RemeshError(f"remeshed face indices out of range [0, {rv.shape[0] - 1}]")
+    corners, closest = _closest_on_surface(ov, rv, rf)
+    distance = np.linalg.norm(rv[corners] - closest[:, None, :], axis=2)
+    return corners[np.arange(corners.shape[0]), np.argmin(distance, axis=1)].astype(np.int64)
+
+
+def _closest_on_surface(points: np.ndarray, rv: np.ndarray, rf: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """For each point, the corners (n, 3) of the triangle of ``(rv, rf)`` nearest to it and the closest point."""
+    import open3d as o3d
+
     # Work relative to the remesh's centre: float32 ray casting then keeps full relative precision.
     centre = rv.mean(axis=0)
     scene = o3d.t.geometry.RaycastingScene()
     scene.add_triangles(o3d.core.Tensor((rv - centre).astype(np.float32)), o3d.core.Tensor(rf.astype(np.uint32)))
-    answer = scene.compute_closest_points(o3d.core.Tensor((ov - centre).astype(np.float32)))
+    answer = scene.compute_closest_points(o3d.core.Tensor((np.asarray(points, dtype=np.float64) - centre).astype(np.float32)))
     triangle = answer["primitive_ids"].numpy().astype(np.int64)
-    corners = rf[triangle]  # (n, 3)
-    closest = answer["points"].numpy().astype(np.float64) + centre
-    distance = np.linalg.norm(rv[corners] - closest[:, None, :], axis=2)
-    return corners[np.arange(corners.shape[0]), np.argmin(distance, axis=1)].astype(np.int64)
+    return rf[triangle], answer["points"].numpy().astype(np.float64) + centre
+
+
+def surface_barycentric(points: np.ndarray, remeshed_vertices: np.ndarray, remeshed_faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    r"""Express each point by its closest point on the remeshed surface: ``(corners (n, 3), weights (n, 3))``.
+
+    ``weights`` are the barycentric coordinates of the closest point in the triangle ``corners``
+    (non-negative, rows sum to one), so a per-vertex field ``u`` of the remesh is carried to the points
+    as :math:`\sum_j w_j\, u[c_j]` — smooth, unlike a nearest-vertex lookup.
+    """
+    rv = np.asarray(remeshed_vertices, dtype=np.float64)
+    corners, closest = _closest_on_surface(points, rv, np.asarray(remeshed_faces, dtype=np.int64))
+    a, b, c = rv[corners[:, 0]], rv[corners[:, 1]], rv[corners[:, 2]]
+    v0, v1, v2 = b - a, c - a, closest - a
+    d00, d01, d11 = (v0 * v0).sum(1), (v0 * v1).sum(1), (v1 * v1).sum(1)
+    d20, d21 = (v2 * v0).sum(1), (v2 * v1).sum(1)
+    denom = np.where(np.abs(d00 * d11 - d01 * d01) > 1e-300, d00 * d11 - d01 * d01, 1.0)
+    w1 = (d11 * d20 - d01 * d21) / denom
+    w2 = (d00 * d21 - d01 * d20) / denom
+    weights = np.clip(np.stack([1.0 - w1 - w2, w1, w2], axis=1), 0.0, None)
+    weights /= np.maximum(weights.sum(1, keepdims=True), 1e-300)
+    return corners, weights
 
 
 # ---------------------------------------------------------------------------------------------------

@@ -116,6 +116,7 @@ class CleanupReport:
     n_input_vertices: int
     n_input_faces: int
     vertex_map: np.ndarray
+    duplicate_vertices_merged: int = 0
     degenerate_faces_removed: int = 0
     duplicate_faces_removed: int = 0
     unreferenced_vertices_removed: int = 0
@@ -128,7 +129,8 @@ class CleanupReport:
     @property
     def changed(self) -> bool:
         return bool(
-            self.degenerate_faces_removed
+            self.duplicate_vertices_merged
+            or self.degenerate_faces_removed
             or self.duplicate_faces_removed
             or self.unreferenced_vertices_removed
             or self.components_removed
@@ -271,6 +273,13 @@ def as_shape(
     if faces.min() < 0 or faces.max() >= n_in:
         raise ShapeError(f"face indices out of range [0, {n_in - 1}]: found {int(faces.min())}..{int(faces.max())}")
 
+    # Coincident vertices (UV seams, per-face vertex lists in OBJ/STL) are one surface point: faces are
+    # rewired to the first copy, so the surface is not split into components; the other copies become
+    # unreferenced and follow their twin (at distance 0) in every result.
+    _, first_copy, which = np.unique(vertices, axis=0, return_index=True, return_inverse=True)
+    n_merged = n_in - first_copy.size
+    if n_merged:
+        faces = first_copy[which.reshape(-1)][faces]
     # Degenerate faces: repeated indices or (near) zero area.
     area = 0.5 * np.linalg.norm(_face_cross(vertices, faces), axis=1)
     repeated = (faces[:, 0] == faces[:, 1]) | (faces[:, 1] == faces[:, 2]) | (faces[:, 0] == faces[:, 2])
@@ -324,6 +333,7 @@ def as_shape(
         n_input_vertices=n_in,
         n_input_faces=m_in,
         vertex_map=vertex_map,
+        duplicate_vertices_merged=int(n_merged),
         degenerate_faces_removed=int(degenerate.sum()),
         duplicate_faces_removed=int(n_dup),
         unreferenced_vertices_removed=n_unreferenced,

@@ -125,6 +125,11 @@ def test_internal_remesh_of_irregular_input_carries_the_map_back(blob):
     assert result.deformed_source_vertices.shape == dense_v.shape
     np.testing.assert_array_equal(result.source_faces, dense_f)
     assert mean_euclidean_error((v, f), result.source_to_target[: len(v)], np.arange(len(v))) < 0.03
+    # Deformed positions are interpolated over the stand-in surface: the deformed mesh keeps its shape.
+    from ds_registration.shape import Shape
+
+    areas = Shape(result.deformed_source_vertices, result.source_faces).face_areas
+    assert np.mean(areas < 1e-9 * areas.mean()) < 0.01
 
 
 def test_local_search_equals_brute_force_on_its_candidates():
@@ -160,3 +165,12 @@ def test_weights_round_trip_and_version_check(tmp_path):
     (tmp_path / "junk.pt").write_bytes(b"not a checkpoint")
     with pytest.raises(WeightsError, match="not a readable weights file"):
         load_weights(tmp_path / "junk.pt")
+
+
+def test_prepared_shapes_with_too_few_eigenpairs_are_refused(blob):
+    from ds_registration import preprocess
+
+    v, f = blob
+    few = preprocess((v, f), {"preprocess": {"num_eigenpairs": 60}, "features": {"num_eigenpairs": 50}, "refinement": {"k_max": 50}}, cache=False)
+    with pytest.raises(ValueError, match="prepared with 60 eigenpairs"):
+        registration_deep_shells(few, (v, f), config=CONFIG)

@@ -103,3 +103,18 @@ def test_vertex_areas_sum_to_area(blob_mesh):
     shape = Shape(*blob_mesh)
     assert shape.vertex_areas.sum() == pytest.approx(shape.area)
     assert np.allclose(np.linalg.norm(shape.normals, axis=1), 1)
+
+
+def test_coincident_vertices_are_merged_not_split_into_components(blob_mesh):
+    v, f = blob_mesh
+    # Split the mesh along a seam: faces on the +x side get their own copies of their vertices.
+    right = v[f].mean(axis=1)[:, 0] > 0
+    copies = np.unique(f[right])
+    new_index = np.arange(len(v))
+    new_index[copies] = len(v) + np.arange(len(copies))
+    f2 = f.copy()
+    f2[right] = new_index[f[right]]
+    v2 = np.vstack([v, v[copies]])
+    shape, report = as_shape((v2, f2))
+    assert report.components_removed == 0 and report.duplicate_vertices_merged == len(copies)
+    assert shape.n_vertices == len(v) and shape.n_faces == len(f)
