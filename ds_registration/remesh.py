@@ -53,7 +53,7 @@ import time
 import numpy as np
 import scipy.sparse
 
-from .shape import ShapeError, as_shape, vertex_normals
+from .shape import ShapeError, as_shape, check_mesh_arrays, vertex_normals
 
 logger = logging.getLogger(__name__)
 
@@ -168,25 +168,10 @@ def sampling_irregularity(vertices: np.ndarray, faces: np.ndarray) -> float:
 
 
 def _validate_arrays(vertices, faces, what: str) -> tuple[np.ndarray, np.ndarray]:
-    v = np.asarray(vertices)
-    f = np.asarray(faces)
-    if v.ndim != 2 or v.shape[1] != 3 or v.shape[0] == 0:
-        raise RemeshError(f"the {what} needs a non-empty (n, 3) vertex array, got shape {v.shape}")
-    if f.ndim != 2 or f.shape[1] != 3 or f.shape[0] == 0:
-        raise RemeshError(f"the {what} needs a non-empty (m, 3) triangle array, got shape {f.shape}")
-    if not np.issubdtype(v.dtype, np.number):
-        raise RemeshError(f"the {what}'s vertices must be numeric, got dtype {v.dtype}")
-    v = v.astype(np.float64)
-    bad = ~np.isfinite(v).all(axis=1)
-    if bad.any():
-        raise RemeshError(f"the {what} has {int(bad.sum())} vertices with NaN or inf coordinates")
-    if not np.issubdtype(f.dtype, np.integer):
-        if not np.all(np.mod(f, 1) == 0):
-            raise RemeshError(f"the {what}'s face indices must be integers")
-    f = f.astype(np.int64)
-    if f.min() < 0 or f.max() >= v.shape[0]:
-        raise RemeshError(f"the {what}'s face indices are out of range [0, {v.shape[0] - 1}]: {int(f.min())}..{int(f.max())}")
-    return v, f
+    try:
+        return check_mesh_arrays(vertices, faces)
+    except ShapeError as exc:
+        raise RemeshError(f"the {what}: {exc}") from exc
 
 
 def _largest_component(v: np.ndarray, f: np.ndarray) -> tuple[np.ndarray, np.ndarray, int]:
@@ -371,19 +356,23 @@ def _decimate(v: np.ndarray, f: np.ndarray, target_vertices: int, decimator: str
     return out_v, out_f
 
 
+def _half_edge_table(f: np.ndarray):
+    """Every half-edge a→b of every face: (src, dst, opposite corner, face, undirected edge key)."""
+    src = np.concatenate([f[:, 0], f[:, 1], f[:, 2]])
+    dst = np.concatenate([f[:, 1], f[:, 2], f[:, 0]])
+    opp = np.concatenate([f[:, 2], f[:, 0], f[:, 1]])
+    face = np.tile(np.arange(f.shape[0]), 3)
+    n = int(f.max()) + 1
+    return src, dst, opp, face, np.minimum(src, dst) * n + np.maximum(src, dst)
+
+
 def _half_edges(f: np.ndarray):
     """Interior edges as pairs of half-edges: (a, b, c, d, f1, f2, key) arrays.
 
     Face ``f1`` holds the half-edge a→b with opposite corner c, face ``f2`` the half-edge b→a with
     opposite corner d. Edges whose two faces are wound inconsistently are left out.
     """
-    m = f.shape[0]
-    src = np.concatenate([f[:, 0], f[:, 1], f[:, 2]])
-    dst = np.concatenate([f[:, 1], f[:, 2], f[:, 0]])
-    opp = np.concatenate([f[:, 2], f[:, 0], f[:, 1]])
-    face = np.tile(np.arange(m), 3)
-    n = int(f.max()) + 1
-    key = np.minimum(src, dst) * n + np.maximum(src, dst)
+    src, dst, opp, face, key = _half_edge_table(f)
     order = np.argsort(key, kind="stable")
     ks = key[order]
     same = ks[1:] == ks[:-1]
@@ -398,7 +387,7 @@ def _half_edges(f: np.ndarray):
     h1, h2 = order[first], order[first + 1]
     consistent = (src[h1] == dst[h2]) & (dst[h1] == src[h2])
     h1, h2 = h1[consistent], h2[consistent]
-    return src[h1], dst[h1], opp[h1], opp[h2], face[h1], face[h2], key[h1], n
+    return src[h1], dst[h1], opp[h1], opp[h2], face[h1], face[h2], key[h1], int(f.max()) + 1
 
 
 def _shape_quality(p: np.ndarray, q: np.ndarray, r: np.ndarray) -> np.ndarray:
@@ -499,13 +488,7 @@ def _gather(ptr: np.ndarray, entries: np.ndarray, rows: np.ndarray) -> tuple[np.
 
 def _boundary_half_edges(f: np.ndarray):
     """Boundary edges as half-edges a→b of their single face ``f1`` with opposite corner c."""
-    m = f.shape[0]
-    src = np.concatenate([f[:, 0], f[:, 1], f[:, 2]])
-    dst = np.concatenate([f[:, 1], f[:, 2], f[:, 0]])
-    opp = np.concatenate([f[:, 2], f[:, 0], f[:, 1]])
-    face = np.tile(np.arange(m), 3)
-    n = int(f.max()) + 1
-    key = np.minimum(src, dst) * n + np.maximum(src, dst)
+    src, dst, opp, face, key = _half_edge_table(f)
     _, inverse, counts = np.unique(key, return_inverse=True, return_counts=True)
     single = counts[inverse] == 1
     return src[single], dst[single], opp[single], face[single]

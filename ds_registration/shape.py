@@ -26,6 +26,7 @@ __all__ = [
     "CleanupReport",
     "SimilarityTransform",
     "as_shape",
+    "check_mesh_arrays",
     "normalise",
     "face_normals",
     "vertex_normals",
@@ -250,28 +251,8 @@ def as_shape(
         raise ShapeError(f"on_components must be 'largest', 'fail' or 'keep', got {on_components!r}")
     if on_non_manifold not in ("warn", "fail"):
         raise ShapeError(f"on_non_manifold must be 'warn' or 'fail', got {on_non_manifold!r}")
-    vertices, faces = mesh_arrays(obj)
-    if vertices.size == 0:
-        raise ShapeError("the mesh has no vertices")
-    if faces.size == 0:
-        raise ShapeError("the mesh has no faces (a point cloud must be meshed first)")
-    if vertices.ndim != 2 or vertices.shape[1] != 3:
-        raise ShapeError(f"vertices must have shape (n, 3), got {vertices.shape}")
-    if faces.ndim != 2 or faces.shape[1] != 3:
-        raise ShapeError(f"faces must have shape (m, 3) (triangles), got {faces.shape}")
-    if not np.issubdtype(vertices.dtype, np.number):
-        raise ShapeError(f"vertices must be numeric, got dtype {vertices.dtype}")
-    vertices = vertices.astype(np.float64)
-    bad = ~np.isfinite(vertices).all(axis=1)
-    if bad.any():
-        raise ShapeError(f"{int(bad.sum())} vertices have non-finite (NaN or inf) coordinates, e.g. vertex {int(np.flatnonzero(bad)[0])}")
-    if not np.issubdtype(faces.dtype, np.integer):
-        if not np.all(np.mod(faces, 1) == 0):
-            raise ShapeError("face indices must be integers")
-    faces = faces.astype(np.int64)
+    vertices, faces = check_mesh_arrays(*mesh_arrays(obj))
     n_in, m_in = vertices.shape[0], faces.shape[0]
-    if faces.min() < 0 or faces.max() >= n_in:
-        raise ShapeError(f"face indices out of range [0, {n_in - 1}]: found {int(faces.min())}..{int(faces.max())}")
 
     # Coincident vertices (UV seams, per-face vertex lists in OBJ/STL) are one surface point: faces are
     # rewired to the first copy, so the surface is not split into components; the other copies become
@@ -346,6 +327,34 @@ def as_shape(
     if report.changed:
         logger.info("mesh cleanup: %s", report.summary())
     return Shape(vertices, faces), report
+
+
+def check_mesh_arrays(vertices, faces) -> tuple[np.ndarray, np.ndarray]:
+    """Check raw ``(vertices, faces)`` arrays and return them as float64 / int64, or raise ShapeError
+    naming the problem: empty, wrong shape, non-numeric, non-finite, non-integer or out-of-range."""
+    vertices, faces = np.asarray(vertices), np.asarray(faces)
+    if vertices.size == 0:
+        raise ShapeError("the mesh has no vertices (a non-empty (n, 3) array is needed)")
+    if faces.size == 0:
+        raise ShapeError("the mesh has no faces (a non-empty (m, 3) triangle array is needed; a point cloud must be meshed first)")
+    if vertices.ndim != 2 or vertices.shape[1] != 3:
+        raise ShapeError(f"vertices must have shape (n, 3), got {vertices.shape}")
+    if faces.ndim != 2 or faces.shape[1] != 3:
+        raise ShapeError(f"faces must have shape (m, 3) (triangles), got {faces.shape}")
+    if not np.issubdtype(vertices.dtype, np.number):
+        raise ShapeError(f"vertices must be numeric, got dtype {vertices.dtype}")
+    vertices = vertices.astype(np.float64)
+    bad = ~np.isfinite(vertices).all(axis=1)
+    if bad.any():
+        raise ShapeError(f"{int(bad.sum())} vertices have non-finite (NaN or inf) coordinates, e.g. vertex {int(np.flatnonzero(bad)[0])}")
+    if not np.issubdtype(faces.dtype, np.integer):
+        if not np.all(np.mod(faces, 1) == 0):
+            raise ShapeError("face indices must be integers")
+    faces = faces.astype(np.int64)
+    n = vertices.shape[0]
+    if faces.min() < 0 or faces.max() >= n:
+        raise ShapeError(f"face indices out of range [0, {n - 1}]: found {int(faces.min())}..{int(faces.max())}")
+    return vertices, faces
 
 
 def _components(faces: np.ndarray, n: int) -> tuple[int, np.ndarray]:
