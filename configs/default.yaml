@@ -63,3 +63,15 @@ scan:
   density_quantile: 0.02     # lowest-density Poisson vertices trimmed (open parts of the scan)
   prealign: ransac           # template-to-scan rigid step: "ransac" (FPFH), "fgr", or "none" (poses known)
   min_overlap: 0.5           # fraction of the aligned template that must lie near the scan
+
+adaptation:
+  steps: 0                   # test-time adaptation: Adam steps of the unsupervised loss on the pair itself (0 = off; needs weights)
+  learning_rate: 0.0001      # Adam step size of the adaptation
+  samples: 1000              # vertices drawn per shape per adaptation step
+
+tracking:
+  warm_start: true           # start each frame from the previous frame's result; false: every frame from scratch
+  reinit_every: 0            # also register from scratch every N frames (0: only when quality drops)
+  min_fitness: 0.8           # re-initialise below this fraction of template vertices near the scan
+  max_residual: 0.02         # re-initialise above this median residual / sqrt(scan area)
+  max_cycle_error: 0.03      # re-initialise above this median template->scan->template error / sqrt(template area)

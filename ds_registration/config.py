@@ -26,6 +26,8 @@ __all__ = [
     "FeatureConfig",
     "MatchingConfig",
     "RefinementConfig",
+    "AdaptationConfig",
+    "TrackingConfig",
     "RemeshConfig",
     "ScanConfig",
     "Config",
@@ -160,6 +162,34 @@ class ScanConfig:
 
 
 @dataclasses.dataclass(frozen=True)
+class AdaptationConfig:
+    steps: int = 0  # test-time adaptation: Adam steps of the unsupervised loss on the input pair (0 = off)
+    learning_rate: float = 1e-4  # Adam step size of the adaptation
+    samples: int = 1000  # vertices drawn per shape per step
+
+    def validate(self):
+        if self.steps < 0:
+            raise ConfigError(f"adaptation.steps must be >= 0, got {self.steps}")
+        _positive(self, "learning_rate", "samples")
+
+
+@dataclasses.dataclass(frozen=True)
+class TrackingConfig:
+    warm_start: bool = True  # start each frame from the previous result; false: every frame from scratch
+    reinit_every: int = 0  # also register from scratch every N frames (0: only when quality drops)
+    min_fitness: float = 0.8  # below this fraction of template vertices near the scan, re-initialise
+    max_residual: float = 0.02  # above this median residual / sqrt(scan area), re-initialise
+    max_cycle_error: float = 0.03  # above this median template->scan->template error / sqrt(area), re-initialise
+
+    def validate(self):
+        if self.reinit_every < 0:
+            raise ConfigError(f"tracking.reinit_every must be >= 0, got {self.reinit_every}")
+        if not 0 <= self.min_fitness <= 1:
+            raise ConfigError(f"tracking.min_fitness must be in [0, 1], got {self.min_fitness}")
+        _positive(self, "max_residual", "max_cycle_error")
+
+
+@dataclasses.dataclass(frozen=True)
 class Config:
     preprocess: PreprocessConfig = PreprocessConfig()
     cache: CacheConfig = CacheConfig()
@@ -168,6 +198,8 @@ class Config:
     refinement: RefinementConfig = RefinementConfig()
     remesh: RemeshConfig = RemeshConfig()
     scan: ScanConfig = ScanConfig()
+    adaptation: AdaptationConfig = AdaptationConfig()
+    tracking: TrackingConfig = TrackingConfig()
     seed: int = 0  # every random choice (subsampling, ARPACK start vectors) derives from it
 
     def validate(self):

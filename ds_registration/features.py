@@ -57,6 +57,18 @@ class SpectralConvFeatures(torch.nn.Module):
         self.nonlinearity = bool(nonlinearity)
         self.filter = torch.nn.Linear(self.num_cosines, self.in_channels * self.out_channels)
 
+    @torch.no_grad()
+    def init_lowpass(self, projection: np.ndarray) -> "SpectralConvFeatures":
+        r"""Start from the untrained mode: :math:`\Gamma_{i} \equiv P` for every eigenvalue, so the output is the
+        low-passed SHOT :math:`\Phi\Phi^\top A F` projected by ``projection`` :math:`P` (C_in × C_out), e.g. its
+        principal directions. Training then only has to improve on a working matcher."""
+        projection = np.asarray(projection, dtype=np.float32)
+        if projection.shape != (self.in_channels, self.out_channels):
+            raise ValueError(f"projection must be {self.in_channels} x {self.out_channels}, got {projection.shape}")
+        self.filter.weight.zero_()
+        self.filter.bias.copy_(torch.from_numpy(projection.reshape(-1)))
+        return self
+
     def hyperparameters(self) -> dict:
         return {
             "in_channels": self.in_channels,

@@ -164,6 +164,37 @@ def _features_for(prepared: PreparedShape, config: Config, model) -> np.ndarray:
     return _features.spectral_lowpass(prepared.shot, prepared.evecs[:, :k], prepared.mass)
 
 
+def adapt_features(model, source: PreparedShape, target: PreparedShape, config: Config):
+    r"""Test-time adaptation: ``config.adaptation.steps`` Adam steps of the unsupervised training loss
+    (:func:`ds_registration.training.pair_loss`, mean OT-shells energy) on this pair, both directions
+    alternating; no labels. Returns an adapted copy; ``model`` is left unchanged. Without a model the
+    adaptation starts from the untrained features (:meth:`SpectralConvFeatures.init_lowpass` with the
+    pair's own principal directions)."""
+    import copy
+
+    from .training import lowpass_principal_directions, pair_loss
+
+    ac, fc = config.adaptation, config.features
+    if model is None:
+        model = _features.SpectralConvFeatures(352, fc.out_channels, fc.num_cosines, fc.frequency_range, fc.nonlinearity)
+        model.init_lowpass(lowpass_principal_directions([source, target], fc.out_channels, fc.num_eigenpairs))
+    else:
+        model = copy.deepcopy(model)
+    optimiser = torch.optim.Adam(model.parameters(), lr=ac.learning_rate)
+    rng = np.random.default_rng([config.seed, 1])
+    losses = []
+    with torch.enable_grad():
+        for step in range(ac.steps):
+            optimiser.zero_grad()
+            x, y = (source, target) if step % 2 == 0 else (target, source)
+            loss = pair_loss(model, x, y, config, rng, ac.samples)
+            loss.backward()
+            optimiser.step()
+            losses.append(float(loss.detach()))
+    logger.debug("test-time adaptation losses %s", losses)
+    return model.eval()
+
+
 def _initial_cost(fx, fy, x: SpectralShape, y: SpectralShape, xyz_weight: float, k: int) -> torch.Tensor:
     r"""Cost of the initial matching: :math:`D/\bar D` of the features, plus ``xyz_weight`` times the
     same for the coarse (k-smoothed) geometry, which presumes roughly aligned poses and breaks the
@@ -330,6 +361,8 @@ def registration_deep_shells(
     max_correspondence_distance: float | None = None,
     config: Any = None,
     weights: Any = None,
+    init: np.ndarray | None = None,
+    init_correspondence: np.ndarray | None = None,
 ) -> DeepShellsResult:
     r"""Register ``source`` onto ``target`` non-rigidly with Deep Shells (Eisenberger et al., NeurIPS 2020).
 
@@ -349,6 +382,14 @@ def registration_deep_shells(
     config : Config, mapping, YAML path or None
     weights : path, SpectralConvFeatures or None
         Trained feature weights (``torch.load(..., weights_only=True)``); ``None`` = untrained mode.
+    init : (4, 4) array, optional
+        Rigid pose of the source relative to the target (source units → target units), as Open3D's
+        ``init``: the matching sees the source in this pose. Because preprocessing is invariant to rigid
+        motions, a source given as a :class:`PreparedShape` is not prepared again for a new pose.
+    init_correspondence : (n_source,) int array, optional
+        A warm start: a target vertex for every source vertex (input indices), e.g. the previous
+        frame's result in tracking. The feature matching and OT stages are skipped; the source is
+        placed by the weighted Procrustes fit of these pairs and the hard refinement starts from them.
 
     Returns
     -------
@@ -356,14 +397,16 @@ def registration_deep_shells(
     """
     cfg = load_config(config)
     with flush_denormals():
-        return _register_regularised(source, target, max_correspondence_distance, cfg, weights)
+        return _register_regularised(source, target, max_correspondence_distance, cfg, weights, init, init_correspondence)
 
 
-def _register_regularised(source, target, max_correspondence_distance, cfg: Config, weights) -> DeepShellsResult:
+def _register_regularised(source, target, max_correspondence_distance, cfg: Config, weights, init=None, init_correspondence=None) -> DeepShellsResult:
     t = time.perf_counter()
     src, tgt = _regularised(source, cfg), _regularised(target, cfg)
     remesh_seconds = time.perf_counter() - t
-    result = _register(src[0], tgt[0], max_correspondence_distance, cfg, weights)
+    if init_correspondence is not None and (src[2] is not None or tgt[2] is not None):
+        raise ValueError("init_correspondence cannot be combined with remesh.irregular_inputs on irregular inputs")
+    result = _register(src[0], tgt[0], max_correspondence_distance, cfg, weights, init, init_correspondence)
     if src[2] is None and tgt[2] is None:
         return result
     from .shape import mesh_arrays
@@ -374,19 +417,26 @@ def _register_regularised(source, target, max_correspondence_distance, cfg: Conf
     return result
 
 
-def _register(source: Any, target: Any, max_correspondence_distance: float | None, cfg: Config, weights: Any) -> DeepShellsResult:
+def _register(source: Any, target: Any, max_correspondence_distance: float | None, cfg: Config, weights: Any,
+              init=None, init_correspondence=None) -> DeepShellsResult:
     """The pipeline on inputs used as they are (see :func:`registration_deep_shells`)."""
     timings: dict[str, float] = {}
     torch.manual_seed(cfg.seed)
     t = time.perf_counter()
     px, py = _to_prepared(source, cfg), _to_prepared(target, cfg)
     timings["preprocess"] = time.perf_counter() - t
+    if init_correspondence is not None:
+        return _register_warm(px, py, init_correspondence, max_correspondence_distance, cfg, timings)
 
     model = None
     if weights is not None:
         model = weights if isinstance(weights, _features.SpectralConvFeatures) else load_weights(
             weights, expected={"in_channels": 352, "out_channels": cfg.features.out_channels}
         )
+    if cfg.adaptation.steps > 0:
+        t = time.perf_counter()
+        model = adapt_features(model, px, py, cfg)
+        timings["adaptation"] = time.perf_counter() - t
     t = time.perf_counter()
     fx, fy = _features_for(px, cfg, model), _features_for(py, cfg, model)
     timings["features"] = time.perf_counter() - t
@@ -409,11 +459,18 @@ def _register(source: Any, target: Any, max_correspondence_distance: float | Non
     xs = _spectral_shape(px, k_select, mc.selection_points, cfg.seed)
     ys = _spectral_shape(py, k_select, mc.selection_points, cfg.seed + 1)
     rotation, translation = np.eye(3), np.zeros(3)
+    if init is not None:
+        # Both shapes are centred on their vertex mean before scaling, so a rigid pose of the input is
+        # the same rotation of the normalised source, with no translation.
+        rotation = _check_pose(init)[:3, :3]
+        for shape in (x, xs):
+            shape.vertices = torch.as_tensor(shape.vertices.double().numpy() @ rotation.T, dtype=shape.vertices.dtype)
     with torch.no_grad():
         if mc.rigid_alignment == "features":
-            rotation, translation = _rigid_alignment(fx, fy, xs, ys, cfg)
+            r, translation = _rigid_alignment(fx, fy, xs, ys, cfg)
             for shape in (x, xs):
-                shape.vertices = torch.as_tensor(shape.vertices.double().numpy() @ rotation.T + translation, dtype=shape.vertices.dtype)
+                shape.vertices = torch.as_tensor(shape.vertices.double().numpy() @ r.T + translation, dtype=shape.vertices.dtype)
+            rotation = r @ rotation
             timings["rigid_alignment"] = time.perf_counter() - t
             t = time.perf_counter()
         xyz_weight, _ = _select_init_weight(fx, fy, xs, ys, cfg)
@@ -442,6 +499,49 @@ def _register(source: Any, target: Any, max_correspondence_distance: float | Non
     result = _assemble(px, py, refined, max_correspondence_distance, timings, rotation, translation)
     timings["assemble"] = time.perf_counter() - t
     logger.info("%r", result)
+    return result
+
+
+def _check_pose(pose) -> np.ndarray:
+    m = np.asarray(pose, dtype=np.float64)
+    if m.shape != (4, 4) or not np.all(np.isfinite(m)):
+        raise ValueError(f"init must be a finite 4x4 rigid transform, got shape {m.shape}")
+    r = m[:3, :3]
+    if not np.allclose(r.T @ r, np.eye(3), atol=1e-6) or np.linalg.det(r) < 0:
+        raise ValueError("init must be a rigid transform (a rotation without scaling or reflection)")
+    return m
+
+
+def _register_warm(px: PreparedShape, py: PreparedShape, init_correspondence, max_distance, cfg: Config, timings: dict) -> DeepShellsResult:
+    """Hard refinement from given pairs (tracking's warm start): Procrustes placement, then the shells."""
+    init_map = np.asarray(init_correspondence)
+    if init_map.shape != (px.input_vertices.shape[0],) or not np.issubdtype(init_map.dtype, np.integer):
+        raise ValueError(f"init_correspondence must be ({px.input_vertices.shape[0]},) integer target vertex ids, got {init_map.shape} {init_map.dtype}")
+    if init_map.min() < 0 or init_map.max() >= py.input_vertices.shape[0]:
+        raise ValueError(f"init_correspondence has target ids outside 0..{py.input_vertices.shape[0] - 1}")
+    mc, rc = cfg.matching, cfg.refinement
+    t = time.perf_counter()
+    target_stand_in = _follow_nearest_kept(py.input_vertices, py.report.vertex_map)
+    map_xy = target_stand_in[init_map[px.report.vertex_map]]
+    rotation, translation = weighted_kabsch(px.vertices, py.vertices[map_xy], px.mass)
+    k_needed = max(rc.k_max + 8, cfg.features.num_eigenpairs)
+    x = _spectral_shape(px, k_needed, px.n_vertices, cfg.seed)
+    y = _spectral_shape(py, k_needed, py.n_vertices, cfg.seed + 1)
+    x.vertices = torch.as_tensor(px.vertices @ rotation.T + translation, dtype=x.vertices.dtype)
+    # Each target vertex takes the source vertex whose partner lies nearest to it.
+    _, map_yx = scipy.spatial.cKDTree(py.vertices[map_xy]).query(py.vertices)
+    timings["warm_start"] = time.perf_counter() - t
+    t = time.perf_counter()
+    refined = refine_hard(
+        x, y, torch.as_tensor(map_xy), torch.as_tensor(map_yx.astype(np.int64)),
+        refinement_schedule(rc.k_min, rc.k_max, rc.levels), fac_spec=rc.fac_spec, fac_norm=rc.fac_norm,
+        ridge=mc.ridge, area_weights=mc.marginals == "area", exact_search_max_k=rc.exact_search_max_k,
+        local_candidates=rc.local_candidates,
+    )
+    timings["refinement"] = time.perf_counter() - t
+    t = time.perf_counter()
+    result = _assemble(px, py, refined, max_distance, timings, rotation, translation)
+    timings["assemble"] = time.perf_counter() - t
     return result
 
 

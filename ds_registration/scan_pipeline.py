@@ -19,13 +19,14 @@ import numpy as np
 import scipy.spatial
 
 from .config import Config, load_config
-from .registration import DeepShellsResult, registration_deep_shells
+from .preprocess import PreparedShape
+from .registration import DeepShellsResult, registration_deep_shells, weighted_kabsch
 from .scan import ScanError, ScanMesh, mesh_point_cloud, rigid_prealign
 from .shape import Shape, as_shape, mesh_arrays
 
 logger = logging.getLogger(__name__)
 
-__all__ = ["ScanRegistrationResult", "register_scan_to_template", "ScanError"]
+__all__ = ["ScanRegistrationResult", "register_scan_to_template", "register_scan_mesh", "ScanError"]
 
 
 @dataclasses.dataclass
@@ -123,40 +124,70 @@ def register_scan_to_template(
     """
     cfg = load_config(config)
     say = progress or (lambda message: logger.info("%s", message))
-    timings: dict[str, float] = {}
-
     t = time.perf_counter()
     say("meshing the scan")
     scan_mesh, scan_points = _scan_as_mesh(scan, normals, camera_locations, cfg)
-    timings["scan_meshing"] = time.perf_counter() - t
-    say(f"  scan mesh: {scan_mesh.n_vertices} vertices ({timings['scan_meshing']:.1f} s)")
+    meshing = time.perf_counter() - t
+    say(f"  scan mesh: {scan_mesh.n_vertices} vertices ({meshing:.1f} s)")
+    result = register_scan_mesh(scan_mesh, scan_points, template, known_pose=known_pose, config=cfg, weights=weights, progress=say)
+    result.timings = {"scan_meshing": meshing, **result.timings}
+    return result
 
+
+def register_scan_mesh(
+    scan_mesh: ScanMesh,
+    scan_points: np.ndarray,
+    template: Any,
+    *,
+    known_pose: np.ndarray | None = None,
+    init_correspondence: np.ndarray | None = None,
+    config: Any = None,
+    weights: Any = None,
+    progress: Callable[[str], None] | None = None,
+) -> ScanRegistrationResult:
+    """The stages of :func:`register_scan_to_template` after meshing: rigid pre-alignment and Deep Shells.
+
+    ``template`` may be a :class:`~ds_registration.preprocess.PreparedShape`: preprocessing is invariant
+    to rigid motions, so one prepared template serves every scan (the pose reaches the matcher as
+    ``init``). ``init_correspondence`` — a scan-mesh vertex for every template vertex — is a warm start
+    (tracking): the rigid step and the global matching are skipped. ``scan_points`` are the raw points
+    the residuals are measured against.
+    """
+    cfg = load_config(config)
+    say = progress or (lambda message: logger.info("%s", message))
+    timings: dict[str, float] = {}
     t = time.perf_counter()
-    template_v, template_f = mesh_arrays(template)
-    template_v = np.asarray(template_v, dtype=np.float64)
-    template_f = np.asarray(template_f, dtype=np.int64)
+    template_v, template_f = _template_arrays(template)
     transform = np.eye(4)
     info: dict = {}
-    if cfg.scan.prealign != "none":
-        say("rigid pre-alignment (global registration + ICP)")
-        transform, info = rigid_prealign(
-            template_v, scan_mesh.vertices, known_pose=known_pose, method=cfg.scan.prealign, seed=cfg.seed
-        )
-    elif known_pose is not None:
-        transform = np.asarray(known_pose, dtype=np.float64)
-    aligned = template_v @ transform[:3, :3].T + transform[:3, 3]
-    timings["rigid_alignment"] = time.perf_counter() - t
-    _check_overlap(aligned, scan_mesh.vertices, cfg.scan.min_overlap)
+    if init_correspondence is None:
+        if cfg.scan.prealign != "none":
+            say("rigid pre-alignment (global registration + ICP)")
+            transform, info = rigid_prealign(
+                template_v, scan_mesh.vertices, known_pose=known_pose, method=cfg.scan.prealign, seed=cfg.seed
+            )
+        elif known_pose is not None:
+            transform = np.asarray(known_pose, dtype=np.float64)
+        aligned = template_v @ transform[:3, :3].T + transform[:3, 3]
+        timings["rigid_alignment"] = time.perf_counter() - t
+        _check_overlap(aligned, scan_mesh.vertices, cfg.scan.min_overlap)
 
     t = time.perf_counter()
-    say("Deep Shells registration")
-    result = registration_deep_shells((aligned, template_f), (scan_mesh.vertices, scan_mesh.faces), config=cfg, weights=weights)
+    say("Deep Shells registration" + (" (warm start)" if init_correspondence is not None else ""))
+    result = registration_deep_shells(
+        template, (scan_mesh.vertices, scan_mesh.faces), config=cfg, weights=weights,
+        init=None if init_correspondence is not None else transform, init_correspondence=init_correspondence,
+    )
     timings["deep_shells"] = time.perf_counter() - t
     for stage, seconds in result.timings.items():
         timings[f"deep_shells.{stage}"] = seconds
 
     t = time.perf_counter()
     deformed = result.deformed_source_vertices
+    if init_correspondence is not None:  # the pose the matcher found, for the record
+        rotation, translation = weighted_kabsch(template_v, deformed, np.ones(len(template_v)))
+        transform = np.eye(4)
+        transform[:3, :3], transform[:3, 3] = rotation, translation
     distance, nearest_point = scipy.spatial.cKDTree(scan_points).query(deformed)
     scale = np.sqrt(Shape(scan_mesh.vertices, scan_mesh.faces).area)
     quality = {
@@ -166,6 +197,7 @@ def register_scan_to_template(
         "residual_median": float(np.median(distance)),
         "residual_p95": float(np.percentile(distance, 95)),
         "residual_median_over_sqrt_area": float(np.median(distance) / scale),
+        "cycle_error_median_over_sqrt_area": _cycle_error(result, template_v, template_f),
         "warnings": [],
     }
     if result.fitness < 0.8:
@@ -186,6 +218,21 @@ def register_scan_to_template(
         quality=quality,
         timings=timings,
     )
+
+
+def _template_arrays(template: Any) -> tuple[np.ndarray, np.ndarray]:
+    if isinstance(template, PreparedShape):
+        return np.asarray(template.input_vertices, dtype=np.float64), np.asarray(template.input_faces, dtype=np.int64)
+    v, f = mesh_arrays(template)
+    return np.asarray(v, dtype=np.float64), np.asarray(f, dtype=np.int64)
+
+
+def _cycle_error(result: DeepShellsResult, template_v: np.ndarray, template_f: np.ndarray) -> float:
+    """Median distance on the template between a vertex and where template → scan → template brings
+    it, over sqrt(template area): near 0 for a consistent map, large where the map slides or flips."""
+    back = result.target_to_source[result.source_to_target]
+    distance = np.linalg.norm(template_v[back] - template_v, axis=1)
+    return float(np.median(distance) / np.sqrt(Shape(template_v, template_f).area))
 
 
 def _check_overlap(template_vertices: np.ndarray, scan_vertices: np.ndarray, min_overlap: float) -> None:

@@ -45,6 +45,11 @@ class TrainSettings:
     learning_rate: float = 1e-4  # Adam (reference)
     checkpoint_every: int = 20  # steps between atomic checkpoints
     seed: int = 0
+    init: str = "lowpass"  # "lowpass": start as the untrained matcher (principal directions of low-passed SHOT); "random"
+
+    def __post_init__(self):
+        if self.init not in ("lowpass", "random"):
+            raise ValueError(f"train.init must be 'lowpass' or 'random', got {self.init!r}")
 
 
 def load_train_settings(path: str | os.PathLike) -> tuple[TrainSettings, dict, dict]:
@@ -65,7 +70,7 @@ def load_train_settings(path: str | os.PathLike) -> tuple[TrainSettings, dict, d
     for key, value in (data.get("train") or {}).items():
         if key not in fields:
             raise ConfigError(f"{path}: unknown key 'train.{key}'; known: {sorted(fields)}")
-        values[key] = _coerce(value, {"int": int, "float": float}[fields[key]], f"train.{key}")
+        values[key] = _coerce(value, {"int": int, "float": float, "str": str}[fields[key]], f"train.{key}")
     data_section = dict(data.get("data") or {})
     for key in data_section:
         if key not in ("dataset", "root", "shapes"):
@@ -92,6 +97,26 @@ def plot_loss_curve(metrics_path: str | os.PathLike, png_path: str | os.PathLike
     fig.savefig(tmp)
     plt.close(fig)
     os.replace(tmp, png_path)
+
+
+def lowpass_principal_directions(shapes: Sequence[PreparedShape], out_channels: int, num_eigenpairs: int) -> np.ndarray:
+    r"""The ``out_channels`` principal directions (C_in × C_out) of the low-passed SHOT
+    :math:`\Phi\Phi^\top A F` over ``shapes``, area-weighted: the projection that keeps most of the
+    descriptor's variance, used to start training from the untrained matcher."""
+    from .features import spectral_lowpass
+
+    dim = shapes[0].shot.shape[1]
+    second, first, total = np.zeros((dim, dim)), np.zeros(dim), 0.0
+    for p in shapes:
+        f = spectral_lowpass(p.shot, p.evecs[:, :num_eigenpairs], p.mass)
+        w = p.mass / p.mass.sum()
+        second += (f * w[:, None]).T @ f
+        first += w @ f
+        total += 1.0
+    cov = second / total - np.outer(first / total, first / total)
+    _, vectors = np.linalg.eigh(cov)
+    directions = vectors[:, ::-1][:, :out_channels]
+    return directions * np.where(directions.sum(axis=0) < 0, -1.0, 1.0)  # a fixed sign per direction
 
 
 def _sampled(prepared: PreparedShape, k: int, count: int, rng: np.random.Generator) -> SpectralShape:
@@ -165,6 +190,8 @@ def train(
     fc = cfg.features
     torch.manual_seed(settings.seed)
     model = SpectralConvFeatures(352, fc.out_channels, fc.num_cosines, fc.frequency_range, fc.nonlinearity)
+    if settings.init == "lowpass":
+        model.init_lowpass(lowpass_principal_directions(shapes, fc.out_channels, fc.num_eigenpairs))
     optimiser = torch.optim.Adam(model.parameters(), lr=settings.learning_rate)
     start = 0
     if ckpt_path.is_file():
