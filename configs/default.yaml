@@ -74,4 +74,5 @@ tracking:
   reinit_every: 0            # also register from scratch every N frames (0: only when quality drops)
   min_fitness: 0.8           # re-initialise below this fraction of template vertices near the scan
   max_residual: 0.02         # re-initialise above this median residual / sqrt(scan area)
-  max_cycle_error: 0.03      # re-initialise above this median template->scan->template error / sqrt(template area)
+  max_cycle_error: 0.05      # re-initialise above this mean template->scan->template error / sqrt(template area)
+  max_stretched_edges: 0.03  # re-initialise above this fraction of template edges stretched > 2x (a torn, mismatched limb)

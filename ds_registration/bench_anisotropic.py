@@ -1,48 +1,50 @@
 """Robustness to meshing: FAUST_r pairs with the source re-sampled unevenly, against the plain pairs.
 
-``python -m ds_registration.bench_anisotropic [--data-root DIR] [--pairs N] [--config YAML]``
+``python -m ds_registration.bench_anisotropic [--data-root DIR] [--pairs N] [--config YAML] [--weights PATH]
+[--out DIR]``
 
-The source of each pair is refined on one side (:func:`ds_registration.synthetic.refine_region`:
-1→4 midpoint subdivision of the faces on the +x half, so the vertex density there is 4× and the
-surface is unchanged). Its original vertices keep their indices, so the FAUST_r ground truth still
-applies. Each pair is matched twice — plain source, refined source — and the Princeton-protocol
-errors are compared; the remedies (area-weighted SHOT and marginals, internal remesh) are config
-values, so ``--config`` measures each.
+Two runs of the evaluation (:mod:`ds_registration.bench_registration`, i.e. ``ds-registration evaluate``)
+on the same first ``N`` fixed pairs and config: ``faust_r`` (plain source) and ``faust_r_anisotropic``
+(the source refined on one side, :func:`ds_registration.synthetic.refine_region`: 1→4 midpoint
+subdivision of the faces on the +x half, so the vertex density there is 4× and the surface is
+unchanged; its original vertices keep their indices, so the FAUST_r ground truth still applies). Each
+run keeps its full outputs (resumable) under ``<out>/faust_r`` and ``<out>/faust_r_anisotropic``
+(default ``results/anisotropic``: FAUST-derived, research-only, keep out of the repository); this
+prints the Princeton-protocol errors side by side. The remedies (area-weighted SHOT and marginals,
+internal remesh) are config values, so ``--config`` measures each.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import logging
 import sys
-import time
+from pathlib import Path
 
 import numpy as np
 
-from .datasets import FaustR, faust_r_test_pairs
-from .evaluation import GeodesicCache, geodesic_error
-from .registration import registration_deep_shells
-from .synthetic import refine_region
+from .bench_registration import BenchSettings, run_benchmark
 
 
-def run(pairs, config=None, data_root=None) -> list[dict]:
-    ds = FaustR(data_root)
-    geodesics = GeodesicCache()
+def run(pairs: int = 6, config=None, data_root=None, weights=None, out="results/anisotropic") -> list[dict]:
+    """Evaluate the first ``pairs`` fixed pairs plain and with refined sources; one row per pair done in both."""
+    runs = {}
+    for variant, dataset in (("plain", "faust_r"), ("refined", "faust_r_anisotropic")):
+        settings = BenchSettings(dataset=dataset, data_root=data_root, pairs=pairs, config=config, weights=weights,
+                                 out=str(Path(out) / dataset), command=f"bench_anisotropic run(pairs={pairs!r})")
+        runs[variant] = run_benchmark(settings)["pairs"]
     rows = []
-    for a, b in pairs:
-        va, fa = ds.shape(a)
-        vb, fb = ds.shape(b)
-        gta, gtb = ds.gt(a), ds.gt(b)
-        dense_v, dense_f = refine_region(va, fa, rounds=1)
-        row = {"pair": f"{a:03d}->{b:03d}", "source_vertices": len(va), "refined_source_vertices": len(dense_v)}
-        for name, source in (("plain", (va, fa)), ("refined", (dense_v, dense_f))):
-            t = time.perf_counter()
-            result = registration_deep_shells(source, (vb, fb), config=config)
-            row[f"{name}_seconds"] = time.perf_counter() - t
-            errors = geodesic_error(vb, fb, result.source_to_target[gta], gtb, geodesics=geodesics)
-            row[f"{name}_error_x100"] = float(100 * errors.mean())
-        rows.append(row)
-        print(json.dumps(row), flush=True)
+    for key in sorted(set(runs["plain"]) & set(runs["refined"])):
+        plain, refined = runs["plain"][key], runs["refined"][key]
+        rows.append({
+            "pair": f"{plain['source']:03d}->{plain['target']:03d}",
+            "source_vertices": plain["source_vertices"], "refined_source_vertices": refined["source_vertices"],
+            "plain_seconds": plain["seconds"], "refined_seconds": refined["seconds"],
+            "plain_error_x100": plain["mean_error_x100"], "refined_error_x100": refined["mean_error_x100"],
+            "refined_mips_median": refined["mips"]["median_finite"],
+        })
+        print(json.dumps(rows[-1]), flush=True)
     return rows
 
 
@@ -51,8 +53,14 @@ def main(argv=None) -> int:
     p.add_argument("--data-root")
     p.add_argument("--pairs", type=int, default=6, help="first N pairs of the fixed benchmark list")
     p.add_argument("--config")
+    p.add_argument("--weights")
+    p.add_argument("--out", default="results/anisotropic")
     args = p.parse_args(argv)
-    rows = run(faust_r_test_pairs(args.pairs), args.config, args.data_root)
+    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
+    rows = run(args.pairs, args.config, args.data_root, args.weights, args.out)
+    if not rows:
+        print("no pair finished in both runs", file=sys.stderr)
+        return 1
     plain = np.mean([r["plain_error_x100"] for r in rows])
     refined = np.mean([r["refined_error_x100"] for r in rows])
     print(f"\nmean error x100: plain {plain:.2f}, refined source {refined:.2f}, ratio {refined / plain:.2f} ({len(rows)} pairs)")

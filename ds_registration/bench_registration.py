@@ -1,23 +1,56 @@
-r"""Benchmark of :func:`ds_registration.registration.registration_deep_shells` on FAUST_r test pairs.
+r"""Evaluation of :func:`ds_registration.registration.registration_deep_shells` on benchmark datasets.
 
 ::
 
-    python -m ds_registration.bench_registration [--data-root DIR] [--pairs N|all] [--config YAML]
-                                                 [--weights PATH] [--out DIR] [--method deep_shells|xyz_nn]
+    ds-registration evaluate --dataset {faust_r,scape,faust_r_anisotropic,scape_anisotropic}
+                             [--pairs N|all] [--weights PATH|none] [--config YAML] [--adapt-steps K]
+                             [--data-root DIR] [--out DIR] [--method deep_shells|xyz_nn]
+    python -m ds_registration.bench_registration [--dataset NAME] [the same options]
+
+Datasets
+--------
+Each is an :class:`ds_registration.datasets.EvaluationDataset` (:func:`~ds_registration.datasets.evaluation_dataset`):
+``name``, ``shape(i)``, ``source_shape(i)``, ``gt(i)``, ``test_pairs(n)``, ``pair_kind(a, b)`` and, where
+the data has it, ``gt_sym(i)``.
+
+``faust_r``
+    FAUST_r test shapes 080-099; the 24 pairs of :func:`~ds_registration.datasets.faust_r_test_pairs`
+    (12 intra-, 12 inter-subject).
+``scape``
+    SCAPE remeshed by the project (:class:`~ds_registration.datasets.ScapeRemeshed`), test shapes
+    mesh052-071; the 24 pairs of :func:`~ds_registration.datasets.scape_test_pairs` (one actor: no kinds).
+``faust_r_anisotropic``, ``scape_anisotropic``
+    The same pairs with each *source* re-sampled unevenly (:func:`ds_registration.synthetic.refine_region`,
+    one round: the faces on the +x half split 1→4, e.g. 5000 → ~12,600 vertices, same surface). Original
+    vertices keep their indices, so the ground truth still applies; targets stay plain.
+
+``--pairs N`` takes the first ``N`` of the fixed list (continued by the remaining ordered pairs in
+lexicographic order past 24); ``--pairs all`` all 380 ordered pairs of the 20 test shapes.
 
 Protocol
 --------
-For each ordered pair :math:`(A, B)` of :func:`ds_registration.datasets.faust_r_test_pairs` (the first
-``N``; ``all`` = the 380 pairs of :func:`~ds_registration.datasets.faust_r_all_test_pairs`):
-``T = registration_deep_shells((V_A, F_A), (V_B, F_B), config, weights).source_to_target``, predicted
-:math:`p_k = T[\mathrm{gt}_A[k]]` and the Princeton error :math:`e_k = d_B(p_k, \mathrm{gt}_B[k]) /
-\sqrt{\mathrm{area}(B)}` (:func:`ds_registration.evaluation.geodesic_error`, heat-method geodesics
-cached on disk by :class:`~ds_registration.evaluation.GeodesicCache`). Reported per pair: the mean
-error × 100, the registration's seconds (total and per stage, from ``result.timings``) and its peak
-memory; and, for scale, the error of nearest neighbours in xyz after centring both shapes
-(about 22 on FAUST_r).
+For each ordered pair :math:`(A, B)`: ``T = registration_deep_shells(source_shape(A), shape(B), config,
+weights).source_to_target``, predicted :math:`p_k = T[\mathrm{gt}_A[k]]` and the Princeton error
+:math:`e_k = d_B(p_k, \mathrm{gt}_B[k]) / \sqrt{\mathrm{area}(B)}` (:func:`ds_registration.evaluation.geodesic_error`,
+heat-method geodesics cached on disk by :class:`~ds_registration.evaluation.GeodesicCache`). Reported per
+pair: the mean and median error × 100, the registration's seconds (total and per stage, from
+``result.timings``) and its peak memory; for scale, the error of nearest neighbours in xyz after centring
+both shapes (about 22 on FAUST_r); on FAUST_r also the error against the left-right mirrored ground truth
+(``.sym.vts``): when that is low and the plain error high, the map is a symmetry flip, not a wrong match.
 
-Before the pairs run, every shape is preprocessed once (:func:`ds_registration.preprocess.preprocess`,
+Conformal distortion: :func:`ds_registration.evaluation.mips_distortion` of each source triangle under
+the piecewise-linear map that sends source vertex :math:`i` to target vertex :math:`T[i]` (``mapped_vertices
+= V_B[T]``): 1 for a similarity, larger the more the triangle's shape is distorted, ``inf`` where the
+image triangle is degenerate (two or three corners on one target vertex, or collinear). Vertex-to-vertex
+maps collapse many triangles, most of all from a denser source (anisotropic datasets), so each pair
+records ``fraction_finite``, the median over the finite values (``median_finite``) and the fractions of
+*all* triangles with MIPS ≤ :data:`MIPS_THRESHOLDS`; the same for the NN-xyz map.
+
+``--config`` and ``--weights`` are passed to every registration; ``--adapt-steps K`` sets
+``adaptation.steps = K`` in the config (test-time adaptation). The effective config is recorded and
+hashed.
+
+Before the pairs run, every shape is preprocessed once in its role (:func:`ds_registration.preprocess.preprocess`,
 on-disk cache) and the geodesic matrix of every target is computed, so per-pair seconds measure the
 registration with cached preprocessing (the ``preprocess`` stage is then only the cache read).
 
@@ -35,19 +68,36 @@ the child's at ``exec`` (Python's subprocess forks or vforks first), so it reads
 own peak (measured: a ``python -c pass`` child of an 800 MB parent reports 790 MB, VmHWM 13 MB).
 Where ``/proc`` is missing, ``peak_mb`` falls back to the worker's ``getrusage(RUSAGE_SELF)``.
 
-Outputs (``--out``, default ``./results/registration``)
--------------------------------------------------------
-``results.json`` (per pair, summary, machine and command line), ``results.md`` (a markdown table),
-``cumulative.png`` (cumulative error curves), ``errors/*.npy`` (per-point errors, float32) and
-``logs/*.log`` (each worker's output). The run is resumable: pairs already in ``results.json`` under
-the same hash (config, weights file content, method and :func:`code_fingerprint` of the package
-sources) are skipped; a ``results.json`` of another hash is renamed ``results-<hash>.json`` and a new
-run starts (``--fresh`` forces that; ``--allow-code-change`` leaves the code out of the hash, and each
-pair still records its fingerprint). The summary covers the pairs of the current list. Each pair also
-records its error against the left-right mirrored ground truth (``.sym.vts``): when that is low and
-the plain error high, the map is a symmetry flip rather than a wrong match.
+Outputs (``--out``, default ``results/eval/<dataset>[-<weights file stem>]``)
+---------------------------------------------------------------------------
+``results.json``
+    Per pair (``pairs``, keyed ``"AAA-BBB"``), ``summary``, effective config, machine and command line.
+``pairs/<key>.json``
+    The same per-pair record, one file per pair.
+``results.md``
+    A markdown table and the summary line.
+``cumulative.png``, ``mips.png``
+    Cumulative curves of the geodesic error and of the MIPS distortion (method and NN xyz).
+``errors/<key>.npy``, ``errors/<key>.nn_xyz.npy``
+    Per-point errors (float32, one per ground-truth point).
+``mips/<key>.npy``, ``mips/<key>.nn_xyz.npy``
+    Per-source-triangle MIPS values (float32, ``inf`` for degenerate images).
+``logs/<key>.log``
+    Each worker's output.
 
-These outputs derive from FAUST (non-commercial research licence): keep them out of the repository.
+The summary reports the mean error × 100 over all points of all pairs (and its intra/inter split where
+the dataset has pair kinds), the median, the NN-xyz baseline, median seconds per pair, peak memory and the
+MIPS median (over the finite values of all triangles of all pairs) with the finite fraction. It covers the
+pairs of the current list.
+
+The run is resumable: pairs already in ``results.json`` under the same hash (dataset, config, weights
+file content, method and :func:`code_fingerprint` of the package sources) are skipped; a ``results.json``
+of another hash is renamed ``results-<hash>.json`` and a new run starts (``--fresh`` forces that;
+``--allow-code-change`` leaves the code out of the hash, and each pair still records its fingerprint).
+
+**Research data.** FAUST (non-commercial research licence) and SCAPE are research-only, and so is
+everything derived from them here (remeshed or refined shapes, maps, errors, figures): keep the outputs
+out of the repository and do not redistribute them.
 """
 
 from __future__ import annotations
@@ -72,14 +122,18 @@ from typing import Any
 import numpy as np
 
 from . import evaluation as ev
-from .datasets import FaustR, faust_r_all_test_pairs, faust_r_pair_kind, faust_r_test_pairs
+from .datasets import EVALUATION_DATASETS, EvaluationDataset, evaluation_dataset
 
 logger = logging.getLogger(__name__)
 
-__all__ = ["nearest_neighbour_xyz", "machine_info", "code_fingerprint", "config_hash", "run_benchmark", "main"]
+__all__ = [
+    "nearest_neighbour_xyz", "machine_info", "code_fingerprint", "config_hash", "mips_summary", "plot_mips",
+    "default_out", "BenchSettings", "add_arguments", "settings_from_args", "run_benchmark", "main",
+]
 
-BENCH_FORMAT = 1
+BENCH_FORMAT = 2  # 2: several datasets, MIPS distortion, per-pair JSON files
 METHODS = ("deep_shells", "xyz_nn")
+MIPS_THRESHOLDS = (1.1, 1.5, 2.0, 4.0)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -166,12 +220,6 @@ def _file_sha256(path: "str | os.PathLike") -> str:
     return h.hexdigest()
 
 
-def _load_config(config: "str | None"):
-    from .config import load_config
-
-    return load_config(config)
-
-
 def code_fingerprint() -> str:
     """SHA-256 (16 hex digits) of the package's ``*.py`` and ``*.yaml`` files, ``bench_*.py`` excepted.
 
@@ -186,10 +234,12 @@ def code_fingerprint() -> str:
     return h.hexdigest()[:16]
 
 
-def config_hash(config_dict: dict, weights: "str | None", method: str, code: "str | None" = None) -> str:
-    """SHA-256 (16 hex digits) of what changes the results: config, weights bytes, method, code, format."""
+def config_hash(config_dict: dict, weights: "str | None", method: str, code: "str | None" = None,
+                dataset: str = "faust_r") -> str:
+    """SHA-256 (16 hex digits) of what changes the results: dataset, config, weights bytes, method, code, format."""
     payload = {
         "bench_format": BENCH_FORMAT,
+        "dataset": dataset,
         "code": code,
         "method": method,
         "config": config_dict if method == "deep_shells" else None,
@@ -206,6 +256,58 @@ def _atomic_write_text(path: Path, text: str) -> None:
 
 def _pair_key(a: int, b: int) -> str:
     return f"{a:03d}-{b:03d}"
+
+
+def default_out(dataset: str, weights: "str | None" = None) -> str:
+    """``results/eval/<dataset>``, with ``-<weights file stem>`` appended when weights are given."""
+    return f"results/eval/{dataset}" + (f"-{Path(weights).stem}" if weights else "")
+
+
+def _finite_or_none(x: float) -> "float | None":
+    return float(x) if np.isfinite(x) else None
+
+
+def mips_summary(values: np.ndarray, thresholds=MIPS_THRESHOLDS) -> dict:
+    """Per-pair summary of per-triangle MIPS values (:func:`ds_registration.evaluation.mips_distortion`).
+
+    ``median_finite``: median over the finite values (``None`` when there are none); ``fraction_finite``
+    and ``fraction_le`` (one entry per threshold): fractions of *all* triangles, so degenerate (``inf``)
+    and NaN triangles count as above every threshold.
+    """
+    v = np.asarray(values, dtype=np.float64).ravel()
+    finite = v[np.isfinite(v)]
+    return {
+        "triangles": int(v.size),
+        "median_finite": float(np.median(finite)) if finite.size else None,
+        "fraction_finite": float(finite.size / v.size) if v.size else 0.0,
+        "fraction_le": {f"{t:g}": float(np.mean(v <= t)) if v.size else 0.0 for t in thresholds},
+    }
+
+
+def plot_mips(curves: "dict[str, list[np.ndarray]]", path: "str | os.PathLike", title: "str | None" = None) -> Path:
+    """Cumulative MIPS curves (fraction of triangles with MIPS ≤ x, x from 1 to 5) of several maps to a PNG."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    x = np.linspace(1.0, 5.0, 161)
+    fig = Figure(figsize=(5.5, 4.2), dpi=120)
+    FigureCanvasAgg(fig)
+    ax = fig.add_subplot(111)
+    for label, values in curves.items():
+        pooled = np.concatenate([np.asarray(v, dtype=np.float64).ravel() for v in values])
+        finite = pooled[np.isfinite(pooled)]
+        median = f"{np.median(finite):.2f}" if finite.size else "–"
+        ax.plot(x, ev.cumulative_curve(pooled, x), label=f"{label} (median {median}, {finite.size / pooled.size:.0%} finite)")
+    ax.set(xlim=(x[0], x[-1]), ylim=(0.0, 1.0), xlabel="MIPS conformal distortion (1 = conformal)",
+           ylabel="fraction of source triangles")
+    ax.grid(True, alpha=0.3)
+    ax.legend(loc="best", fontsize=8)
+    if title:
+        ax.set_title(title)
+    fig.tight_layout()
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, format="png")
+    return Path(path)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -229,13 +331,14 @@ def _worker(spec_path: str) -> int:
     spec = json.loads(Path(spec_path).read_text(encoding="utf-8"))
     code = code_fingerprint()  # of the code this process actually imports
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s: %(message)s")
-    ds = FaustR(spec["data_root"])
+    ds = evaluation_dataset(spec["dataset"], spec["data_root"])
     a, b = int(spec["source"]), int(spec["target"])
-    mesh_a, mesh_b = ds.shape(a), ds.shape(b)
+    mesh_a, mesh_b = ds.source_shape(a), ds.shape(b)
     if spec["method"] == "deep_shells":
+        from .config import load_config
         from .registration import registration_deep_shells
 
-        cfg = _load_config(spec["config"])
+        cfg = load_config(spec["config"])  # the effective config, as a mapping
         baseline_mb = _peak_rss_mb()
         t = time.perf_counter()
         result = registration_deep_shells(mesh_a, mesh_b, config=cfg, weights=spec["weights"])
@@ -310,30 +413,18 @@ def _run_pair_in_subprocess(spec: dict, work: Path, log_path: Path, timeout: flo
 # ----------------------------------------------------------------------------------------------
 @dataclasses.dataclass
 class BenchSettings:
+    dataset: str = "faust_r"
     data_root: "str | None" = None
     pairs: "int | str | None" = None  # None = the 24 fixed pairs, "all" = 380
     config: "str | None" = None
     weights: "str | None" = None
-    out: str = "results/registration"
+    adapt_steps: "int | None" = None  # sets adaptation.steps in the config
+    out: "str | None" = None  # None = default_out(dataset, weights)
     method: str = "deep_shells"
     timeout: float = 3600.0
     fresh: bool = False
     allow_code_change: bool = False
     command: str = ""
-
-
-def _select_pairs(pairs) -> list[tuple[int, int]]:
-    if pairs is None:
-        return faust_r_test_pairs()
-    if isinstance(pairs, str):
-        if pairs.lower() == "all":
-            return faust_r_all_test_pairs()
-        pairs = int(pairs)
-    if pairs <= 24:
-        return faust_r_test_pairs(limit=pairs)
-    # beyond the fixed 24: continue with the remaining ordered pairs in lexicographic order
-    rest = [p for p in faust_r_all_test_pairs() if p not in set(faust_r_test_pairs())]
-    return (faust_r_test_pairs() + rest)[:pairs]
 
 
 def _load_results(path: Path, chash: str, fresh: bool) -> dict | None:
@@ -352,17 +443,23 @@ def _load_results(path: Path, chash: str, fresh: bool) -> dict | None:
     return None
 
 
-def _summary(records: list[dict], errors: list[np.ndarray], nn_errors: list[np.ndarray]) -> dict:
+def _pooled_mips_median(values: list[np.ndarray]) -> "float | None":
+    pooled = np.concatenate(values) if values else np.empty(0)
+    finite = pooled[np.isfinite(pooled)]
+    return float(np.median(finite)) if finite.size else None
+
+
+def _summary(records: list[dict], errors: list[np.ndarray], nn_errors: list[np.ndarray],
+             mips: list[np.ndarray], nn_mips: list[np.ndarray]) -> dict:
     if not records:
         return {"pairs_done": 0}
     pooled = np.concatenate(errors)
     pooled_nn = np.concatenate(nn_errors)
     by_kind = {}
-    for kind in ("intra", "inter"):
-        sel = [e for r, e in zip(records, errors) if r["kind"] == kind]
-        if sel:
-            by_kind[kind] = float(100 * np.concatenate(sel).mean())
+    for kind in sorted({r["kind"] for r in records if r.get("kind")}, key=lambda k: (k != "intra", k)):
+        by_kind[kind] = float(100 * np.concatenate([e for r, e in zip(records, errors) if r.get("kind") == kind]).mean())
     stages = sorted({k for r in records for k in r["timings"]})
+    triangles = np.concatenate(mips)
     return {
         "pairs_done": len(records),
         "points": int(pooled.size),
@@ -371,12 +468,19 @@ def _summary(records: list[dict], errors: list[np.ndarray], nn_errors: list[np.n
         "mean_error_x100_by_kind": by_kind,
         "nn_xyz_mean_error_x100": float(100 * pooled_nn.mean()),
         "fraction_below_0.05": float(np.mean(pooled <= 0.05)),
+        "mips_median": _pooled_mips_median(mips),
+        "mips_fraction_finite": float(np.isfinite(triangles).mean()),
+        "nn_xyz_mips_median": _pooled_mips_median(nn_mips),
         "median_seconds": float(statistics.median(r["seconds"] for r in records)),
         "total_seconds": float(sum(r["seconds"] for r in records)),
         "median_stage_seconds": {s: float(statistics.median(r["timings"].get(s, 0.0) for r in records)) for s in stages},
         "max_peak_mb": float(max(r["peak_mb"] for r in records)),
         "median_peak_mb": float(statistics.median(r["peak_mb"] for r in records)),
     }
+
+
+def _fmt(x: "float | None", spec: str = ".2f") -> str:
+    return "–" if x is None else format(x, spec)
 
 
 def _markdown(results: dict, records: list[dict]) -> str:
@@ -386,24 +490,28 @@ def _markdown(results: dict, records: list[dict]) -> str:
     s = results["summary"]
     m = results["machine"]
     lines = [
-        f"# Registration benchmark: FAUST_r, method `{results['method']}`",
+        f"# Registration benchmark: {results['dataset']}, method `{results['method']}`",
         "",
-        f"config hash `{results['config_hash']}`, config `{results['config_path']}`, weights `{results['weights']}`  ",
+        f"config hash `{results['config_hash']}`, config `{results['config_path']}`, weights `{results['weights']}`, "
+        f"adaptation steps {results['config'].get('adaptation', {}).get('steps', '–')}  ",
         f"machine: {m.get('cpu_model')}, {m.get('usable_cores')} usable cores, torch {m.get('torch')}, numpy {m.get('numpy')}  ",
         f"command: `{results['command']}`",
         "",
-        "Error: Princeton geodesic error / sqrt(area) × 100 (mean over the 5000 GT points). "
+        "Error: Princeton geodesic error / sqrt(area) × 100 (mean over the ground-truth points). "
         "'vs mirrored GT': the same error against the left-right mirrored GT (`.sym.vts`): low = a symmetry flip. "
+        "MIPS: conformal distortion of the source triangles under the vertex map, median of the finite values "
+        "(finite %: image not degenerate). "
         "Seconds: the registration call with cached preprocessing. Peak: VmHWM (peak RSS) of the fresh worker process "
         "(interpreter and libraries included; `baseline_mb` in results.json is the part before the call).",
         "",
-        "| pair | kind | error ×100 | vs mirrored GT | NN-xyz ×100 | seconds | " + " | ".join(stages) + " | peak MB |",
-        "|---|---|---:|---:|---:|---:|" + "---:|" * len(stages) + "---:|",
+        "| pair | kind | error ×100 | vs mirrored GT | NN-xyz ×100 | MIPS | finite % | seconds | "
+        + " | ".join(stages) + " | peak MB |",
+        "|---|---|---:|---:|---:|---:|---:|---:|" + "---:|" * len(stages) + "---:|",
     ]
     for r in records:
-        sym = r.get("sym_gt_mean_error_x100")
-        cells = [f"{r['source']:03d}→{r['target']:03d}", r["kind"], f"{r['mean_error_x100']:.2f}",
-                 "–" if sym is None else f"{sym:.2f}", f"{r['nn_xyz_mean_error_x100']:.2f}", f"{r['seconds']:.1f}"]
+        cells = [f"{r['source']:03d}→{r['target']:03d}", r.get("kind") or "–", f"{r['mean_error_x100']:.2f}",
+                 _fmt(r.get("sym_gt_mean_error_x100")), f"{r['nn_xyz_mean_error_x100']:.2f}",
+                 _fmt(r["mips"]["median_finite"]), f"{100 * r['mips']['fraction_finite']:.0f}", f"{r['seconds']:.1f}"]
         cells += [f"{r['timings'][st]:.2f}" if st in r["timings"] else "–" for st in stages]
         cells += [f"{r['peak_mb']:.0f}"]
         lines.append("| " + " | ".join(cells) + " |")
@@ -411,38 +519,93 @@ def _markdown(results: dict, records: list[dict]) -> str:
         kinds = ", ".join(f"{k} {v:.2f}" for k, v in s["mean_error_x100_by_kind"].items())
         lines += [
             "",
-            f"**{s['pairs_done']} pairs**: mean error ×100 **{s['mean_error_x100']:.2f}** ({kinds}); "
-            f"NN-xyz baseline {s['nn_xyz_mean_error_x100']:.2f}; median seconds {s['median_seconds']:.1f}; "
-            f"max peak {s['max_peak_mb']:.0f} MB.",
+            f"**{s['pairs_done']} pairs**: mean error ×100 **{s['mean_error_x100']:.2f}**"
+            + (f" ({kinds})" if kinds else "") + f", median {s['median_error_x100']:.2f}; "
+            f"NN-xyz baseline {s['nn_xyz_mean_error_x100']:.2f}; MIPS median {_fmt(s['mips_median'])} "
+            f"({100 * s['mips_fraction_finite']:.0f} % finite; NN-xyz {_fmt(s['nn_xyz_mips_median'])}); "
+            f"median seconds {s['median_seconds']:.1f}; max peak {s['max_peak_mb']:.0f} MB.",
         ]
     if results.get("failed"):
         lines += ["", "Failed pairs: " + ", ".join(sorted(results["failed"]))]
     return "\n".join(lines) + "\n"
 
 
+def _score_pair(ds: EvaluationDataset, a: int, b: int, run: dict, geodesics: "ev.GeodesicCache", out: Path) -> dict:
+    """Errors and MIPS of one registered pair: writes ``errors/``, ``mips/`` and returns the pair's record."""
+    key = _pair_key(a, b)
+    (va, fa), (vb, fb) = ds.source_shape(a), ds.shape(b)
+    gta, gtb = ds.gt(a), ds.gt(b)
+    s2t, nn = run["source_to_target"], nearest_neighbour_xyz(va, vb)
+    errors = ev.geodesic_error(vb, fb, s2t[gta], gtb, geodesics=geodesics)
+    nn_errors = ev.geodesic_error(vb, fb, nn[gta], gtb, geodesics=geodesics)
+    sym = None
+    if ds.has_gt_sym:
+        try:  # error against the mirrored ground truth: low when the map is a left-right flip
+            sym = float(100 * ev.geodesic_error(vb, fb, s2t[gta], ds.gt_sym(b), geodesics=geodesics).mean())
+        except (OSError, ValueError):
+            pass
+    mips = ev.mips_distortion(va, fa, vb[s2t])
+    nn_mips = ev.mips_distortion(va, fa, vb[nn])
+    for folder, values in (("errors", (errors, nn_errors)), ("mips", (mips, nn_mips))):
+        (out / folder).mkdir(exist_ok=True)
+        np.save(out / folder / f"{key}.npy", values[0].astype(np.float32))
+        np.save(out / folder / f"{key}.nn_xyz.npy", values[1].astype(np.float32))
+    return {
+        "source": a, "target": b, "dataset": ds.name, "kind": ds.pair_kind(a, b),
+        "source_vertices": int(len(va)), "target_vertices": int(len(vb)),
+        "mean_error_x100": float(100 * errors.mean()),
+        "median_error_x100": float(100 * np.median(errors)),
+        "nn_xyz_mean_error_x100": float(100 * nn_errors.mean()),
+        "sym_gt_mean_error_x100": sym,
+        "mips": mips_summary(mips),
+        "nn_xyz_mips": mips_summary(nn_mips),
+        "seconds": run["seconds"], "timings": run["timings"], "process_seconds": run["process_seconds"],
+        "peak_mb": run["peak_mb"], "baseline_mb": run["baseline_mb"], "rusage_maxrss_mb": run["rusage_maxrss_mb"],
+        "finished": datetime.now(timezone.utc).isoformat(timespec="seconds"),
+        "code_fingerprint": run["code_fingerprint"],
+    }
+
+
+def _effective_config(settings: BenchSettings):
+    from .config import load_config
+
+    cfg = load_config(settings.config)
+    if settings.adapt_steps is not None:
+        cfg = cfg.replace(adaptation={"steps": int(settings.adapt_steps)})
+    return cfg
+
+
+def _weights_path(weights: "str | None") -> "str | None":
+    if weights is None or str(weights).strip().lower() in ("", "none"):
+        return None
+    path = Path(weights).expanduser().resolve()
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: weights file not found")
+    return str(path)
+
+
 def run_benchmark(settings: BenchSettings) -> dict:
-    """Run (or resume) the benchmark; returns the results dict also written to ``results.json``."""
+    """Run (or resume) the evaluation; returns the results dict also written to ``results.json``."""
     from tqdm.auto import tqdm
+
+    from .config import config_to_dict
 
     if settings.method not in METHODS:
         raise ValueError(f"method must be one of {METHODS}, got {settings.method!r}")
-    ds = FaustR(settings.data_root)
-    from .config import config_to_dict
-
-    cfg = _load_config(settings.config)
+    ds = evaluation_dataset(settings.dataset, settings.data_root)
+    pairs = ds.test_pairs(settings.pairs)
+    data_folder = ds.root  # opens the collection: a missing data folder fails here
+    cfg = _effective_config(settings)
     cfg_dict = config_to_dict(cfg)
-    weights = str(Path(settings.weights).resolve()) if settings.weights else None
-    if weights and not Path(weights).is_file():
-        raise FileNotFoundError(f"{weights}: weights file not found")
+    weights = _weights_path(settings.weights)
     code = code_fingerprint()
-    chash = config_hash(cfg_dict, weights, settings.method, None if settings.allow_code_change else code)
-    out = Path(settings.out)
+    chash = config_hash(cfg_dict, weights, settings.method, None if settings.allow_code_change else code, ds.name)
+    out = Path(settings.out or default_out(ds.name, weights))
     out.mkdir(parents=True, exist_ok=True)
     results_path = out / "results.json"
-    pairs = _select_pairs(settings.pairs)
 
     results = _load_results(results_path, chash, settings.fresh) or {
-        "bench_format": BENCH_FORMAT, "config_hash": chash, "method": settings.method, "dataset": "FAUST_r",
+        "bench_format": BENCH_FORMAT, "config_hash": chash, "method": settings.method, "dataset": ds.name,
         "config_path": settings.config, "config": cfg_dict, "weights": weights, "pairs": {}, "failed": {}, "runs": [],
     }
     machine = machine_info()
@@ -456,7 +619,8 @@ def run_benchmark(settings: BenchSettings) -> dict:
     stale = sorted(k for k, r in results["pairs"].items() if r.get("code_fingerprint") != code)
     if stale:
         logger.warning("%d pairs were computed with other code (--allow-code-change): %s", len(stale), ", ".join(stale))
-    logger.info("%d pairs, %d already done (config %s), %d to run", len(pairs), len(pairs) - len(todo), chash, len(todo))
+    logger.info("%s: %d pairs, %d already done (config %s), %d to run", ds.name, len(pairs), len(pairs) - len(todo),
+                chash, len(todo))
 
     if todo and settings.method == "deep_shells":
         if not cfg.cache.enabled:
@@ -464,16 +628,17 @@ def run_benchmark(settings: BenchSettings) -> dict:
         else:
             from .preprocess import preprocess
 
-            shapes = sorted({i for p in todo for i in p})
-            for i in tqdm(shapes, desc="preprocess (warm cache)", unit="shape"):
-                preprocess(ds.shape(i), cfg)
+            meshes = [(ds.source_shape, i) for i in sorted({a for a, _ in todo})]
+            meshes += [(ds.shape, i) for i in sorted({b for _, b in todo})]
+            for get, i in tqdm(meshes, desc="preprocess (warm cache)", unit="shape"):
+                preprocess(get(i), cfg)
     geodesics = ev.GeodesicCache()
     for i in tqdm(sorted({b for _, b in todo}), desc="geodesic matrices", unit="shape"):
         geodesics.matrix(*ds.shape(i))
 
     work = Path(tempfile.mkdtemp(prefix="work-", dir=out))
-    spec = {"data_root": str(ds.root), "config": str(Path(settings.config).resolve()) if settings.config else None,
-            "weights": weights, "method": settings.method}
+    spec = {"dataset": ds.name, "data_root": str(data_folder), "config": cfg_dict, "weights": weights,
+            "method": settings.method}
     try:
         for a, b in tqdm(todo, desc="pairs", unit="pair"):
             key = _pair_key(a, b)
@@ -485,68 +650,89 @@ def run_benchmark(settings: BenchSettings) -> dict:
                 logger.error("pair %s failed (rc %s%s); see %s", key, run["returncode"], ", timed out" if run["timed_out"] else "", log_path)
                 _atomic_write_text(results_path, json.dumps(results, indent=1))
                 continue
-            (va, fa), (vb, fb) = ds.shape(a), ds.shape(b)
-            gta, gtb = ds.gt(a), ds.gt(b)
-            errors = ev.geodesic_error(vb, fb, run["source_to_target"][gta], gtb, geodesics=geodesics)
-            nn_errors = ev.geodesic_error(vb, fb, nearest_neighbour_xyz(va, vb)[gta], gtb, geodesics=geodesics)
-            try:  # error against the mirrored ground truth: low when the map is a left-right flip
-                sym = float(100 * ev.geodesic_error(vb, fb, run["source_to_target"][gta], ds.gt_sym(b), geodesics=geodesics).mean())
-            except (OSError, ValueError):
-                sym = None
-            (out / "errors").mkdir(exist_ok=True)
-            np.save(out / "errors" / f"{key}.npy", errors.astype(np.float32))
-            np.save(out / "errors" / f"{key}.nn_xyz.npy", nn_errors.astype(np.float32))
+            record = dict(_score_pair(ds, a, b, run, geodesics, out), cpu_model=machine.get("cpu_model"))
             results["failed"].pop(key, None)
-            results["pairs"][key] = {
-                "source": a, "target": b, "kind": faust_r_pair_kind(a, b),
-                "mean_error_x100": float(100 * errors.mean()),
-                "median_error_x100": float(100 * np.median(errors)),
-                "nn_xyz_mean_error_x100": float(100 * nn_errors.mean()),
-                "sym_gt_mean_error_x100": sym,
-                "seconds": run["seconds"], "timings": run["timings"], "process_seconds": run["process_seconds"],
-                "peak_mb": run["peak_mb"], "baseline_mb": run["baseline_mb"], "rusage_maxrss_mb": run["rusage_maxrss_mb"],
-                "finished": datetime.now(timezone.utc).isoformat(timespec="seconds"),
-                "cpu_model": machine.get("cpu_model"), "code_fingerprint": run["code_fingerprint"],
-            }
+            results["pairs"][key] = record
+            _atomic_write_text(out / "pairs" / f"{key}.json", json.dumps(record, indent=1))
             if run["code_fingerprint"] != code:
                 logger.warning("pair %s ran with code %s, not %s: the package changed during this run", key,
                                run["code_fingerprint"], code)
-            logger.info("pair %s: error x100 %.2f (NN-xyz %.2f), %.1f s, peak %.0f MB", key,
-                        100 * errors.mean(), 100 * nn_errors.mean(), run["seconds"], run["peak_mb"])
+            logger.info("pair %s: error x100 %.2f (NN-xyz %.2f), MIPS median %s, %.1f s, peak %.0f MB", key,
+                        record["mean_error_x100"], record["nn_xyz_mean_error_x100"], _fmt(record["mips"]["median_finite"]),
+                        run["seconds"], run["peak_mb"])
             _atomic_write_text(results_path, json.dumps(results, indent=1))
     finally:
         for p in work.glob("*"):
             p.unlink(missing_ok=True)
         work.rmdir()
 
-    done = [p for p in pairs if _pair_key(*p) in results["pairs"]]
-    records = [results["pairs"][_pair_key(*p)] for p in done]
-    errs = [np.load(out / "errors" / f"{_pair_key(*p)}.npy").astype(np.float64) for p in done]
-    nn = [np.load(out / "errors" / f"{_pair_key(*p)}.nn_xyz.npy").astype(np.float64) for p in done]
-    results["summary"] = _summary(records, errs, nn)
+    done = [_pair_key(*p) for p in pairs if _pair_key(*p) in results["pairs"]]
+    records = [results["pairs"][k] for k in done]
+    arrays = {name: [np.load(out / folder / f"{k}{suffix}.npy").astype(np.float64) for k in done]
+              for name, folder, suffix in (("errors", "errors", ""), ("nn", "errors", ".nn_xyz"),
+                                           ("mips", "mips", ""), ("nn_mips", "mips", ".nn_xyz"))}
+    results["summary"] = _summary(records, arrays["errors"], arrays["nn"], arrays["mips"], arrays["nn_mips"])
+    results["out"] = str(out)
     _atomic_write_text(results_path, json.dumps(results, indent=1))
     _atomic_write_text(out / "results.md", _markdown(results, records))
     if records:
         label = "Deep Shells" if settings.method == "deep_shells" else settings.method
-        ev.plot_curves({label: errs, "NN xyz (centred)": nn}, out / "cumulative.png",
-                       title=f"FAUST_r, {len(records)} pairs")
+        title = f"{ds.name}, {len(records)} pairs"
+        ev.plot_curves({label: arrays["errors"], "NN xyz (centred)": arrays["nn"]}, out / "cumulative.png", title=title)
+        plot_mips({label: arrays["mips"], "NN xyz (centred)": arrays["nn_mips"]}, out / "mips.png", title=title)
     return results
+
+
+def _pairs_arg(value: str) -> "int | str":
+    if value.strip().lower() == "all":
+        return "all"
+    try:
+        n = int(value)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number of pairs or 'all', got {value!r}") from None
+    if n < 1:
+        raise argparse.ArgumentTypeError(f"the number of pairs must be >= 1, got {n}")
+    return n
+
+
+def add_arguments(p: argparse.ArgumentParser, dataset_required: bool = False) -> argparse.ArgumentParser:
+    """The evaluation options, shared by ``ds-registration evaluate`` and ``python -m ...bench_registration``."""
+    p.add_argument("--dataset", choices=EVALUATION_DATASETS, required=dataset_required,
+                   default=None if dataset_required else "faust_r",
+                   help="evaluation dataset" + ("" if dataset_required else " (default faust_r)"))
+    p.add_argument("--pairs", type=_pairs_arg, default=None, metavar="N|all",
+                   help="first N pairs of the dataset's fixed list (default: its 24), or 'all' (380)")
+    p.add_argument("--weights", metavar="PATH|none", help="trained feature weights, or 'none' (default: untrained features)")
+    p.add_argument("--config", metavar="YAML", help="YAML configuration (default: the package defaults)")
+    p.add_argument("--adapt-steps", type=int, metavar="K", help="set adaptation.steps = K (test-time adaptation)")
+    p.add_argument("--data-root", metavar="DIR", help="folder holding FAUST_r/ and SCAPE_original/ "
+                                       "(default: $DS_REGISTRATION_DATA or ../shared/data)")
+    p.add_argument("--out", metavar="DIR", help="output folder (default: results/eval/<dataset>[-<weights stem>])")
+    p.add_argument("--method", choices=METHODS, default="deep_shells",
+                   help="deep_shells, or xyz_nn: the stand-in baseline map (checks the harness quickly)")
+    p.add_argument("--timeout", type=float, default=3600.0, metavar="S", help="seconds allowed per pair (default 3600)")
+    p.add_argument("--fresh", action="store_true", help="ignore an existing results.json (it is kept as a backup)")
+    p.add_argument("--allow-code-change", action="store_true",
+                   help="resume even if the package code changed (each pair records its code fingerprint)")
+    return p
+
+
+def settings_from_args(args: argparse.Namespace, command: str) -> BenchSettings:
+    """:class:`BenchSettings` from the options of :func:`add_arguments`."""
+    if args.adapt_steps is not None and args.adapt_steps < 0:
+        raise ValueError(f"--adapt-steps must be >= 0, got {args.adapt_steps}")
+    return BenchSettings(
+        dataset=args.dataset, data_root=args.data_root, pairs=args.pairs, config=args.config, weights=args.weights,
+        adapt_steps=args.adapt_steps, out=args.out, method=args.method, timeout=args.timeout, fresh=args.fresh,
+        allow_code_change=args.allow_code_change, command=command,
+    )
 
 
 def _parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="python -m ds_registration.bench_registration",
-                                description="Deep Shells registration benchmark on FAUST_r (Princeton protocol).")
-    p.add_argument("--data-root", help="folder holding FAUST_r/ (default: $DS_REGISTRATION_DATA or ../shared/data)")
-    p.add_argument("--pairs", default=None, help="first N pairs of the fixed list (default: all 24), or 'all' (380)")
-    p.add_argument("--config", help="YAML configuration (default: the package defaults)")
-    p.add_argument("--weights", help="trained feature weights (default: untrained features)")
-    p.add_argument("--out", default="results/registration", help="output folder (default: ./results/registration)")
-    p.add_argument("--method", choices=METHODS, default="deep_shells",
-                   help="deep_shells, or xyz_nn: the stand-in baseline map (checks the harness quickly)")
-    p.add_argument("--timeout", type=float, default=3600.0, help="seconds allowed per pair (default 3600)")
-    p.add_argument("--fresh", action="store_true", help="ignore an existing results.json (it is kept as a backup)")
-    p.add_argument("--allow-code-change", action="store_true",
-                   help="resume even if the package code changed (each pair records its code fingerprint)")
+                                description="Deep Shells registration benchmark (Princeton protocol, MIPS distortion); "
+                                            "the same as `ds-registration evaluate`.")
+    add_arguments(p)
     p.add_argument("--worker", help=argparse.SUPPRESS)
     return p
 
@@ -557,13 +743,9 @@ def main(argv: "list[str] | None" = None) -> int:
         return _worker(args.worker)
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     argv_used = sys.argv[1:] if argv is None else argv
-    settings = BenchSettings(
-        data_root=args.data_root, pairs=args.pairs, config=args.config, weights=args.weights, out=args.out,
-        method=args.method, timeout=args.timeout, fresh=args.fresh, allow_code_change=args.allow_code_change,
-        command=shlex.join(["python", "-m", "ds_registration.bench_registration", *argv_used]),
-    )
+    settings = settings_from_args(args, shlex.join(["python", "-m", "ds_registration.bench_registration", *argv_used]))
     results = run_benchmark(settings)
-    print((Path(settings.out) / "results.md").read_text(encoding="utf-8"))
+    print((Path(results["out"]) / "results.md").read_text(encoding="utf-8"))
     return 1 if results.get("failed") else 0
 
 

@@ -1,4 +1,4 @@
-"""``ds-registration`` — the command line: demo, preprocess, register, bench.
+"""``ds-registration`` — the command line: demo, preprocess, register, train, evaluate, bench.
 
 Every command exits non-zero with a one-line message naming the problem on bad input; outputs are
 written to a temporary folder and moved into place only when complete.
@@ -127,6 +127,46 @@ def _cmd_train(args) -> int:
     return 0
 
 
+def _cmd_evaluate(args) -> int:
+    import shlex
+
+    from . import bench_registration as bench
+
+    argv = ["ds-registration", "evaluate", "--dataset", args.dataset]
+    for flag, value in (("--pairs", args.pairs), ("--weights", args.weights), ("--config", args.config),
+                        ("--adapt-steps", args.adapt_steps), ("--data-root", args.data_root), ("--out", args.out)):
+        argv += [] if value is None else [flag, str(value)]
+    argv += [] if args.method == "deep_shells" else ["--method", args.method]
+    results = bench.run_benchmark(bench.settings_from_args(args, command=shlex.join(argv)))
+    s = results["summary"]
+    if s.get("pairs_done"):
+        kinds = "".join(f", {k} {v:.2f}" for k, v in s["mean_error_x100_by_kind"].items())
+        mips = "–" if s["mips_median"] is None else f"{s['mips_median']:.3f}"
+        _stage(f"{results['dataset']}: {s['pairs_done']} pairs, mean error x100 {s['mean_error_x100']:.2f}{kinds}, "
+               f"MIPS median {mips}, median {s['median_seconds']:.1f} s/pair")
+    _stage(f"wrote {results['out']}/results.json, results.md, cumulative.png, mips.png, pairs/")
+    if results.get("failed"):
+        _stage("failed pairs: " + ", ".join(sorted(results["failed"])))
+        return 1
+    return 0
+
+
+def _cmd_pipeline(args) -> int:
+    if args.action == "record":
+        from ros_free_nodes.recording import write_walk_recording
+
+        out = write_walk_recording(args.target, args.frames, seed=args.seed, target_points=args.points)
+        _stage(f"wrote {out}: {args.frames} frames (frames/, ground_truth/), walk.bag (ROS 1), walk_mcap/ (ROS 2 MCAP)")
+        return 0
+    from ros_free_nodes import run_graph_file
+
+    report = run_graph_file(args.target, args.output, fresh=args.fresh)
+    resumed = f", {len(report.resumed_frames)} kept from earlier runs" if report.resumed_frames else ""
+    skipped = f", {len(report.skipped)} frames skipped after errors" if report.skipped else ""
+    _stage(f"run {report.run_id} finished in {report.seconds:.1f} s{resumed}{skipped}; outputs in {report.output_dir}")
+    return 1 if report.skipped else 0
+
+
 def _cmd_bench(args) -> int:
     from . import bench
 
@@ -167,6 +207,22 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--steps", type=int)
     p.set_defaults(func=_cmd_train)
 
+    from .bench_registration import add_arguments as add_evaluate_arguments
+
+    p = sub.add_parser("evaluate", help="evaluate the registration on a dataset's test pairs (geodesic error, MIPS)")
+    add_evaluate_arguments(p, dataset_required=True)
+    p.set_defaults(func=_cmd_evaluate)
+
+    p = sub.add_parser("pipeline", help="ROS-free node graphs: run CONFIG.yaml | record OUT (generated walk recording)")
+    p.add_argument("action", choices=["run", "record"])
+    p.add_argument("target", help="run: the graph file (configs/pipeline_*.yaml); record: the folder to create")
+    p.add_argument("-o", "--output", help="run: run folder (default: the graph's 'output')")
+    p.add_argument("--fresh", action="store_true", help="run: refuse a non-empty run folder instead of resuming")
+    p.add_argument("--frames", type=int, default=30, help="record: number of frames (default 30)")
+    p.add_argument("--points", type=int, default=40_000, help="record: points per frame (default 40000)")
+    p.add_argument("--seed", type=int, default=0, help="record: seed")
+    p.set_defaults(func=_cmd_pipeline)
+
     p = sub.add_parser("bench", help="benchmarks: preprocess | registration")
     p.add_argument("what", choices=["preprocess", "registration"])
     p.add_argument("rest", nargs=argparse.REMAINDER)
@@ -190,6 +246,11 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("ds-registration: interrupted", file=sys.stderr)
         return 130
+    except RuntimeError as exc:
+        if type(exc).__name__ != "PipelineError":  # a node failed: the message names it and the frame
+            raise
+        print(f"ds-registration: error: {exc} (traceback in the log above)", file=sys.stderr)
+        return 1
 
 
 if __name__ == "__main__":

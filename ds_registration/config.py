@@ -179,14 +179,15 @@ class TrackingConfig:
     reinit_every: int = 0  # also register from scratch every N frames (0: only when quality drops)
     min_fitness: float = 0.8  # below this fraction of template vertices near the scan, re-initialise
     max_residual: float = 0.02  # above this median residual / sqrt(scan area), re-initialise
-    max_cycle_error: float = 0.03  # above this median template->scan->template error / sqrt(area), re-initialise
+    max_cycle_error: float = 0.05  # above this mean template->scan->template error / sqrt(area), re-initialise
+    max_stretched_edges: float = 0.03  # above this fraction of template edges stretched > 2x, re-initialise
 
     def validate(self):
         if self.reinit_every < 0:
             raise ConfigError(f"tracking.reinit_every must be >= 0, got {self.reinit_every}")
         if not 0 <= self.min_fitness <= 1:
             raise ConfigError(f"tracking.min_fitness must be in [0, 1], got {self.min_fitness}")
-        _positive(self, "max_residual", "max_cycle_error")
+        _positive(self, "max_residual", "max_cycle_error", "max_stretched_edges")
 
 
 @dataclasses.dataclass(frozen=True)

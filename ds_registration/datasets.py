@@ -5,6 +5,12 @@ r"""Benchmark shape collections: where the data lives and how its ground truth i
 **not** shipped with the package (the MPI-FAUST licence forbids redistribution): it is looked up at
 run time by :func:`data_root`, and code that needs it should test :func:`faust_r_available` first.
 
+The evaluation command (``ds-registration evaluate``, :mod:`ds_registration.bench_registration`) sees
+them through :class:`EvaluationDataset` (:func:`evaluation_dataset`): ``faust_r``, ``scape`` and the
+``*_anisotropic`` variants whose pair sources are unevenly re-sampled; each has a documented fixed list
+of 24 test pairs (:func:`faust_r_test_pairs`, :func:`scape_test_pairs`). Everything derived from this
+data (remeshed shapes, maps, errors, figures) is research-only: keep it out of the repository.
+
 Layout expected under ``<root>/FAUST_r`` (as in ``shared/data/FAUST_r/SOURCE.md``)::
 
     off/tr_reg_XXX.off       ASCII OFF, 4996-5004 vertices, XXX = 000..099
@@ -48,6 +54,13 @@ __all__ = [
     "ScapeRemeshed",
     "SCAPE_TRAIN_IDS",
     "SCAPE_TEST_IDS",
+    "scape_test_pairs",
+    "scape_all_test_pairs",
+    "EvaluationDataset",
+    "FaustREvaluation",
+    "ScapeEvaluation",
+    "EVALUATION_DATASETS",
+    "evaluation_dataset",
 ]
 
 DATA_ENV = "DS_REGISTRATION_DATA"
@@ -148,16 +161,24 @@ def faust_r_test_pairs(limit: int | None = None) -> list[tuple[int, int]]:
     pairs: list[tuple[int, int]] = []
     for p in range(6):
         pairs += [(80 + p, 84 + p), (90 + p, 94 + p), (80 + p, 99 - p), (90 + p, 89 - p)]
-    if limit is not None:
-        if limit < 0:
-            raise ValueError(f"limit must be >= 0, got {limit}")
-        pairs = pairs[:limit]
-    return pairs
+    return _first(pairs, limit)
 
 
 def faust_r_all_test_pairs() -> list[tuple[int, int]]:
     """All 20 × 19 = 380 ordered pairs ``(i, j)``, ``i != j``, of test shapes, in lexicographic order."""
-    return [(i, j) for i in FAUST_R_TEST_IDS for j in FAUST_R_TEST_IDS if i != j]
+    return _ordered_pairs(FAUST_R_TEST_IDS)
+
+
+def _first(pairs: list[tuple[int, int]], limit: int | None) -> list[tuple[int, int]]:
+    if limit is None:
+        return pairs
+    if limit < 0:
+        raise ValueError(f"limit must be >= 0, got {limit}")
+    return pairs[:limit]
+
+
+def _ordered_pairs(ids) -> list[tuple[int, int]]:
+    return [(i, j) for i in ids for j in ids if i != j]
 
 
 class FaustR:
@@ -246,6 +267,36 @@ SCAPE_TRAIN_IDS: tuple[int, ...] = tuple(range(0, 51))
 SCAPE_TEST_IDS: tuple[int, ...] = tuple(range(52, 72))
 
 
+def scape_test_pairs(limit: int | None = None) -> list[tuple[int, int]]:
+    r"""The fixed SCAPE list: 24 ordered (source, target) pairs of the test shapes mesh052–071.
+
+    With :math:`s_j = 52 + j` (:math:`j = 0 \dots 19`, the 20 test shapes in order), the list is
+
+    ====================================  ======================================================
+    :math:`(s_j,\ s_{(j + 7) \bmod 20})`   :math:`j = 0 \dots 19`: 20 pairs, one cycle through all
+    :math:`(s_j,\ s_{j + 10})`             :math:`j = 0 \dots 3`: 4 pairs, mesh052→062 … 055→065
+    ====================================  ======================================================
+
+    so every test shape is the source of one or two pairs and the target of one or two (each exactly
+    once within the first 20), no pair repeats and none is the reverse of another (offsets 7 and 10,
+    never 13). SCAPE shows one actor, so there is no intra/inter-subject split. Deterministic by
+    construction; the full protocol uses all 380 ordered pairs (:func:`scape_all_test_pairs`).
+
+    Parameters
+    ----------
+    limit : int, optional
+        Keep the first ``limit`` pairs.
+    """
+    ids = SCAPE_TEST_IDS
+    pairs = [(ids[j], ids[(j + 7) % 20]) for j in range(20)] + [(ids[j], ids[j + 10]) for j in range(4)]
+    return _first(pairs, limit)
+
+
+def scape_all_test_pairs() -> list[tuple[int, int]]:
+    """All 20 × 19 = 380 ordered pairs ``(i, j)``, ``i != j``, of SCAPE test shapes, in lexicographic order."""
+    return _ordered_pairs(SCAPE_TEST_IDS)
+
+
 class ScapeRemeshed:
     """SCAPE (71 poses, 12,500 vertices, one template) remeshed by this project to ~5k vertices per shape.
 
@@ -260,6 +311,8 @@ class ScapeRemeshed:
 
     train_ids = SCAPE_TRAIN_IDS
     test_ids = SCAPE_TEST_IDS
+    test_pairs = staticmethod(scape_test_pairs)
+    all_test_pairs = staticmethod(scape_all_test_pairs)
 
     def __init__(self, root: "str | os.PathLike | None" = None, cache_dir: "str | os.PathLike | None" = None,
                  target_vertices: int = 5000, n_gt: int = 5000):
@@ -316,3 +369,152 @@ class ScapeRemeshed:
     def gt(self, i: int) -> np.ndarray:
         """(n_gt,) int64: the remeshed vertex of shape ``i`` at each template point."""
         return np.asarray(self._remeshed(int(i))[2][self.template_ids], dtype=np.int64)
+
+
+# ----------------------------------------------------------------------------------------------
+# evaluation datasets: what the benchmark (ds-registration evaluate) needs of a collection
+# ----------------------------------------------------------------------------------------------
+class EvaluationDataset:
+    r"""Base of the evaluation datasets: the protocol :mod:`ds_registration.bench_registration` uses.
+
+    ``name``
+        The dataset's name (``faust_r``, ``scape``, ``faust_r_anisotropic``, ``scape_anisotropic``).
+    ``shape(i) -> (V, F)``
+        Shape ``i`` as a target (the plain shape).
+    ``source_shape(i) -> (V, F)``
+        Shape ``i`` as a source: the plain shape, or for the ``*_anisotropic`` variants
+        ``refine_region(V, F, rounds=1)`` (:func:`ds_registration.synthetic.refine_region`: the faces on
+        the +x half subdivided 1→4, same surface, ~2.5× the vertices). Original vertices keep their
+        indices, so :meth:`gt` holds for both.
+    ``gt(i)``
+        (K,) int64: the vertex of shape ``i`` at each template point, so a pair's ground truth is
+        ``source[gt(a)[k]] <-> target[gt(b)[k]]``.
+    ``test_pairs(n=None)``
+        ``None``: the dataset's fixed subset of 24 ordered test pairs; an int ``n``: the first ``n`` of
+        that list, continued past it by the remaining ordered pairs in lexicographic order; ``"all"``:
+        every ordered pair of distinct test shapes (380 for both collections).
+    ``pair_kind(a, b)``
+        ``"intra"`` / ``"inter"`` subject where that means something (FAUST_r), else ``None``.
+    ``gt_sym(i)`` (optional: ``has_gt_sym``)
+        Like :meth:`gt` at the left-right mirrored template point.
+
+    Construction is cheap and never reads data: the underlying collection is opened on first use
+    (:attr:`base`; a missing data folder then raises :class:`FileNotFoundError`), and refined sources
+    are built on first request and kept in memory.
+    """
+
+    base_name: str = ""
+    test_ids: tuple[int, ...] = ()
+    has_gt_sym: bool = False
+
+    def __init__(self, root: "str | os.PathLike | None" = None, anisotropic: bool = False):
+        self._root = root
+        self.anisotropic = bool(anisotropic)
+        self.name = self.base_name + ("_anisotropic" if self.anisotropic else "")
+        self._sources: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+
+    def __repr__(self) -> str:
+        return f"{type(self).__name__}(root={self._root!r}, anisotropic={self.anisotropic})"
+
+    def _open(self):
+        raise NotImplementedError
+
+    @functools.cached_property
+    def base(self):
+        """The underlying :class:`FaustR` / :class:`ScapeRemeshed` (opened on first use)."""
+        return self._open()
+
+    @property
+    def root(self) -> Path:
+        """The collection's folder (what the constructor accepts back as ``root``)."""
+        return Path(self.base.root)
+
+    def shape(self, i: int) -> tuple[np.ndarray, np.ndarray]:
+        return self.base.shape(int(i))
+
+    def source_shape(self, i: int) -> tuple[np.ndarray, np.ndarray]:
+        if not self.anisotropic:
+            return self.shape(i)
+        if int(i) not in self._sources:
+            from .synthetic import refine_region
+
+            v, f = refine_region(*self.shape(i), rounds=1)
+            v.setflags(write=False)
+            f.setflags(write=False)
+            self._sources[int(i)] = (v, f)
+        return self._sources[int(i)]
+
+    def gt(self, i: int) -> np.ndarray:
+        return self.base.gt(int(i))
+
+    def fixed_pairs(self) -> list[tuple[int, int]]:
+        raise NotImplementedError
+
+    def all_pairs(self) -> list[tuple[int, int]]:
+        return _ordered_pairs(self.test_ids)
+
+    def test_pairs(self, n: "int | str | None" = None) -> list[tuple[int, int]]:
+        fixed = self.fixed_pairs()
+        if n is None:
+            return fixed
+        if isinstance(n, str):
+            if n.strip().lower() == "all":
+                return self.all_pairs()
+            try:
+                n = int(n)
+            except ValueError:
+                raise ValueError(f"pairs must be a count or 'all', got {n!r}") from None
+        if n < 0:
+            raise ValueError(f"pairs must be >= 0, got {n}")
+        if n <= len(fixed):
+            return fixed[:n]
+        chosen = set(fixed)
+        return (fixed + [p for p in self.all_pairs() if p not in chosen])[:n]
+
+    def pair_kind(self, source: int, target: int) -> str | None:
+        return None
+
+
+class FaustREvaluation(EvaluationDataset):
+    """FAUST_r test shapes 080–099; fixed pairs :func:`faust_r_test_pairs`; intra/inter subject."""
+
+    base_name = "faust_r"
+    test_ids = FAUST_R_TEST_IDS
+    has_gt_sym = True
+
+    def _open(self):
+        return FaustR(self._root)
+
+    def fixed_pairs(self):
+        return faust_r_test_pairs()
+
+    def pair_kind(self, source, target):
+        return faust_r_pair_kind(source, target)
+
+    def gt_sym(self, i: int) -> np.ndarray:
+        return self.base.gt_sym(int(i))
+
+
+class ScapeEvaluation(EvaluationDataset):
+    """SCAPE remeshed (:class:`ScapeRemeshed`) test shapes 052–071; fixed pairs :func:`scape_test_pairs`."""
+
+    base_name = "scape"
+    test_ids = SCAPE_TEST_IDS
+
+    def _open(self):
+        return ScapeRemeshed(self._root)
+
+    def fixed_pairs(self):
+        return scape_test_pairs()
+
+
+EVALUATION_DATASETS: tuple[str, ...] = ("faust_r", "scape", "faust_r_anisotropic", "scape_anisotropic")
+
+
+def evaluation_dataset(name: str, root: "str | os.PathLike | None" = None) -> EvaluationDataset:
+    """The evaluation dataset called ``name`` (one of :data:`EVALUATION_DATASETS`); reads no data yet."""
+    if name not in EVALUATION_DATASETS:
+        raise ValueError(f"unknown dataset {name!r}; known: {', '.join(EVALUATION_DATASETS)}")
+    base = name.removesuffix("_anisotropic")
+    kind = {"faust_r": FaustREvaluation, "scape": ScapeEvaluation}[base]
+    return kind(root, anisotropic=base != name)

@@ -197,7 +197,8 @@ def register_scan_mesh(
         "residual_median": float(np.median(distance)),
         "residual_p95": float(np.percentile(distance, 95)),
         "residual_median_over_sqrt_area": float(np.median(distance) / scale),
-        "cycle_error_median_over_sqrt_area": _cycle_error(result, template_v, template_f),
+        "cycle_error_mean_over_sqrt_area": _cycle_error(result, template_v, template_f),
+        "stretched_edge_fraction": _stretched_edge_fraction(template_v, deformed, template_f),
         "warnings": [],
     }
     if result.fitness < 0.8:
@@ -228,11 +229,26 @@ def _template_arrays(template: Any) -> tuple[np.ndarray, np.ndarray]:
 
 
 def _cycle_error(result: DeepShellsResult, template_v: np.ndarray, template_f: np.ndarray) -> float:
-    """Median distance on the template between a vertex and where template → scan → template brings
-    it, over sqrt(template area): near 0 for a consistent map, large where the map slides or flips."""
+    """Mean distance on the template between a vertex and where template → scan → template brings
+    it, over sqrt(template area): near 0 for a consistent map, large where the map slides or folds."""
     back = result.target_to_source[result.source_to_target]
     distance = np.linalg.norm(template_v[back] - template_v, axis=1)
-    return float(np.median(distance) / np.sqrt(Shape(template_v, template_f).area))
+    return float(np.mean(distance) / np.sqrt(Shape(template_v, template_f).area))
+
+
+def _stretched_edge_fraction(rest: np.ndarray, deformed: np.ndarray, faces: np.ndarray, factor: float = 2.0) -> float:
+    """Fraction of template edges whose length the deformation changes by more than ``factor``.
+
+    Articulated motion keeps the surface nearly isometric (about 1 % of edges here, at joints); a
+    limb matched to the wrong part of the scan has to tear the surface and shows as a jump (measured
+    on the walk recording: 1 % for good frames, 7-12 % for frames with a leg on the wrong leg), while
+    the residuals stay small because the torn template still lies on the scan."""
+    edges = np.unique(np.sort(np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]]), axis=1), axis=0)
+    before = np.linalg.norm(rest[edges[:, 0]] - rest[edges[:, 1]], axis=1)
+    after = np.linalg.norm(deformed[edges[:, 0]] - deformed[edges[:, 1]], axis=1)
+    ok = before > 0
+    ratio = np.abs(np.log(np.maximum(after[ok], 1e-300) / before[ok]))
+    return float(np.mean(ratio > np.log(factor)))
 
 
 def _check_overlap(template_vertices: np.ndarray, scan_vertices: np.ndarray, min_overlap: float) -> None:

@@ -7,8 +7,10 @@ only the hard refinement runs (the feature matching, the OT stage and the rigid 
 
 Drift control: the shape is never chained — every frame deforms the *rest* template anew, so the
 geometry cannot accumulate error; only the starting pairs come from the past. A frame whose result
-fails the quality gates (``tracking.min_fitness``, ``max_residual``, ``max_cycle_error``; the cycle
-error measures how far template → scan → template moves a vertex, which grows when the map slides)
+fails the quality gates (``tracking.min_fitness``, ``max_residual``, ``max_cycle_error``,
+``max_stretched_edges``; the cycle error measures how far template → scan → template moves a vertex,
+which grows when the map slides, and the stretched-edge fraction catches a limb matched to the wrong
+part of the scan, which tears the template while its residuals stay small)
 is registered again from scratch, and the better of the two results is kept; ``reinit_every`` forces
 a from-scratch frame periodically. Every frame carries its mode and a quality flag.
 
@@ -75,7 +77,8 @@ def passes_gates(quality: dict, config: Config) -> bool:
     return (
         quality["fitness"] >= tc.min_fitness
         and quality["residual_median_over_sqrt_area"] <= tc.max_residual
-        and quality["cycle_error_median_over_sqrt_area"] <= tc.max_cycle_error
+        and quality["cycle_error_mean_over_sqrt_area"] <= tc.max_cycle_error
+        and quality["stretched_edge_fraction"] <= tc.max_stretched_edges
     )
 
 
@@ -85,7 +88,8 @@ def _badness(quality: dict, config: Config) -> float:
     return (
         max(0.0, tc.min_fitness - quality["fitness"]) / max(tc.min_fitness, 1e-9)
         + max(0.0, quality["residual_median_over_sqrt_area"] / tc.max_residual - 1.0)
-        + max(0.0, quality["cycle_error_median_over_sqrt_area"] / tc.max_cycle_error - 1.0)
+        + max(0.0, quality["cycle_error_mean_over_sqrt_area"] / tc.max_cycle_error - 1.0)
+        + max(0.0, quality["stretched_edge_fraction"] / tc.max_stretched_edges - 1.0)
     )
 
 
@@ -180,4 +184,4 @@ class DeformableTracker:
 
 def _gate_summary(record: dict) -> str:
     return (f"fitness {record['fitness']:.2f}, residual {record['residual_median_over_sqrt_area']:.4f}, "
-            f"cycle {record['cycle_error_median_over_sqrt_area']:.4f}")
+            f"cycle {record['cycle_error_mean_over_sqrt_area']:.4f}, stretched edges {record['stretched_edge_fraction']:.3f}")

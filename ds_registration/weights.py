@@ -13,9 +13,10 @@ import torch
 
 from .features import SpectralConvFeatures
 
-__all__ = ["WeightsError", "WEIGHTS_FORMAT", "save_weights", "load_weights"]
+__all__ = ["WeightsError", "WEIGHTS_FORMAT", "SHIPPED_WEIGHTS", "save_weights", "load_weights", "shipped_weights"]
 
 WEIGHTS_FORMAT = 1
+SHIPPED_WEIGHTS = Path(__file__).parent / "weights" / "faust_r.pt"  # model card: weights/MODEL_CARD.md
 
 
 class WeightsError(ValueError):
@@ -61,3 +62,10 @@ def load_weights(path: str | os.PathLike, expected: dict | None = None) -> Spect
         raise WeightsError(f"{path}: weights do not fit the architecture: {exc}") from exc
     model.eval()
     return model
+
+
+def shipped_weights() -> Path:
+    """Path of the weights shipped with the package (trained on FAUST_r train; see its model card)."""
+    if not SHIPPED_WEIGHTS.is_file():
+        raise WeightsError(f"{SHIPPED_WEIGHTS}: the shipped weights are missing from this installation")
+    return SHIPPED_WEIGHTS

@@ -1,0 +1,91 @@
+"""Sinks: per-frame files (resumable, each frame exactly once) and a run summary."""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import time
+
+import numpy as np
+
+from .messages import RegistrationMsg
+from .node import Sink, register
+from .store import FrameStore
+
+logger = logging.getLogger(__name__)
+
+
+@register("frame_sink")
+class FrameSink(Sink):
+    """Writes each registration under ``<run>/frames/<frame>/`` (:class:`~ros_free_nodes.store.FrameStore`).
+    Resumable: frames already there are reported as done, so a rerun skips them."""
+
+    resumable = True
+    PARAMS = {}
+
+    def completed_frames(self, context) -> set[int]:
+        store = FrameStore(context.output_dir)
+        removed = store.clean_partials()
+        if removed:
+            logger.info("removed %d partly written frame folder(s) left by an interrupted run", removed)
+        return set(store.frames())
+
+    def setup(self, context):
+        super().setup(context)
+        self.store = FrameStore(context.output_dir)
+
+    def process(self, message):
+        if not isinstance(message, RegistrationMsg):
+            raise self.error(f"expects RegistrationMsg messages, got {type(message).__name__}")
+        self.store.write(message, self.context.run_id)
+        return None
+
+
+@register("summary_sink")
+class SummarySink(Sink):
+    """At the end of the stream, ``<run>/summary.json`` over every stored frame (this run's and
+    earlier ones'): per-frame mode, quality flag, seconds and error; means; this run's throughput."""
+
+    PARAMS = {}
+
+    def setup(self, context):
+        super().setup(context)
+        self.t0 = time.perf_counter()
+        self.count = 0
+
+    def process(self, message):
+        self.count += 1
+        return None
+
+    def finish(self):
+        store = FrameStore(self.context.output_dir)
+        rows = []
+        for i in store.frames():
+            r = store.record(i)
+            rows.append({"frame": i, "mode": r["mode"], "ok": r["quality"].get("tracking_ok", r["quality"].get("ok")),
+                         "registration_seconds": r["timings"].get("registration"), "meshing_seconds": r["timings"].get("meshing"),
+                         "run_id": r["run_id"], **({f"error_{k}": v for k, v in (r.get("error") or {}).items()})})
+        seconds = time.perf_counter() - self.t0
+
+        def mean(key, mode=None):
+            vals = [r[key] for r in rows if r.get(key) is not None and (mode is None or r["mode"] == mode)]
+            return float(np.mean(vals)) if vals else None
+
+        summary = {
+            "frames": len(rows), "frames_this_run": self.count,
+            "seconds_this_run": seconds, "frames_per_second_this_run": self.count / seconds if seconds > 0 else None,
+            "modes": {m: sum(r["mode"] == m for r in rows) for m in sorted({r["mode"] for r in rows})},
+            "quality_ok": sum(bool(r["ok"]) for r in rows),
+            "mean_registration_seconds": mean("registration_seconds"),
+            "mean_registration_seconds_warm": mean("registration_seconds", "warm"),
+            "mean_registration_seconds_scratch": mean("registration_seconds", "scratch"),
+            "mean_correspondence_error": mean("error_correspondence_mean"),
+            "mean_deformed_template_error": mean("error_deformed_template_mean"),
+            "per_frame": rows,
+        }
+        tmp = self.context.output_dir / ".summary.json.tmp"
+        tmp.write_text(json.dumps(summary, indent=1), encoding="utf-8")
+        os.replace(tmp, self.context.output_dir / "summary.json")
+        logger.info("summary: %d frames, mean correspondence error %s", len(rows), summary["mean_correspondence_error"])
+        return None
