@@ -31,6 +31,7 @@ matching:
   schedule: [6, 7, 8, 10, 12, 14, 17, 21]  # OT-shell levels k (reference: 8 log-spaced values 6..21)
   test_schedule: [6]         # OT-shell levels at test time (reference: one level at k = 6)
   init_xyz_weights: [0.0, 0.5]  # candidate weights of coarse geometry in the initial matching; lowest energy wins
+  warm_prior_weight: 2.0     # warm start (tracking): weight of the previous pairs' positions in the initial cost
   selection_points: 1500     # subsample on which the candidates' OT-shells energies are compared
   rigid_alignment: none      # "none" (poses already aligned) or "features" (feature-guided Procrustes/ICP)
   sigma: 0.1                 # log K = -D / (2 sigma^2), D normalised by its mean (reference)

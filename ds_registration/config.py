@@ -93,6 +93,7 @@ class MatchingConfig:
     schedule: tuple[int, ...] = (6, 7, 8, 10, 12, 14, 17, 21)  # OT-shell levels k (reference training)
     test_schedule: tuple[int, ...] = (6,)  # OT-shell levels at test time (reference: one level at k = 6)
     init_xyz_weights: tuple[float, ...] = (0.0, 0.5)  # candidate weights of coarse geometry in the initial matching
+    warm_prior_weight: float = 2.0  # warm start (tracking): weight of the given pairs' positions in the initial cost
     selection_points: int = 1500  # subsample on which the candidates' OT-shells energies are compared
     rigid_alignment: str = "none"  # "none" (poses already aligned) or "features" (feature-guided Procrustes/ICP)
     sigma: float = 0.1  # reference: log K = -D / (2 sigma^2) with D normalised by its mean
@@ -106,7 +107,7 @@ class MatchingConfig:
     memory_budget_mb: float = 512.0  # bound on the dense OT kernel; rows are chunked above it
 
     def validate(self):
-        _positive(self, "sigma", "selection_points", "sinkhorn_iterations", "feature_sinkhorn_iterations", "max_points", "memory_budget_mb")
+        _positive(self, "sigma", "warm_prior_weight", "selection_points", "sinkhorn_iterations", "feature_sinkhorn_iterations", "max_points", "memory_budget_mb")
         _choice(self, "marginals", ("uniform", "area"))
         _choice(self, "rigid_alignment", ("none", "features"))
         for name in ("schedule", "test_schedule"):

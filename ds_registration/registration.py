@@ -425,8 +425,6 @@ def _register(source: Any, target: Any, max_correspondence_distance: float | Non
     t = time.perf_counter()
     px, py = _to_prepared(source, cfg), _to_prepared(target, cfg)
     timings["preprocess"] = time.perf_counter() - t
-    if init_correspondence is not None:
-        return _register_warm(px, py, init_correspondence, max_correspondence_distance, cfg, timings)
 
     model = None
     if weights is not None:
@@ -437,6 +435,8 @@ def _register(source: Any, target: Any, max_correspondence_distance: float | Non
         t = time.perf_counter()
         model = adapt_features(model, px, py, cfg)
         timings["adaptation"] = time.perf_counter() - t
+    if init_correspondence is not None:
+        return _register_warm(px, py, init_correspondence, max_correspondence_distance, cfg, timings, model)
     t = time.perf_counter()
     fx, fy = _features_for(px, cfg, model), _features_for(py, cfg, model)
     timings["features"] = time.perf_counter() - t
@@ -479,11 +479,20 @@ def _register(source: Any, target: Any, max_correspondence_distance: float | Non
         cost = _initial_cost(fx, fy, x, y, xyz_weight, mc.schedule[0])
         plan = sinkhorn(cost, 2.0 * mc.sigma**2, mc.feature_sinkhorn_iterations, x.weights(area), y.weights(area))
         del cost
+    return _shells_from_plan(px, py, x, y, plan, cfg, timings, rotation, translation, max_correspondence_distance, t)
+
+
+def _shells_from_plan(px, py, x: SpectralShape, y: SpectralShape, plan, cfg: Config, timings: dict, rotation, translation,
+                      max_distance, t: float) -> DeepShellsResult:
+    """From the initial plan on: the OT shells, the hand-over, the hard refinement, the result."""
+    mc, rc = cfg.matching, cfg.refinement
+    area = mc.marginals == "area"
+    with torch.no_grad():
         ot = ot_shells(
             x, y, plan, mc.test_schedule, sigma=mc.sigma, iterations=mc.sinkhorn_iterations, area_marginals=area,
             fac_spec=mc.fac_spec, fac_norm=mc.fac_norm, ridge=mc.ridge,
         )
-        del plan
+    del plan
     timings["ot_shells"] = time.perf_counter() - t
 
     t = time.perf_counter()
@@ -496,7 +505,7 @@ def _register(source: Any, target: Any, max_correspondence_distance: float | Non
     timings["refinement"] = time.perf_counter() - t
 
     t = time.perf_counter()
-    result = _assemble(px, py, refined, max_correspondence_distance, timings, rotation, translation)
+    result = _assemble(px, py, refined, max_distance, timings, rotation, translation)
     timings["assemble"] = time.perf_counter() - t
     logger.info("%r", result)
     return result
@@ -512,37 +521,44 @@ def _check_pose(pose) -> np.ndarray:
     return m
 
 
-def _register_warm(px: PreparedShape, py: PreparedShape, init_correspondence, max_distance, cfg: Config, timings: dict) -> DeepShellsResult:
-    """Hard refinement from given pairs (tracking's warm start): Procrustes placement, then the shells."""
+def _register_warm(px: PreparedShape, py: PreparedShape, init_correspondence, max_distance, cfg: Config, timings: dict,
+                   model=None) -> DeepShellsResult:
+    """Tracking's warm start: the given pairs replace the rigid search and the choice of initialisation.
+
+    The source is placed by the Procrustes fit of the pairs; the initial plan is Sinkhorn on the feature
+    distances plus ``matching.warm_prior_weight`` times the (mean-normalised) squared distance between
+    each source vertex's given partner and every target vertex; the OT shells and the refinement then
+    run as in the full pipeline. Measured on the walk recording (frames 3 and 12, correspondence error
+    in cm, scratch 1.82 / 2.04): refining straight from the previous frame's hard pairs 1.98 / 2.24 (its
+    errors carry over), the positions alone as the cost 2.2, features + positions with weight 2:
+    1.73 / 2.06.
+    """
     init_map = np.asarray(init_correspondence)
     if init_map.shape != (px.input_vertices.shape[0],) or not np.issubdtype(init_map.dtype, np.integer):
         raise ValueError(f"init_correspondence must be ({px.input_vertices.shape[0]},) integer target vertex ids, got {init_map.shape} {init_map.dtype}")
     if init_map.min() < 0 or init_map.max() >= py.input_vertices.shape[0]:
         raise ValueError(f"init_correspondence has target ids outside 0..{py.input_vertices.shape[0] - 1}")
     mc, rc = cfg.matching, cfg.refinement
+    area = mc.marginals == "area"
     t = time.perf_counter()
-    target_stand_in = _follow_nearest_kept(py.input_vertices, py.report.vertex_map)
-    map_xy = target_stand_in[init_map[px.report.vertex_map]]
-    rotation, translation = weighted_kabsch(px.vertices, py.vertices[map_xy], px.mass)
-    k_needed = max(rc.k_max + 8, cfg.features.num_eigenpairs)
-    x = _spectral_shape(px, k_needed, px.n_vertices, cfg.seed)
-    y = _spectral_shape(py, k_needed, py.n_vertices, cfg.seed + 1)
+    partner = _follow_nearest_kept(py.input_vertices, py.report.vertex_map)[init_map[px.report.vertex_map]]
+    rotation, translation = weighted_kabsch(px.vertices, py.vertices[partner], px.mass)
+    k_needed = max(rc.k_max + 8 if rc.enabled else 0, max(mc.test_schedule) + 8, cfg.features.num_eigenpairs)
+    x = _spectral_shape(px, k_needed, mc.max_points, cfg.seed)
+    y = _spectral_shape(py, k_needed, mc.max_points, cfg.seed + 1)
     x.vertices = torch.as_tensor(px.vertices @ rotation.T + translation, dtype=x.vertices.dtype)
-    # Each target vertex takes the source vertex whose partner lies nearest to it.
-    _, map_yx = scipy.spatial.cKDTree(py.vertices[map_xy]).query(py.vertices)
+    with torch.no_grad():
+        fx, fy = _features_for(px, cfg, model), _features_for(py, cfg, model)
+        cost = squared_distances(torch.as_tensor(fx, dtype=torch.float32)[x.idx()], torch.as_tensor(fy, dtype=torch.float32)[y.idx()])
+        cost.div_(cost.mean().clamp_min(1e-30))
+        predicted = torch.as_tensor(py.vertices[partner], dtype=torch.float32)
+        prior = squared_distances(predicted[x.idx()], y.vertices[y.idx()])
+        cost.add_(prior.mul_(mc.warm_prior_weight / prior.mean().clamp_min(1e-30)))
+        del prior
+        plan = sinkhorn(cost, 2.0 * mc.sigma**2, mc.feature_sinkhorn_iterations, x.weights(area), y.weights(area))
+        del cost
     timings["warm_start"] = time.perf_counter() - t
-    t = time.perf_counter()
-    refined = refine_hard(
-        x, y, torch.as_tensor(map_xy), torch.as_tensor(map_yx.astype(np.int64)),
-        refinement_schedule(rc.k_min, rc.k_max, rc.levels), fac_spec=rc.fac_spec, fac_norm=rc.fac_norm,
-        ridge=mc.ridge, area_weights=mc.marginals == "area", exact_search_max_k=rc.exact_search_max_k,
-        local_candidates=rc.local_candidates,
-    )
-    timings["refinement"] = time.perf_counter() - t
-    t = time.perf_counter()
-    result = _assemble(px, py, refined, max_distance, timings, rotation, translation)
-    timings["assemble"] = time.perf_counter() - t
-    return result
+    return _shells_from_plan(px, py, x, y, plan, cfg, timings, rotation, translation, max_distance, time.perf_counter())
 
 
 def _hand_over(x: SpectralShape, y: SpectralShape, ot, mc) -> tuple[torch.Tensor, torch.Tensor]:

@@ -32,7 +32,8 @@ from .sinkhorn import flush_denormals, sinkhorn, squared_distances
 
 logger = logging.getLogger(__name__)
 
-__all__ = ["TrainSettings", "load_train_settings", "pair_loss", "train", "plot_loss_curve"]
+__all__ = ["TrainSettings", "load_train_settings", "pair_loss", "train", "plot_loss_curve", "lowpass_principal_directions",
+           "model_from_checkpoint"]
 
 CHECKPOINT_FORMAT = 1
 
@@ -224,6 +225,17 @@ def train(
             if (step + 1) % settings.checkpoint_every == 0 or step + 1 == end:
                 _save_checkpoint(ckpt_path, step + 1, model, optimiser, _count_lines(metrics_path))
     return model
+
+
+def model_from_checkpoint(path: str | os.PathLike) -> tuple[SpectralConvFeatures, int]:
+    """The model of a training checkpoint (``weights_only=True``) and its step, e.g. to export
+    intermediate weights with :func:`ds_registration.weights.save_weights`."""
+    blob = torch.load(path, map_location="cpu", weights_only=True)
+    if not isinstance(blob, dict) or blob.get("format") != CHECKPOINT_FORMAT:
+        raise ValueError(f"{path}: not a training checkpoint of format {CHECKPOINT_FORMAT}")
+    model = SpectralConvFeatures(**blob["hyperparameters"])
+    model.load_state_dict(blob["model"])
+    return model.eval(), int(blob["step"])
 
 
 def _count_lines(path: Path) -> int:

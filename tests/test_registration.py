@@ -174,3 +174,36 @@ def test_prepared_shapes_with_too_few_eigenpairs_are_refused(blob):
     few = preprocess((v, f), {"preprocess": {"num_eigenpairs": 60}, "features": {"num_eigenpairs": 50}, "refinement": {"k_max": 50}}, cache=False)
     with pytest.raises(ValueError, match="prepared with 60 eigenpairs"):
         registration_deep_shells(few, (v, f), config=CONFIG)
+
+
+def test_rigid_init_places_the_source(blob):
+    v, f = blob
+    bent = synthetic.bend(v, angle=0.8)
+    pose = np.eye(4)
+    from scipy.spatial.transform import Rotation
+
+    pose[:3, :3] = Rotation.from_rotvec([0.3, 1.9, -0.4]).as_matrix()
+    moved = v @ pose[:3, :3]  # the source turned away (rows: R^T v); the pose R turns it back
+    result = registration_deep_shells((moved, f), (bent, f), config=CONFIG, init=pose)
+    assert mean_euclidean_error((bent, f), result.source_to_target, np.arange(len(v))) < 0.06
+    lost = registration_deep_shells((moved, f), (bent, f), config=CONFIG)  # without it the turn is not undone
+    assert mean_euclidean_error((bent, f), lost.source_to_target, np.arange(len(v))) > 0.1
+    with pytest.raises(ValueError, match="rigid transform"):
+        registration_deep_shells((v, f), (bent, f), config=CONFIG, init=np.diag([2.0, 2.0, 2.0, 1.0]))
+
+
+def test_warm_start_from_approximate_pairs(blob):
+    v, f = blob
+    bent = synthetic.bend(v, angle=0.8)
+    # A warm start as tracking gives it: pairs from a slightly different (previous) deformation.
+    previous = synthetic.bend(v, angle=0.6)
+    import scipy.spatial
+
+    _, pairs = scipy.spatial.cKDTree(bent).query(previous)
+    result = registration_deep_shells((v, f), (bent, f), config=CONFIG, init_correspondence=pairs)
+    assert "init_selection" not in result.timings and "warm_start" in result.timings
+    assert mean_euclidean_error((bent, f), result.source_to_target, np.arange(len(v))) < 0.06
+    with pytest.raises(ValueError, match="init_correspondence must be"):
+        registration_deep_shells((v, f), (bent, f), config=CONFIG, init_correspondence=pairs[:-1])
+    with pytest.raises(ValueError, match="target ids outside"):
+        registration_deep_shells((v, f), (bent, f), config=CONFIG, init_correspondence=pairs + len(v))

@@ -77,13 +77,16 @@ def test_training_config_file_is_valid_and_strict(tmp_path):
     from ds_registration.training import load_train_settings
 
     settings, data, method = load_train_settings(Path(__file__).resolve().parents[1] / "configs" / "train_faust_r.yaml")
-    assert settings.samples == 2000 and settings.learning_rate == 1e-4 and data["dataset"] == "faust_r"
+    assert settings.samples == 1000 and settings.init == "lowpass" and data["dataset"] == "faust_r"
     (tmp_path / "bad.yaml").write_text("train:\n  stpes: 3\n")
     with pytest.raises(ConfigError, match="train.stpes"):
         load_train_settings(tmp_path / "bad.yaml")
     (tmp_path / "bad2.yaml").write_text("train:\n  steps: many\n")
     with pytest.raises(ConfigError, match="train.steps must be an integer"):
         load_train_settings(tmp_path / "bad2.yaml")
+    (tmp_path / "bad3.yaml").write_text("train:\n  init: zeros\n")
+    with pytest.raises(ValueError, match="train.init must be 'lowpass' or 'random'"):
+        load_train_settings(tmp_path / "bad3.yaml")
 
 
 def test_train_command_on_two_faust_shapes(shared_data, tmp_path):
@@ -95,3 +98,42 @@ def test_train_command_on_two_faust_shapes(shared_data, tmp_path):
     assert main(["-q", "train", "--config", str(cfg), "-o", str(out), "--data-root", str(shared_data)]) == 0
     assert (out / "checkpoint.pt").is_file() and (out / "loss_curve.png").is_file()
     assert len((out / "metrics.jsonl").read_text().splitlines()) == 1
+
+
+def test_lowpass_start_reproduces_the_untrained_features(shapes):
+    from ds_registration.config import load_config
+    from ds_registration.features import SpectralConvFeatures, spectral_lowpass
+    from ds_registration.registration import _features_for
+
+    cfg = load_config({**CONFIG, "features": {"num_eigenpairs": 50, "out_channels": 16}})
+    directions = training.lowpass_principal_directions(shapes, 16, 50)
+    np.testing.assert_allclose(directions.T @ directions, np.eye(16), atol=1e-8)
+    model = SpectralConvFeatures(352, 16, 16, 2.5e4).init_lowpass(directions)
+    learned = _features_for(shapes[0], cfg, model)
+    expected = spectral_lowpass(shapes[0].shot, shapes[0].evecs[:, :50], shapes[0].mass) @ directions
+    np.testing.assert_allclose(learned, expected, rtol=1e-4, atol=1e-5)
+
+
+def test_test_time_adaptation_changes_a_copy_and_lowers_the_loss(shapes):
+    import copy
+
+    from ds_registration.config import load_config
+    from ds_registration.features import SpectralConvFeatures
+    from ds_registration.registration import adapt_features
+
+    cfg = load_config({**CONFIG, "features": {"num_eigenpairs": 50, "out_channels": 16},
+                       "adaptation": {"steps": 12, "learning_rate": 1e-3, "samples": 300}})
+    torch.manual_seed(0)
+    model = SpectralConvFeatures(352, 16, 16, 2.5e4)
+    before = copy.deepcopy(model.state_dict())
+    adapted = adapt_features(model, shapes[0], shapes[2], cfg)
+    for key, value in model.state_dict().items():
+        assert torch.equal(value, before[key])  # the caller's model is untouched
+
+    def loss(m):
+        losses = [float(pair_loss(m, shapes[0], shapes[2], cfg, np.random.default_rng(s), 300)) for s in range(4)]
+        return np.mean(losses)
+
+    assert loss(adapted) < loss(model)
+    untrained = adapt_features(None, shapes[0], shapes[2], cfg)  # no weights: starts from the low-pass features
+    assert isinstance(untrained, SpectralConvFeatures)
