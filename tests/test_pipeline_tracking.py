@@ -105,3 +105,28 @@ def test_killed_run_resumes_each_frame_written_once(recording, tmp_path):
     assert not list((tmp_path / "run" / "frames").glob(".*.partial"))
     summary = json.loads((tmp_path / "run" / "summary.json").read_text())
     assert summary["frames"] == FRAMES and summary["frames_this_run"] == FRAMES - len(first)
+
+
+def test_scan_folder_graph_registers_each_scan(recording, tmp_path):
+    graph = {
+        "output": str(tmp_path / "scans"),
+        "method": {"remesh": {"target_vertices": 2500}},
+        "nodes": [
+            {"name": "scans", "type": "folder_source", "output": "clouds",
+             "params": {"path": str(recording / "frames"), "ground_truth": str(recording / "ground_truth"), "limit": 2}},
+            {"name": "mesh", "type": "meshing", "input": "clouds", "output": "meshes"},
+            {"name": "rigid", "type": "rigid_icp", "input": "meshes", "output": "aligned"},
+            {"name": "register", "type": "deep_shells", "input": "aligned", "output": "results"},
+            {"name": "save", "type": "frame_sink", "input": "results"},
+        ],
+    }
+    from ros_free_nodes.graph import graph_from_dict
+    from ros_free_nodes.store import FrameStore
+
+    report = Pipeline(graph_from_dict(graph)).run(progress=False)
+    assert report.ok and report.processed["save"] == 2
+    store = FrameStore(tmp_path / "scans")
+    for i in (0, 1):
+        record = store.record(i)
+        assert record["mode"] == "scratch" and "rigid_icp" in record["timings"]
+        assert record["error"]["correspondence_mean"] < 0.04
