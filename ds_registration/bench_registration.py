@@ -576,12 +576,10 @@ def _effective_config(settings: BenchSettings):
 
 
 def _weights_path(weights: "str | None") -> "str | None":
-    if weights is None or str(weights).strip().lower() in ("", "none"):
-        return None
-    path = Path(weights).expanduser().resolve()
-    if not path.is_file():
-        raise FileNotFoundError(f"{path}: weights file not found")
-    return str(path)
+    from .weights import resolve_weights
+
+    path = resolve_weights(weights)
+    return None if path is None else str(path)
 
 
 def run_benchmark(settings: BenchSettings) -> dict:
@@ -702,7 +700,7 @@ def add_arguments(p: argparse.ArgumentParser, dataset_required: bool = False) ->
                    help="evaluation dataset" + ("" if dataset_required else " (default faust_r)"))
     p.add_argument("--pairs", type=_pairs_arg, default=None, metavar="N|all",
                    help="first N pairs of the dataset's fixed list (default: its 24), or 'all' (380)")
-    p.add_argument("--weights", metavar="PATH|none", help="trained feature weights, or 'none' (default: untrained features)")
+    p.add_argument("--weights", metavar="PATH|shipped|none", help="trained feature weights: a file, 'shipped' (the package's), or 'none' (default: untrained features)")
     p.add_argument("--config", metavar="YAML", help="YAML configuration (default: the package defaults)")
     p.add_argument("--adapt-steps", type=int, metavar="K", help="set adaptation.steps = K (test-time adaptation)")
     p.add_argument("--data-root", metavar="DIR", help="folder holding FAUST_r/ and SCAPE_original/ "

@@ -79,12 +79,13 @@ def _cmd_register(args) -> int:
     from .io import read_mesh
     from .outputs import OutputFolder, write_scan_registration
     from .scan_pipeline import register_scan_to_template
+    from .weights import resolve_weights
 
     scan, normals = _read_scan(args.scan)
     template = read_mesh(args.template)
     with OutputFolder(args.output, overwrite=args.overwrite) as out:
         _stage(f"registering template {args.template} onto scan {args.scan}")
-        result = register_scan_to_template(scan, template, normals=normals, config=args.config, weights=args.weights, progress=_stage)
+        result = register_scan_to_template(scan, template, normals=normals, config=args.config, weights=resolve_weights(args.weights), progress=_stage)
         for stage, seconds in result.timings.items():
             if "." not in stage:
                 _stage(f"  {stage:<16s} {seconds:7.2f} s")
@@ -196,7 +197,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("template", help="template mesh")
     p.add_argument("-o", "--output", required=True, help="output folder")
     p.add_argument("--config")
-    p.add_argument("--weights")
+    p.add_argument("--weights", help="trained feature weights: a file, or 'shipped' (default: untrained features)")
     p.add_argument("--overwrite", action="store_true")
     p.set_defaults(func=_cmd_register)
 

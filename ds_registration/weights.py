@@ -13,7 +13,8 @@ import torch
 
 from .features import SpectralConvFeatures
 
-__all__ = ["WeightsError", "WEIGHTS_FORMAT", "SHIPPED_WEIGHTS", "save_weights", "load_weights", "shipped_weights"]
+__all__ = ["WeightsError", "WEIGHTS_FORMAT", "SHIPPED_WEIGHTS", "save_weights", "load_weights", "shipped_weights",
+           "resolve_weights"]
 
 WEIGHTS_FORMAT = 1
 SHIPPED_WEIGHTS = Path(__file__).parent / "weights" / "faust_r.pt"  # model card: weights/MODEL_CARD.md
@@ -69,3 +70,18 @@ def shipped_weights() -> Path:
     if not SHIPPED_WEIGHTS.is_file():
         raise WeightsError(f"{SHIPPED_WEIGHTS}: the shipped weights are missing from this installation")
     return SHIPPED_WEIGHTS
+
+
+def resolve_weights(value: "str | os.PathLike | None", base: "str | os.PathLike | None" = None) -> "Path | None":
+    """A weights option as users write it: ``None``/``"none"`` = untrained, ``"shipped"`` = the package's
+    weights, anything else a file (relative to ``base`` if given). A missing file is a :class:`WeightsError`."""
+    if value is None or str(value).strip().lower() in ("", "none"):
+        return None
+    if str(value).strip().lower() == "shipped":
+        return shipped_weights()
+    path = Path(value).expanduser()
+    if base is not None and not path.is_absolute():
+        path = Path(base) / path
+    if not path.is_file():
+        raise WeightsError(f"{path}: weights file not found")
+    return path.resolve()

@@ -114,9 +114,10 @@ def main(argv=None) -> int:
     summary["mean_meshing_seconds"] = float(np.mean([r["meshing_seconds"] for r in rows]))
     result = {"machine": machine_info(), "command": " ".join(["python -m ros_free_nodes.bench_tracking", *(argv or sys.argv[1:])]),
               "summary": summary, "per_frame": rows}
+    (out / "tracking.json").write_text(json.dumps(result, indent=1))  # kept if the end-to-end part fails
     if not args.skip_end_to_end:
         result["end_to_end"] = _end_to_end(recording, out)
-    (out / "tracking.json").write_text(json.dumps(result, indent=1))
+        (out / "tracking.json").write_text(json.dumps(result, indent=1))
     w, s = summary["warm"], summary["scratch"]
     print(f"| | registration s/frame (frames 1+) | corr. error (cm) | deformed template error (cm) | quality ok | modes |\n|---|---|---|---|---|---|")
     for name, v in (("warm start", w), ("from scratch", s)):

@@ -42,30 +42,41 @@ class FrameSink(Sink):
         return None
 
 
+def _row(frame: int, mode: str, quality: dict, timings: dict, error: dict | None, run_id: int) -> dict:
+    return {"frame": frame, "mode": mode, "ok": quality.get("tracking_ok", quality.get("ok")),
+            "registration_seconds": timings.get("registration"), "meshing_seconds": timings.get("meshing"),
+            "run_id": run_id, **{f"error_{k}": v for k, v in (error or {}).items()}}
+
+
 @register("summary_sink")
 class SummarySink(Sink):
-    """At the end of the stream, ``<run>/summary.json`` over every stored frame (this run's and
-    earlier ones'): per-frame mode, quality flag, seconds and error; means; this run's throughput."""
+    """At the end of the stream, ``<run>/summary.json``: every frame of this run (from the messages it
+    received) and of earlier runs (read back from the frame store) — mode, quality flag, seconds, error —
+    with means and this run's throughput. It does not read this run's frames from disk, so it does not
+    race the ``frame_sink`` writing them."""
 
     PARAMS = {}
 
     def setup(self, context):
         super().setup(context)
         self.t0 = time.perf_counter()
-        self.count = 0
+        self.rows: dict[int, dict] = {}
 
     def process(self, message):
-        self.count += 1
+        if not isinstance(message, RegistrationMsg):
+            raise self.error(f"expects RegistrationMsg messages, got {type(message).__name__}")
+        self.rows[message.header.frame] = _row(message.header.frame, message.mode, message.quality, message.timings,
+                                               message.error, self.context.run_id)
         return None
 
     def finish(self):
         store = FrameStore(self.context.output_dir)
-        rows = []
-        for i in store.frames():
-            r = store.record(i)
-            rows.append({"frame": i, "mode": r["mode"], "ok": r["quality"].get("tracking_ok", r["quality"].get("ok")),
-                         "registration_seconds": r["timings"].get("registration"), "meshing_seconds": r["timings"].get("meshing"),
-                         "run_id": r["run_id"], **({f"error_{k}": v for k, v in (r.get("error") or {}).items()})})
+        this_run = len(self.rows)
+        for i in self.context.completed:
+            if i not in self.rows and (store.frame_dir(i) / "result.json").is_file():
+                r = store.record(i)
+                self.rows[i] = _row(i, r["mode"], r["quality"], r["timings"], r.get("error"), r["run_id"])
+        rows = [self.rows[i] for i in sorted(self.rows)]
         seconds = time.perf_counter() - self.t0
 
         def mean(key, mode=None):
@@ -73,8 +84,8 @@ class SummarySink(Sink):
             return float(np.mean(vals)) if vals else None
 
         summary = {
-            "frames": len(rows), "frames_this_run": self.count,
-            "seconds_this_run": seconds, "frames_per_second_this_run": self.count / seconds if seconds > 0 else None,
+            "frames": len(rows), "frames_this_run": this_run,
+            "seconds_this_run": seconds, "frames_per_second_this_run": this_run / seconds if seconds > 0 else None,
             "modes": {m: sum(r["mode"] == m for r in rows) for m in sorted({r["mode"] for r in rows})},
             "quality_ok": sum(bool(r["ok"]) for r in rows),
             "mean_registration_seconds": mean("registration_seconds"),

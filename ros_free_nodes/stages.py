@@ -42,16 +42,12 @@ def load_template(node: Node, value: str):
 
 def load_weights_param(node: Node, value: str):
     """``none`` = untrained features, ``shipped`` = the package's trained weights, else a path."""
-    if value in ("", "none"):
-        return None
-    if value == "shipped":
-        from ds_registration.weights import shipped_weights
+    from ds_registration.weights import WeightsError, resolve_weights
 
-        return shipped_weights()
-    path = node.context.path(value)
-    if not path.is_file():
-        raise node.error(f"weights file {path} does not exist")
-    return str(path)
+    try:
+        return resolve_weights(value, node.context.base_dir)
+    except WeightsError as exc:
+        raise node.error(str(exc)) from exc
 
 
 def frame_error(ground_truth: np.ndarray | None, deformed: np.ndarray, matched: np.ndarray) -> dict | None:
@@ -131,7 +127,7 @@ class RigidICP(Node):
 def _registration_msg(message: MeshMsg, result, mode: str, extra_timings: dict) -> RegistrationMsg:
     matched = result.scan_mesh.vertices[result.template_to_scan_vertex]
     quality = {k: v for k, v in result.quality.items()}
-    timings = {**message.info.get("seconds", {}), **{k: v for k, v in result.timings.items() if "." not in k}, **extra_timings}
+    timings = {**message.info.get("seconds", {}), **result.timings, **extra_timings}
     return RegistrationMsg(
         header=message.header, deformed_template_vertices=result.deformed_template_vertices,
         template_faces=result.template_faces, template_to_scan_vertex=result.template_to_scan_vertex,
