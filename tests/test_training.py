@@ -137,3 +137,20 @@ def test_test_time_adaptation_changes_a_copy_and_lowers_the_loss(shapes):
     assert loss(adapted) < loss(model)
     untrained = adapt_features(None, shapes[0], shapes[2], cfg)  # no weights: starts from the low-pass features
     assert isinstance(untrained, SpectralConvFeatures)
+
+
+def test_shipped_weights_beat_the_untrained_mode_on_a_hard_faust_pair(shared_data):
+    """FAUST_r 081 -> 098 (inter-subject): the untrained mode lands at ~7.6, the shipped weights at ~2.5."""
+    from ds_registration.datasets import FaustR
+    from ds_registration.evaluation import geodesic_error
+    from ds_registration.registration import registration_deep_shells
+    from ds_registration.weights import load_weights, shipped_weights
+
+    model = load_weights(shipped_weights(), expected={"in_channels": 352, "out_channels": 120})
+    ds = FaustR(shared_data)
+    (va, fa), (vb, fb) = ds.shape(81), ds.shape(98)
+    errors = {}
+    for name, weights in (("trained", model), ("untrained", None)):
+        result = registration_deep_shells((va, fa), (vb, fb), weights=weights)
+        errors[name] = 100 * geodesic_error(vb, fb, result.source_to_target[ds.gt(81)], ds.gt(98)).mean()
+    assert errors["trained"] < 3.5 and errors["trained"] < 0.6 * errors["untrained"], errors
