@@ -2,7 +2,7 @@
 
 * ``preprocess`` — eigen-solve (ours against plain scipy ``eigsh`` in the same run, with accuracy) and
   SHOT, per stage and vertex count (:mod:`ds_registration.bench_spectral` and :func:`shot_timings`).
-* ``registration`` — FAUST_r Princeton-protocol benchmark (:mod:`ds_registration.bench_registration`).
+* ``registration`` — the Princeton-protocol evaluation (:mod:`ds_registration.bench_registration`; FAUST_r by default, ``--dataset`` for SCAPE and the anisotropic variants; the same as ``ds-registration evaluate``).
 """
 
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""``ds-registration`` — the command line: demo, preprocess, register, train, evaluate, bench.
+"""``ds-registration`` — the command line: demo, preprocess, register, train, evaluate, pipeline, bench.
 
 Every command exits non-zero with a one-line message naming the problem on bad input; outputs are
 written to a temporary folder and moved into place only when complete.
