@@ -18,4 +18,4 @@ test: setup
 	$(PYTHON) -m pytest -q
 
 bench: setup
-	$(PYTHON) -m ds_registration.bench preprocess
+	$(PYTHON) -m ds_registration.evaluation.bench preprocess

@@ -9,14 +9,13 @@ from __future__ import annotations
 import argparse
 import json
 import logging
-import os
 import sys
 import time
 from pathlib import Path
 
 import numpy as np
 
-logger = logging.getLogger("ds_registration.cli")
+logger = logging.getLogger(__name__)
 
 
 def _setup_logging(verbose: int) -> None:
@@ -30,8 +29,8 @@ def _stage(message: str) -> None:
 
 
 def _cmd_preprocess(args) -> int:
-    from . import preprocess
-    from .io import read_mesh
+    from ds_registration import preprocess
+    from ds_registration.geometry.io import read_mesh
 
     mesh = read_mesh(args.mesh)
     config = args.config
@@ -61,7 +60,7 @@ def _cmd_preprocess(args) -> int:
 
 def _read_scan(path: str):
     """A scan file: a mesh (faces present) is used as a mesh, anything else as a point cloud."""
-    from .io import MESH_SUFFIXES, MeshFileError, mesh_suffix, read_mesh, read_point_cloud
+    from ds_registration.geometry.io import MESH_SUFFIXES, MeshFileError, mesh_suffix, read_mesh, read_point_cloud
 
     suffix = mesh_suffix(path)
     if suffix in MESH_SUFFIXES and suffix != ".ply":
@@ -76,10 +75,10 @@ def _read_scan(path: str):
 
 
 def _cmd_register(args) -> int:
-    from .io import read_mesh
-    from .outputs import OutputFolder, write_scan_registration
-    from .scan_pipeline import register_scan_to_template
-    from .weights import resolve_weights
+    from ds_registration.geometry.io import read_mesh
+    from ds_registration.scan.outputs import OutputFolder, write_scan_registration
+    from ds_registration.scan.pipeline import register_scan_to_template
+    from ds_registration.matching.weights import resolve_weights
 
     scan, normals = _read_scan(args.scan)
     template = read_mesh(args.template)
@@ -98,7 +97,7 @@ def _cmd_register(args) -> int:
 
 
 def _cmd_demo(args) -> int:
-    from .demo import run_demo
+    from ds_registration.demo import run_demo
 
     summary = run_demo(args.output, overwrite=True, seed=args.seed, report=_stage)
     _stage(json.dumps(summary["headline"]))
@@ -106,10 +105,10 @@ def _cmd_demo(args) -> int:
 
 
 def _cmd_train(args) -> int:
-    from . import preprocess
-    from .config import load_config
-    from .datasets import FaustR
-    from .training import load_train_settings, plot_loss_curve, train
+    from ds_registration import preprocess
+    from ds_registration.config import load_config
+    from ds_registration.evaluation.datasets import FaustR
+    from ds_registration.learning.training import load_train_settings, plot_loss_curve, train
 
     settings, data, method = load_train_settings(args.config)
     if args.steps is not None:
@@ -131,7 +130,7 @@ def _cmd_train(args) -> int:
 def _cmd_evaluate(args) -> int:
     import shlex
 
-    from . import bench_registration as bench
+    from ds_registration.evaluation import benchmark as bench
 
     argv = ["ds-registration", "evaluate", "--dataset", args.dataset]
     for flag, value in (("--pairs", args.pairs), ("--weights", args.weights), ("--config", args.config),
@@ -169,7 +168,7 @@ def _cmd_pipeline(args) -> int:
 
 
 def _cmd_bench(args) -> int:
-    from . import bench
+    from ds_registration.evaluation import bench
 
     return bench.main([args.what, *args.rest])
 
@@ -208,7 +207,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--steps", type=int)
     p.set_defaults(func=_cmd_train)
 
-    from .bench_registration import add_arguments as add_evaluate_arguments
+    from ds_registration.evaluation.benchmark import add_arguments as add_evaluate_arguments
 
     p = sub.add_parser("evaluate", help="evaluate the registration on a dataset's test pairs (geodesic error, MIPS)")
     add_evaluate_arguments(p, dataset_required=True)
@@ -234,10 +233,10 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     _setup_logging(0 if args.quiet else args.verbose)
-    from .config import ConfigError
-    from .weights import WeightsError
-    from .io import MeshFileError
-    from .shape import ShapeError
+    from ds_registration.config import ConfigError
+    from ds_registration.matching.weights import WeightsError
+    from ds_registration.geometry.io import MeshFileError
+    from ds_registration.geometry.shape import ShapeError
 
     try:
         return int(args.func(args) or 0)

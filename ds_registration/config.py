@@ -33,6 +33,7 @@ __all__ = [
     "Config",
     "load_config",
     "config_to_dict",
+    "coerce_value",
 ]
 
 
@@ -95,7 +96,9 @@ class MatchingConfig:
     init_xyz_weights: tuple[float, ...] = (0.0, 0.5)  # candidate weights of coarse geometry in the initial matching
     warm_prior_weight: float = 2.0  # warm start (tracking): weight of the given pairs' positions in the initial cost
     selection_points: int = 1500  # subsample on which the candidates' OT-shells energies are compared
-    rigid_alignment: str = "none"  # "none" (poses already aligned) or "features" (feature-guided Procrustes/ICP)
+    rigid_alignment: str = "search"  # "search" (candidate poses, any relative pose), "features" (one feature-guided pose) or "none" (poses aligned)
+    prune_margin: float = 0.25  # global search: candidates whose initial feature cost exceeds the best by this (relative) are dropped
+    min_chirality: float = -0.25  # global search: starts whose soft map is mirrored (chirality below this) are not chosen
     sigma: float = 0.1  # reference: log K = -D / (2 sigma^2) with D normalised by its mean
     sinkhorn_iterations: int = 3  # reference: 3 row/column projections (paper: 10)
     feature_sinkhorn_iterations: int = 10  # initial feature matching
@@ -109,7 +112,10 @@ class MatchingConfig:
     def validate(self):
         _positive(self, "sigma", "warm_prior_weight", "selection_points", "sinkhorn_iterations", "feature_sinkhorn_iterations", "max_points", "memory_budget_mb")
         _choice(self, "marginals", ("uniform", "area"))
-        _choice(self, "rigid_alignment", ("none", "features"))
+        _choice(self, "rigid_alignment", ("search", "features", "none"))
+        _positive(self, "prune_margin")
+        if not -1.0 <= self.min_chirality <= 1.0:
+            raise ConfigError(f"matching.min_chirality must lie in [-1, 1], got {self.min_chirality}")
         for name in ("schedule", "test_schedule"):
             ks = list(getattr(self, name))
             if not ks or any(k < 2 for k in ks) or ks != sorted(ks):
@@ -249,7 +255,7 @@ def _section(obj) -> str:
     return type(obj).__name__
 
 
-def _coerce(value: Any, annotation: Any, key: str) -> Any:
+def coerce_value(value: Any, annotation: Any, key: str) -> Any:
     origin = typing.get_origin(annotation)
     if annotation is bool:
         if not isinstance(value, bool):
@@ -271,7 +277,7 @@ def _coerce(value: Any, annotation: Any, key: str) -> Any:
         (item_type, _ellipsis) = typing.get_args(annotation)
         if not isinstance(value, (list, tuple)):
             raise ConfigError(f"{key} must be a list, got {value!r}")
-        return tuple(_coerce(v, item_type, f"{key}[{i}]") for i, v in enumerate(value))
+        return tuple(coerce_value(v, item_type, f"{key}[{i}]") for i, v in enumerate(value))
     if dataclasses.is_dataclass(annotation):
         if not isinstance(value, Mapping):
             raise ConfigError(f"{key} must be a mapping of settings, got {value!r}")
@@ -288,7 +294,7 @@ def _build(cls, values: Mapping[str, Any], prefix: str):
     if unknown:
         where = f" in {prefix}" if prefix else ""
         raise ConfigError(f"unknown configuration key {'.'.join(filter(None, [prefix, unknown[0]]))!r}{where}; known: {sorted(names)}")
-    kwargs = {name: _coerce(value, hints[name], f"{prefix}.{name}" if prefix else name) for name, value in values.items()}
+    kwargs = {name: coerce_value(value, hints[name], f"{prefix}.{name}" if prefix else name) for name, value in values.items()}
     obj = cls(**kwargs)
     if hasattr(obj, "validate"):
         obj.validate()

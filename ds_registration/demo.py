@@ -16,11 +16,13 @@ from typing import Callable
 
 import numpy as np
 
+from ds_registration.display import CompactRepr
+
 __all__ = ["DemoScan", "generate_demo_scan", "run_demo"]
 
 
-@dataclasses.dataclass
-class DemoScan:
+@dataclasses.dataclass(repr=False)
+class DemoScan(CompactRepr):
     """A generated scan with its ground truth: ``truth[i]`` is where template vertex i really is."""
 
     points: np.ndarray
@@ -33,8 +35,8 @@ class DemoScan:
 
 def generate_demo_scan(seed: int = 0, *, target_points: int = 100_000, n_cameras: int = 4) -> DemoScan:
     """Pose the template (random pose from ``seed``), move it rigidly, and scan it virtually."""
-    from .scan_simulation import simulate_scan
-    from .template import load_human_template, pose_template
+    from ds_registration.evaluation.scan_simulation import simulate_scan
+    from ds_registration.assets.template import load_human_template, pose_template
 
     template = load_human_template()
     v = np.asarray(template.vertices, dtype=np.float64)
@@ -52,8 +54,8 @@ def generate_demo_scan(seed: int = 0, *, target_points: int = 100_000, n_cameras
 
 def run_demo(output: str | Path, *, overwrite: bool = True, seed: int = 0, report: Callable[[str], None] = print) -> dict:
     """Generate the demo scan, register the template to it, write the outputs, return the headline."""
-    from .outputs import OutputFolder, write_scan_registration
-    from .scan_pipeline import register_scan_to_template
+    from ds_registration.scan.outputs import OutputFolder, write_scan_registration
+    from ds_registration.scan.pipeline import register_scan_to_template
 
     t0 = time.perf_counter()
     report("generating a scan: the embedded CC0 human template in a new pose, 4 virtual depth cameras, noise, outliers")

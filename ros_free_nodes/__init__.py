@@ -9,7 +9,8 @@ Command line: ``ds-registration pipeline run CONFIG.yaml``.
 
 from .graph import GraphError, Pipeline, PipelineError, RunReport, load_graph, run_graph_file
 from .messages import END, Header, MeshMsg, PointCloudMsg, RegistrationMsg
-from .node import Node, NodeError, RunContext, Sink, Source, node_types, register
+from .catalogue import node_types
+from .node import Node, NodeError, RunContext, Sink, Source, register
 
 __all__ = [
     "GraphError", "Pipeline", "PipelineError", "RunReport", "load_graph", "run_graph_file",

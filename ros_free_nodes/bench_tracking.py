@@ -7,7 +7,7 @@
 1. The walk recording (:func:`ros_free_nodes.recording.write_walk_recording`, 30 frames, 40k points,
    one walk cycle) is generated into ``<out>/recording`` unless ``--recording`` names one.
 2. Per frame, interleaved in one process so both see the same machine load: the frame is meshed once,
-   then registered by a warm-starting :class:`~ds_registration.tracking.DeformableTracker` and by one
+   then registered by a warm-starting :class:`~ds_registration.tracking.tracker.DeformableTracker` and by one
    with ``tracking.warm_start: false``. Recorded: registration seconds (meshing excluded, it is the
    same for both), mode, and the errors against ground truth (correspondence: matched scan vertex vs
    the true position of each template vertex; deformed template vs truth), in metres.
@@ -32,10 +32,10 @@ def _per_frame(recording: Path, frames: int, config=None) -> list[dict]:
     from tqdm.auto import tqdm
 
     from ds_registration.config import load_config
-    from ds_registration.io import read_point_cloud
-    from ds_registration.scan import mesh_point_cloud
-    from ds_registration.template import load_human_template
-    from ds_registration.tracking import DeformableTracker
+    from ds_registration.geometry.io import read_point_cloud
+    from ds_registration.scan.meshing import mesh_point_cloud
+    from ds_registration.assets.template import load_human_template
+    from ds_registration.tracking.tracker import DeformableTracker
 
     cfg = load_config(config)
     t = load_human_template()
@@ -85,7 +85,7 @@ def _end_to_end(recording: Path, out: Path) -> dict:
 
 
 def main(argv=None) -> int:
-    from ds_registration.bench_registration import machine_info
+    from ds_registration.evaluation.benchmark import machine_info
 
     from .recording import write_walk_recording
 

@@ -32,7 +32,8 @@ from pathlib import Path
 from typing import Any
 
 from .messages import END, EndOfStream, frame_of
-from .node import Node, NodeError, RunContext, Sink, Source, node_types
+from .catalogue import node_types
+from .node import Node, NodeError, RunContext, Sink, Source
 
 logger = logging.getLogger(__name__)
 

@@ -21,7 +21,7 @@ from typing import Any, Iterable, Iterator
 
 logger = logging.getLogger(__name__)
 
-__all__ = ["Node", "Source", "Sink", "RunContext", "NodeError", "register", "node_types"]
+__all__ = ["Node", "Source", "Sink", "RunContext", "NodeError", "register", "registered_types"]
 
 _REGISTRY: dict[str, type] = {}
 
@@ -43,10 +43,8 @@ def register(kind: str):
     return wrap
 
 
-def node_types() -> dict[str, type]:
-    """Every registered node type (importing the built-in node modules first)."""
-    from . import sinks, sources, stages  # noqa: F401  (registration happens on import)
-
+def registered_types() -> dict[str, type]:
+    """The node types registered so far (:func:`ros_free_nodes.catalogue.node_types` loads the built-in ones first)."""
     return dict(_REGISTRY)
 
 

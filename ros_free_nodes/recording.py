@@ -35,11 +35,11 @@ def _write_cloud(path: Path, points: np.ndarray, normals: np.ndarray) -> None:
 
 def write_walk_recording(out: str | os.PathLike, n_frames: int = 30, *, seed: int = 0, target_points: int = 40_000,
                          cycles: float = 1.0, bags: tuple[str, ...] = ("ros1", "ros2_mcap"), progress: bool = True) -> Path:
-    """Generate :func:`ds_registration.sequence.walk_sequence` (``n_frames`` over ``cycles`` walk
+    """Generate :func:`ds_registration.evaluation.sequence.walk_sequence` (``n_frames`` over ``cycles`` walk
     cycles) and write it (see the module doc)."""
     from tqdm.auto import tqdm
 
-    from ds_registration.sequence import walk_sequence
+    from ds_registration.evaluation.sequence import walk_sequence
 
     from .bags import write_bag_clouds
 
@@ -64,7 +64,7 @@ def write_walk_recording(out: str | os.PathLike, n_frames: int = 30, *, seed: in
                 raise ValueError(f"unknown bag format {fmt!r}; known: {sorted(names)}")
             write_bag_clouds(tmp / names[fmt], clouds, topic="/points", frame_id="scanner", format=fmt)
         meta = {
-            "generator": "ds_registration.sequence.walk_sequence", "frames": n_frames, "seed": seed,
+            "generator": "ds_registration.evaluation.sequence.walk_sequence", "frames": n_frames, "seed": seed,
             "target_points": target_points, "cycles": cycles, "bags": {fmt: names[fmt] for fmt in bags}, "topic": "/points",
             "licence": "generated from the CC0 MakeHuman template shipped with ds_registration: CC0",
         }

@@ -16,7 +16,7 @@ from typing import Iterator
 
 import numpy as np
 
-from ds_registration.io import CLOUD_SUFFIXES, read_point_cloud
+from ds_registration.geometry.io import CLOUD_SUFFIXES, read_point_cloud
 
 from .messages import Header, PointCloudMsg
 from .node import Source, register

@@ -12,7 +12,7 @@ from typing import Any
 
 import numpy as np
 
-from ds_registration.scan import ScanMesh
+from ds_registration.scan.meshing import ScanMesh
 
 from .messages import MeshMsg, PointCloudMsg, RegistrationMsg
 from .node import Node, register
@@ -28,11 +28,11 @@ def _expect(node: Node, message: Any, kind: type) -> None:
 def load_template(node: Node, value: str):
     """``embedded`` = the shipped CC0 human; otherwise a mesh file (path relative to the graph)."""
     if value in ("", "embedded"):
-        from ds_registration.template import load_human_template
+        from ds_registration.assets.template import load_human_template
 
         t = load_human_template()
         return np.asarray(t.vertices, dtype=np.float64), np.asarray(t.faces, dtype=np.int64)
-    from ds_registration.io import read_mesh
+    from ds_registration.geometry.io import read_mesh
 
     path = node.context.path(value)
     if not path.is_file():
@@ -42,7 +42,7 @@ def load_template(node: Node, value: str):
 
 def load_weights_param(node: Node, value: str):
     """``none`` = untrained features, ``shipped`` = the package's trained weights, else a path."""
-    from ds_registration.weights import WeightsError, resolve_weights
+    from ds_registration.matching.weights import WeightsError, resolve_weights
 
     try:
         return resolve_weights(value, node.context.base_dir)
@@ -66,12 +66,12 @@ def frame_error(ground_truth: np.ndarray | None, deformed: np.ndarray, matched: 
 @register("meshing")
 class Meshing(Node):
     """Point cloud → Poisson mesh, cleaned and remeshed to the unified resolution
-    (:func:`ds_registration.scan.mesh_point_cloud`; ``scan`` and ``remesh`` sections of the method)."""
+    (:func:`ds_registration.scan.meshing.mesh_point_cloud`; ``scan`` and ``remesh`` sections of the method)."""
 
     PARAMS = {"target_vertices": 0, "poisson_depth": 0}
 
     def process(self, message):
-        from ds_registration.scan import mesh_point_cloud
+        from ds_registration.scan.meshing import mesh_point_cloud
 
         _expect(self, message, PointCloudMsg)
         sc, rm = self.method.scan, self.method.remesh
@@ -87,12 +87,12 @@ class Meshing(Node):
 
 @register("remesh")
 class Remesh(Node):
-    """Mesh → the same surface remeshed to ``target_vertices`` (:func:`ds_registration.remesh.remesh`)."""
+    """Mesh → the same surface remeshed to ``target_vertices`` (:func:`ds_registration.geometry.remesh.remesh`)."""
 
     PARAMS = {"target_vertices": 0}
 
     def process(self, message):
-        from ds_registration.remesh import remesh
+        from ds_registration.geometry.remesh import remesh
 
         _expect(self, message, MeshMsg)
         t = time.perf_counter()
@@ -114,7 +114,7 @@ class RigidICP(Node):
         self.template_vertices, _ = load_template(self, self.params["template"])
 
     def process(self, message):
-        from ds_registration.scan import rigid_prealign
+        from ds_registration.scan.prealign import rigid_prealign
 
         _expect(self, message, MeshMsg)
         t = time.perf_counter()
@@ -143,20 +143,20 @@ def _scan_mesh(message: MeshMsg) -> ScanMesh:
 
 @register("deep_shells")
 class DeepShells(Node):
-    """Template → scan mesh, every frame on its own (:func:`ds_registration.scan_pipeline.register_scan_mesh`).
+    """Template → scan mesh, every frame on its own (:func:`ds_registration.scan.pipeline.register_scan_mesh`).
     Uses the pose of an upstream ``rigid_icp`` node when present, else runs the rigid step itself."""
 
     PARAMS = {"template": "embedded", "weights": "none"}
 
     def setup(self, context):
         super().setup(context)
-        from ds_registration.preprocess import preprocess
+        from ds_registration.geometry.preprocess import preprocess
 
         self.template = preprocess(load_template(self, self.params["template"]), self.method, cache=self.method.cache.enabled)
         self.weights = load_weights_param(self, self.params["weights"])
 
     def process(self, message):
-        from ds_registration.scan_pipeline import register_scan_mesh
+        from ds_registration.scan.pipeline import register_scan_mesh
 
         _expect(self, message, MeshMsg)
         cfg = self.method
@@ -170,7 +170,7 @@ class DeepShells(Node):
 
 @register("tracking")
 class Tracking(Node):
-    """Deformable tracking (:class:`ds_registration.tracking.DeformableTracker`): frame 0 from scratch,
+    """Deformable tracking (:class:`ds_registration.tracking.tracker.DeformableTracker`): frame 0 from scratch,
     then warm starts from the previous frame, quality gates, automatic re-initialisation. On a resumed
     run the previous frame's result is read back from the run's frame store."""
 
@@ -178,7 +178,7 @@ class Tracking(Node):
 
     def setup(self, context):
         super().setup(context)
-        from ds_registration.tracking import DeformableTracker
+        from ds_registration.tracking.tracker import DeformableTracker
 
         overrides = {"warm_start": self.params["warm_start"]}
         if self.params["reinit_every"] >= 0:

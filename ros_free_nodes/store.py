@@ -22,7 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ds_registration.io import write_mesh
+from ds_registration.geometry.io import write_mesh
 
 from .messages import RegistrationMsg
 

@@ -29,7 +29,7 @@ def _isolated_cache(tmp_path, monkeypatch):
 
 @pytest.fixture
 def blob_mesh():
-    from ds_registration.synthetic import blob
+    from ds_registration.evaluation.synthetic import blob
 
     return blob(4, seed=0)
 

@@ -6,9 +6,9 @@ import os
 import numpy as np
 import pytest
 
-from ds_registration import synthetic
+from ds_registration.evaluation import synthetic
 from ds_registration.cli import main
-from ds_registration.io import write_mesh
+from ds_registration.geometry.io import write_mesh
 
 
 @pytest.fixture(scope="module")
@@ -34,7 +34,7 @@ def test_register_end_to_end(scan_case, tmp_path, capsys):
     corr = np.load(out / "correspondences.npz")
     assert corr["template_to_scan_point"].shape == (len(demo.template_vertices),)
     # Against the generator's ground truth: most template vertices land within 3 cm of where they are.
-    from ds_registration.io import read_mesh
+    from ds_registration.geometry.io import read_mesh
 
     deformed, _ = read_mesh(out / "deformed_template.ply")
     error = np.linalg.norm(deformed - demo.truth, axis=1)
@@ -88,7 +88,7 @@ def test_unwritable_output_folder(scan_case, tmp_path, capsys):
 
 
 def test_output_folder_is_all_or_nothing(tmp_path):
-    from ds_registration.outputs import OutputFolder
+    from ds_registration.scan.outputs import OutputFolder
 
     target = tmp_path / "result"
     with pytest.raises(RuntimeError):

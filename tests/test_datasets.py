@@ -1,4 +1,4 @@
-"""Tests for ds_registration.datasets: the fixed pair list always; FAUST_r reading when the data is there."""
+"""Tests for ds_registration.evaluation.datasets: the fixed pair list always; FAUST_r reading when the data is there."""
 
 import json
 from pathlib import Path
@@ -6,8 +6,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from ds_registration import datasets as dsets
-from ds_registration.datasets import FaustR, faust_r_available
+from ds_registration.evaluation import datasets as dsets
+from ds_registration.evaluation.datasets import FaustR, faust_r_available
 
 needs_faust = pytest.mark.skipif(not faust_r_available(), reason="FAUST_r not found (set $DS_REGISTRATION_DATA)")
 
@@ -114,7 +114,7 @@ def _fake_faust(root: Path, ids=(80, 84)) -> None:
 
 def test_bench_harness_with_stand_in_map(tmp_path):
     """The benchmark loop end to end (worker subprocess, errors, resume, outputs) with the xyz-NN map."""
-    from ds_registration import bench_registration as bench
+    from ds_registration.evaluation import benchmark as bench
 
     _fake_faust(tmp_path / "data")
     out = tmp_path / "out"
@@ -134,7 +134,7 @@ def test_bench_harness_with_stand_in_map(tmp_path):
 
 
 def test_scape_remeshed_carries_ground_truth(shared_data, tmp_path):
-    from ds_registration.datasets import ScapeRemeshed
+    from ds_registration.evaluation.datasets import ScapeRemeshed
 
     ds = ScapeRemeshed(shared_data, cache_dir=tmp_path / "scape")
     v, f = ds.shape(52)

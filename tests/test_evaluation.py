@@ -1,4 +1,4 @@
-"""Tests for ds_registration.evaluation on generated meshes (no benchmark data needed)."""
+"""Tests for ds_registration.evaluation.metrics on generated meshes (no benchmark data needed)."""
 
 import json
 
@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import trimesh
 
-from ds_registration import evaluation as ev
+from ds_registration.evaluation import metrics as ev
 
 pytest.importorskip("potpourri3d")
 

@@ -5,10 +5,10 @@ import json
 import numpy as np
 import pytest
 
-from ds_registration import datasets as dsets
-from ds_registration.bench_registration import default_out, mips_summary
+from ds_registration.evaluation import datasets as dsets
+from ds_registration.evaluation.benchmark import default_out, mips_summary
 from ds_registration.cli import main
-from ds_registration.datasets import EVALUATION_DATASETS, evaluation_dataset, faust_r_available
+from ds_registration.evaluation.datasets import EVALUATION_DATASETS, evaluation_dataset, faust_r_available
 from test_datasets import _fake_faust
 
 

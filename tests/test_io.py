@@ -3,7 +3,7 @@ import gzip
 import numpy as np
 import pytest
 
-from ds_registration.io import MeshFileError, read_mesh, read_point_cloud, write_mesh
+from ds_registration.geometry.io import MeshFileError, read_mesh, read_point_cloud, write_mesh
 
 
 @pytest.mark.parametrize("suffix", [".off", ".ply", ".obj", ".stl"])

@@ -48,7 +48,7 @@ def _graph(tmp_path, source: dict, output: str) -> str:
 def test_recording_folder_and_bags_hold_the_same_frames(recording):
     meta = json.loads((recording / "recording.json").read_text())
     assert meta["frames"] == FRAMES and "CC0" in meta["licence"]
-    from ds_registration.io import read_point_cloud
+    from ds_registration.geometry.io import read_point_cloud
 
     folder = [read_point_cloud(recording / "frames" / f"frame_{i:06d}.ply") for i in range(FRAMES)]
     for bag in ("walk.bag", "walk_mcap"):

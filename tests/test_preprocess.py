@@ -2,8 +2,9 @@ import numpy as np
 import pytest
 
 from conftest import SMALL
-from ds_registration import preprocess, synthetic
-from ds_registration.preprocess import _cache_path
+from ds_registration import preprocess
+from ds_registration.evaluation import synthetic
+from ds_registration.geometry.preprocess import _cache_path
 
 
 @pytest.fixture
@@ -82,7 +83,7 @@ def test_cache_location_from_environment(mesh, tmp_path, monkeypatch):
 
 
 def test_faust_shape_preprocessing(shared_data, tmp_path):
-    from ds_registration.io import read_mesh
+    from ds_registration.geometry.io import read_mesh
 
     v, f = read_mesh(shared_data / "FAUST_r" / "off" / "tr_reg_080.off")
     p = preprocess((v, f), None, cache=tmp_path)

@@ -4,10 +4,12 @@ import numpy as np
 import pytest
 
 from conftest import SMALL, mean_euclidean_error
-from ds_registration import ShapeError, synthetic
-from ds_registration.features import SpectralConvFeatures
-from ds_registration.weights import WeightsError, save_weights
-from ds_registration.registration import registration_deep_shells, weighted_kabsch
+from ds_registration import ShapeError
+from ds_registration.evaluation import synthetic
+from ds_registration.matching.features import SpectralConvFeatures
+from ds_registration.matching.weights import WeightsError, save_weights
+from ds_registration.geometry.rigid import weighted_kabsch
+from ds_registration.matching.registration import registration_deep_shells
 
 CONFIG = {**SMALL, "cache": {"enabled": False}}
 
@@ -126,7 +128,7 @@ def test_internal_remesh_of_irregular_input_carries_the_map_back(blob):
     np.testing.assert_array_equal(result.source_faces, dense_f)
     assert mean_euclidean_error((v, f), result.source_to_target[: len(v)], np.arange(len(v))) < 0.03
     # Deformed positions are interpolated over the stand-in surface: the deformed mesh keeps its shape.
-    from ds_registration.shape import Shape
+    from ds_registration.geometry.shape import Shape
 
     areas = Shape(result.deformed_source_vertices, result.source_faces).face_areas
     assert np.mean(areas < 1e-9 * areas.mean()) < 0.01
@@ -135,7 +137,7 @@ def test_internal_remesh_of_irregular_input_carries_the_map_back(blob):
 def test_local_search_equals_brute_force_on_its_candidates():
     import torch
 
-    from ds_registration.shells import _nearest_local
+    from ds_registration.matching.shells import _nearest_local
 
     g = torch.Generator().manual_seed(0)
     e_q, e_db = torch.randn(300, 40, generator=g), torch.randn(200, 40, generator=g)
@@ -150,7 +152,7 @@ def test_local_search_equals_brute_force_on_its_candidates():
 def test_weights_round_trip_and_version_check(tmp_path):
     import torch
 
-    from ds_registration.weights import WEIGHTS_FORMAT, load_weights
+    from ds_registration.matching.weights import WEIGHTS_FORMAT, load_weights
 
     model = SpectralConvFeatures(352, 8, 4, 2.5e4)
     save_weights(model, tmp_path / "w.pt", note="test")

@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 
-from ds_registration.remesh import (
+from ds_registration.geometry.remesh import (
     RemeshError,
     mesh_quality,
     remesh,
@@ -10,7 +10,7 @@ from ds_registration.remesh import (
     transfer_map,
     triangle_angles,
 )
-from ds_registration.synthetic import blob, refine_region
+from ds_registration.evaluation.synthetic import blob, refine_region
 
 
 def sliver_mesh(subdivisions=3):

@@ -1,10 +1,11 @@
 import numpy as np
 import pytest
 
-from ds_registration.remesh import mesh_quality
-from ds_registration.scan import ScanError, ScanMesh, mesh_point_cloud, rigid_prealign
-from ds_registration.scan_simulation import simulate_scan
-from ds_registration.synthetic import blob, random_rotation
+from ds_registration.geometry.remesh import mesh_quality
+from ds_registration.scan.meshing import ScanError, ScanMesh, mesh_point_cloud
+from ds_registration.scan.prealign import rigid_prealign
+from ds_registration.evaluation.scan_simulation import simulate_scan
+from ds_registration.evaluation.synthetic import blob, random_rotation
 
 
 def surface_distance(points, vertices, faces):

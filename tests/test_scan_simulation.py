@@ -1,8 +1,8 @@
 import numpy as np
 import pytest
 
-from ds_registration.scan_simulation import ScanSimulationError, camera_positions, simulate_scan
-from ds_registration.synthetic import blob
+from ds_registration.evaluation.scan_simulation import ScanSimulationError, camera_positions, simulate_scan
+from ds_registration.evaluation.synthetic import blob
 
 
 @pytest.fixture(scope="module")

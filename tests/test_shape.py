@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 
-from ds_registration.shape import Shape, ShapeError, as_shape, normalise
+from ds_registration.geometry.shape import Shape, ShapeError, as_shape, normalise
 
 
 def tetra():

@@ -1,4 +1,4 @@
-"""Tests for ds_registration.shot (SHOT descriptors) on generated meshes."""
+"""Tests for ds_registration.geometry.shot (SHOT descriptors) on generated meshes."""
 
 import logging
 import os
@@ -11,8 +11,8 @@ import trimesh
 from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
-from ds_registration import shot
-from ds_registration.shot import SHOT_DIM, shot_descriptors
+from ds_registration.geometry import shot
+from ds_registration.geometry.shot import SHOT_DIM, shot_descriptors
 
 log = logging.getLogger(__name__)
 
@@ -269,8 +269,8 @@ def test_faust_real_shape():
 
 
 def test_area_weights_make_shot_robust_to_sampling_density():
-    from ds_registration import synthetic
-    from ds_registration.shape import Shape
+    from ds_registration.evaluation import synthetic
+    from ds_registration.geometry.shape import Shape
 
     v, f = synthetic.blob(4, seed=1)
     dense_v, dense_f = synthetic.refine_region(v, f, rounds=1)

@@ -1,6 +1,6 @@
 import torch
 
-from ds_registration.sinkhorn import sinkhorn, sinkhorn_dense_log, squared_distances
+from ds_registration.matching.sinkhorn import sinkhorn, sinkhorn_dense_log, squared_distances
 
 
 def _problem(n=120, m=90, seed=0):

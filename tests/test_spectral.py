@@ -1,4 +1,4 @@
-"""Tests for ds_registration.spectral (cotangent Laplacian + eigensolvers)."""
+"""Tests for ds_registration.geometry.spectral (cotangent Laplacian + eigensolvers)."""
 
 import os
 from pathlib import Path
@@ -8,8 +8,8 @@ import pytest
 import scipy.linalg
 import scipy.sparse as sp
 
-from ds_registration import spectral
-from ds_registration.spectral import (
+from ds_registration.geometry import spectral
+from ds_registration.geometry.spectral import (
     cotangent_stiffness,
     laplacian_eigenpairs,
     lumped_mass,
@@ -196,6 +196,44 @@ def test_sliced_matches_dense_on_torus():
     k = _clusters(lam_d)[-1][0]  # drop a cluster that k may cut through
     _check_same_eigenspaces(lam_d[:k], phi_d[:, :k], lam_s[:k],
                             phi_s[:, :k], a)
+
+
+def _spiky_grid(n=40, eps=1e-6, every=3):
+    """A unit grid with near-duplicate vertices hanging off its boundary.
+
+    Each extra vertex sits ``eps`` edge lengths outside a boundary vertex and
+    is joined to it and its two boundary neighbours by two slivers: a vertex
+    of almost no area and clipped cotangents, as Poisson scan meshes have
+    after trimming.  With the preprocessing's mass floor (1e-3 of the mean)
+    the scaled matrix has a norm of ~1e10.
+    """
+    V, F, idx = _grid(n, n, 1.0 / (n - 1))
+    extra, faces = [], []
+    for t in range(1, n - 1, every):
+        x, v, y = idx[t - 1, 0], idx[t, 0], idx[t + 1, 0]
+        extra.append(V[v] - [0.0, eps / (n - 1), 0.0])
+        w = len(V) + len(extra) - 1
+        faces += [[x, w, v], [v, w, y]]
+    return np.r_[V, extra], np.r_[F, faces]
+
+
+def test_sliced_is_accurate_with_near_zero_area_vertices(caplog):
+    # The demo's scan mesh warned "max relative residual 2.63e-04": Ritz
+    # vectors kept rounding-level components along the ~1e10 eigenvalues of
+    # the near-zero-area vertices.  Purified Ritz vectors meet tol there.
+    V, F = _spiky_grid()
+    W = cotangent_stiffness(V, F)
+    a = lumped_mass(V, F)
+    a = np.maximum(a, 1e-3 * a.mean())
+    d = 1.0 / np.sqrt(a)
+    assert (W.diagonal() * d * d).max() > 1e10
+    with caplog.at_level("WARNING", logger=spectral.__name__):
+        lam, phi, info = laplacian_eigenpairs(W, a, 300, log=True)
+    assert info["method"] == "sliced"
+    assert info["max_rel_residual"] < 1e-7, info["max_rel_residual"]
+    assert not [r for r in caplog.records if r.levelname == "WARNING"]
+    assert abs(lam[0]) < 1e-9  # W 1 = 0: the constant is an exact eigenvector
+    assert np.abs(phi.T @ (a[:, None] * phi) - np.eye(300)).max() < 1e-10
 
 
 def test_sliced_is_deterministic_and_sign_normalised(sphere):

@@ -7,7 +7,7 @@ import pytest
 import scipy.sparse as sp
 from scipy.sparse.csgraph import connected_components
 
-from ds_registration.template import (
+from ds_registration.assets.template import (
     HumanTemplate,
     forward_kinematics,
     load_human_template,
@@ -40,7 +40,7 @@ def _joint(tpl, g, name):
 # Shipped data
 # ----------------------------------------------------------------------------------------------
 def test_package_data_small_and_licensed():
-    data = resources.files("ds_registration").joinpath("data")
+    data = resources.files("ds_registration.assets")
     npz = data.joinpath("human_template.npz").read_bytes()
     assert len(npz) < 2 * 1024 * 1024
     lic = data.joinpath("LICENSE_CC0.txt").read_text(encoding="utf-8")

@@ -6,9 +6,10 @@ import numpy as np
 import pytest
 import torch
 
-from ds_registration import preprocess, synthetic
-from ds_registration import training
-from ds_registration.training import TrainSettings, pair_loss, train
+from ds_registration import preprocess
+from ds_registration.evaluation import synthetic
+from ds_registration.learning import training
+from ds_registration.learning.training import TrainSettings, pair_loss, train
 
 CONFIG = {"preprocess": {"num_eigenpairs": 60}, "features": {"num_eigenpairs": 50}, "refinement": {"k_max": 50}}
 
@@ -24,7 +25,7 @@ def shapes():
 
 def test_loss_is_finite_and_reaches_the_weights(shapes):
     from ds_registration.config import load_config
-    from ds_registration.features import SpectralConvFeatures
+    from ds_registration.matching.features import SpectralConvFeatures
 
     torch.manual_seed(0)
     model = SpectralConvFeatures(352, 16, 16, 2.5e4)
@@ -74,7 +75,7 @@ def test_training_config_file_is_valid_and_strict(tmp_path):
     from pathlib import Path
 
     from ds_registration.config import ConfigError
-    from ds_registration.training import load_train_settings
+    from ds_registration.learning.training import load_train_settings
 
     settings, data, method = load_train_settings(Path(__file__).resolve().parents[1] / "configs" / "train_faust_r.yaml")
     assert settings.samples == 1000 and settings.init == "lowpass" and data["dataset"] == "faust_r"
@@ -102,14 +103,14 @@ def test_train_command_on_two_faust_shapes(shared_data, tmp_path):
 
 def test_lowpass_start_reproduces_the_untrained_features(shapes):
     from ds_registration.config import load_config
-    from ds_registration.features import SpectralConvFeatures, spectral_lowpass
-    from ds_registration.registration import _features_for
+    from ds_registration.matching.features import SpectralConvFeatures, spectral_lowpass
+    from ds_registration.matching.inputs import shape_features
 
     cfg = load_config({**CONFIG, "features": {"num_eigenpairs": 50, "out_channels": 16}})
     directions = training.lowpass_principal_directions(shapes, 16, 50)
     np.testing.assert_allclose(directions.T @ directions, np.eye(16), atol=1e-8)
     model = SpectralConvFeatures(352, 16, 16, 2.5e4).init_lowpass(directions)
-    learned = _features_for(shapes[0], cfg, model)
+    learned = shape_features(shapes[0], cfg, model)
     expected = spectral_lowpass(shapes[0].shot, shapes[0].evecs[:, :50], shapes[0].mass) @ directions
     np.testing.assert_allclose(learned, expected, rtol=1e-4, atol=1e-5)
 
@@ -118,8 +119,8 @@ def test_test_time_adaptation_changes_a_copy_and_lowers_the_loss(shapes):
     import copy
 
     from ds_registration.config import load_config
-    from ds_registration.features import SpectralConvFeatures
-    from ds_registration.registration import adapt_features
+    from ds_registration.matching.features import SpectralConvFeatures
+    from ds_registration.matching.adaptation import adapt_features
 
     cfg = load_config({**CONFIG, "features": {"num_eigenpairs": 50, "out_channels": 16},
                        "adaptation": {"steps": 12, "learning_rate": 1e-3, "samples": 300}})
@@ -141,10 +142,10 @@ def test_test_time_adaptation_changes_a_copy_and_lowers_the_loss(shapes):
 
 def test_shipped_weights_beat_the_untrained_mode_on_a_hard_faust_pair(shared_data):
     """FAUST_r 081 -> 098 (inter-subject): the untrained mode lands at ~7.6, the shipped weights at ~2.5."""
-    from ds_registration.datasets import FaustR
-    from ds_registration.evaluation import geodesic_error
-    from ds_registration.registration import registration_deep_shells
-    from ds_registration.weights import load_weights, shipped_weights
+    from ds_registration.evaluation.datasets import FaustR
+    from ds_registration.evaluation.metrics import geodesic_error
+    from ds_registration.matching.registration import registration_deep_shells
+    from ds_registration.matching.weights import load_weights, shipped_weights
 
     model = load_weights(shipped_weights(), expected={"in_channels": 352, "out_channels": 120})
     ds = FaustR(shared_data)

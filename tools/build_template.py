@@ -1,5 +1,5 @@
 #!/usr/bin/env python3
-r"""Build the shipped demo template ``ds_registration/data/human_template.npz`` (developer tool).
+r"""Build the shipped demo template ``ds_registration/assets/human_template.npz`` (developer tool).
 
 Source: the MakeHuman HM08 base mesh, the MPFB2 "default" standard rig with its skinning weights and
 the MPFB2 walk cycle, all CC0 1.0, as shipped inside the PyPI wheel ``anny==0.6.2``
@@ -1031,7 +1031,7 @@ def write_license(out_dir: Path, license_md: str, sha: str, weights_header: dict
     wh = ", ".join(f"{k}: {weights_header[k]!r}" for k in ("name", "copyright", "license", "description")
                    if k in weights_header)
     note = (
-        "ds_registration/data/human_template.npz -- source and licence\n"
+        "ds_registration/assets/human_template.npz -- source and licence\n"
         "===============================================================\n\n"
         "The body mesh, skeleton, skinning weights and walk cycle in human_template.npz are derived\n"
         "from the MakeHuman / MPFB2 assets as redistributed in the PyPI wheel anny 0.6.2, folder\n"
@@ -1063,7 +1063,7 @@ def write_readme(out_dir: Path, summary: dict):
 
 A closed, genus-0, edge-manifold triangle mesh of a neutral human body (the MakeHuman HM08 base
 mesh, remeshed) with the 163-bone MPFB2 default skeleton, linear-blend-skinning weights (4
-influences per vertex) and a baked walk cycle. Posing it (`ds_registration.template.pose_template`)
+influences per vertex) and a baked walk cycle. Posing it (`ds_registration.assets.template.pose_template`)
 never re-indexes vertices, so every generated pose comes with exact ground-truth correspondence.
 
 Frame: metres, +Y up, the body faces +Z (its left at +X); origin of the MakeHuman mesh (about hip

@@ -1,0 +1,238 @@
+"""Per-shape data for Deep Shells: normalisation, cotangent Laplacian eigenpairs, SHOT; cached on disk.
+
+:func:`preprocess` is the public entry point. A template used against many scans is prepared once: the
+result is stored under a content hash of the cleaned geometry and of every parameter that affects it,
+written atomically, and checked when read back (a corrupt or stale file is recomputed, never a crash).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import logging
+import os
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from ds_registration.display import CompactRepr
+from ds_registration.geometry import shot as _shot
+from ds_registration.geometry import spectral
+from ds_registration.config import CacheConfig, PreprocessConfig, config_to_dict, load_config
+from ds_registration.geometry.shape import CleanupReport, Shape, SimilarityTransform, as_shape, normalise
+
+logger = logging.getLogger(__name__)
+
+__all__ = ["PreparedShape", "preprocess", "cache_key"]
+
+# Bump when the stored arrays or their meaning change: old cache files then read as stale.
+CACHE_FORMAT = 2
+_CACHED_ARRAYS = ("evals", "evecs", "mass", "shot")
+MASS_FLOOR = 1e-3  # relative to the mean vertex area
+
+
+@dataclasses.dataclass(frozen=True, eq=False, repr=False)
+class PreparedShape(CompactRepr):
+    """Everything the matcher needs about one shape, in normalised units.
+
+    Attributes
+    ----------
+    shape : Shape
+        The cleaned mesh, centred and scaled to ``config.target_area``.
+    transform : SimilarityTransform
+        Input units → normalised units (``transform.inverse`` maps results back).
+    report : CleanupReport
+        What cleaning changed; ``report.vertex_map[i]`` is the input index of vertex ``i``.
+    evals : (K,) ascending eigenvalues of :math:`W\\phi = \\lambda A \\phi` (textbook convention).
+    evecs : (n, K) eigenvectors, :math:`\\Phi^\\top A \\Phi = I`.
+    mass : (n,) lumped (barycentric) vertex areas, the diagonal of A.
+    shot : (n, 352) SHOT descriptors, unit norm (zero rows: too few neighbours).
+    timings : seconds per stage (empty stages were read from the cache).
+    input_vertices, input_faces : the caller's mesh before cleaning, in input units (results are
+        reported for every input vertex).
+    cache_hit : whether the arrays came from the on-disk cache.
+    """
+
+    shape: Shape
+    transform: SimilarityTransform
+    report: CleanupReport
+    evals: np.ndarray
+    evecs: np.ndarray
+    mass: np.ndarray
+    shot: np.ndarray
+    timings: dict
+    input_vertices: np.ndarray
+    input_faces: np.ndarray
+    cache_hit: bool = False
+    key: str = ""
+
+    @property
+    def vertices(self) -> np.ndarray:
+        return self.shape.vertices
+
+    @property
+    def normals(self) -> np.ndarray:
+        return self.shape.normals
+
+    @property
+    def n_vertices(self) -> int:
+        return self.shape.n_vertices
+
+
+def cache_key(shape: Shape, config: PreprocessConfig) -> str:
+    """SHA-256 of the cleaned geometry (exact bytes) and every parameter that changes the result."""
+    h = hashlib.sha256()
+    h.update(f"ds_registration-preprocess-v{CACHE_FORMAT}".encode())
+    h.update(np.ascontiguousarray(shape.vertices, dtype="<f8").tobytes())
+    h.update(np.ascontiguousarray(shape.faces, dtype="<i8").tobytes())
+    h.update(json.dumps(config_to_dict(config), sort_keys=True).encode())
+    return h.hexdigest()
+
+
+def _resolve_config(config: Any) -> PreprocessConfig:
+    if isinstance(config, PreprocessConfig):
+        config.validate()
+        return config
+    return load_config(config).preprocess
+
+
+def _resolve_cache(cache: Any, config: Any) -> Path | None:
+    if cache is False or cache is None:
+        return None
+    if isinstance(cache, (str, os.PathLike)):
+        return Path(cache)
+    cache_config = CacheConfig() if isinstance(config, PreprocessConfig) else load_config(config).cache
+    return cache_config.resolved_directory() if cache_config.enabled else None
+
+
+def preprocess(mesh: Any, config: Any = None, cache: "bool | str | os.PathLike" = True) -> PreparedShape:
+    r"""Prepare one shape for matching (Deep Shells, Eisenberger et al. 2020, §1 of METHOD.md).
+
+    Steps: validate and clean the mesh (:func:`ds_registration.geometry.shape.as_shape`); centre and scale to total
+    area :math:`a^\star` (0.44); cotangent stiffness :math:`W` and lumped mass :math:`A`; the
+    :math:`K` smallest eigenpairs of :math:`W\phi = \lambda A\phi`, A-orthonormal; SHOT descriptors with
+    support radius ``shot_radius`` × :math:`\sqrt{a^\star}`.
+
+    Parameters
+    ----------
+    mesh : open3d.geometry.TriangleMesh, trimesh.Trimesh, (V, F) pair or Shape
+    config : Config, PreprocessConfig, mapping, YAML path or None
+        ``None`` takes the defaults (``configs/default.yaml``).
+    cache : bool or path
+        ``True``: use the cache directory of the config (``$DS_REGISTRATION_CACHE`` or
+        ``~/.cache/ds_registration``); a path: use that directory; ``False``: compute, store nothing.
+
+    Returns
+    -------
+    PreparedShape
+        With ``evals`` (K,), ``evecs`` (n, K), ``mass`` (n,), ``shot`` (n, 352) and ``transform``.
+    """
+    pconfig = _resolve_config(config)
+    cache_dir = _resolve_cache(cache, config)
+    t0 = time.perf_counter()
+    cleaned, report = as_shape(mesh, on_components=pconfig.on_components, on_non_manifold=pconfig.on_non_manifold)
+    if cleaned.n_vertices <= pconfig.num_eigenpairs:
+        raise ValueError(
+            f"the mesh has {cleaned.n_vertices} vertices after cleaning, not more than "
+            f"preprocess.num_eigenpairs = {pconfig.num_eigenpairs}; remesh it finer or lower num_eigenpairs"
+        )
+    shape, transform = normalise(cleaned, pconfig.target_area)
+    timings = {"validate": time.perf_counter() - t0}
+    key = cache_key(cleaned, pconfig)
+
+    arrays = _read_cache(cache_dir, key, shape.n_vertices, pconfig) if cache_dir is not None else None
+    hit = arrays is not None
+    if arrays is None:
+        arrays = _compute(shape, pconfig, timings)
+        if cache_dir is not None:
+            _write_cache(cache_dir, key, arrays)
+    input_vertices, input_faces = _input_arrays(mesh, cleaned, report)
+    return PreparedShape(
+        shape=shape, transform=transform, report=report, timings=timings, cache_hit=hit, key=key,
+        input_vertices=input_vertices, input_faces=input_faces, **arrays,
+    )
+
+
+def _input_arrays(mesh: Any, cleaned: Shape, report: CleanupReport) -> tuple[np.ndarray, np.ndarray]:
+    if not report.changed and report.n_input_vertices == cleaned.n_vertices:
+        return cleaned.vertices, cleaned.faces
+    from ds_registration.geometry.shape import mesh_arrays
+
+    vertices, faces = mesh_arrays(mesh)
+    return np.asarray(vertices, dtype=np.float64), np.asarray(faces, dtype=np.int64)
+
+
+def _compute(shape: Shape, config: PreprocessConfig, timings: dict) -> dict[str, np.ndarray]:
+    t = time.perf_counter()
+    stiffness = spectral.cotangent_stiffness(shape.vertices, shape.faces)
+    mass = spectral.lumped_mass(shape.vertices, shape.faces)
+    # A vertex surrounded by slivers has almost no area; such a row makes W - sigma A nearly singular
+    # for every shift and costs the eigen-solve its accuracy (seen on Poisson scan meshes). A floor
+    # far below any real vertex's share leaves well-shaped meshes untouched.
+    mass = np.maximum(mass, MASS_FLOOR * mass.mean())
+    timings["laplacian"] = time.perf_counter() - t
+    t = time.perf_counter()
+    evals, evecs = spectral.laplacian_eigenpairs(stiffness, mass, config.num_eigenpairs, method=config.eigensolver)
+    timings["eigenpairs"] = time.perf_counter() - t
+    t = time.perf_counter()
+    radius = config.shot_radius * np.sqrt(shape.area)
+    shot = _shot.shot_descriptors(
+        shape.vertices, shape.normals, radius, min_neighbours=config.shot_min_neighbours, lrf_weight=config.shot_lrf_weight,
+        point_weights=shape.vertex_areas if config.shot_area_weighted else None,
+    )
+    timings["shot"] = time.perf_counter() - t
+    logger.info(
+        "preprocessed %d vertices: laplacian %.2fs, eigenpairs %.2fs, shot %.2fs",
+        shape.n_vertices, timings["laplacian"], timings["eigenpairs"], timings["shot"],
+    )
+    return {"evals": evals, "evecs": evecs, "mass": mass, "shot": shot}
+
+
+def _cache_path(cache_dir: Path, key: str) -> Path:
+    return cache_dir / f"{key[:2]}" / f"{key}.npz"
+
+
+def _read_cache(cache_dir: Path, key: str, n: int, config: PreprocessConfig) -> dict[str, np.ndarray] | None:
+    path = _cache_path(cache_dir, key)
+    try:
+        if not path.is_file():
+            return None
+    except OSError:  # e.g. a file where a cache folder should be
+        return None
+    try:
+        with np.load(path, allow_pickle=False) as data:
+            if str(data["key"]) != key or int(data["format"]) != CACHE_FORMAT:
+                raise ValueError("stale entry (key or format differs)")
+            arrays = {name: np.array(data[name]) for name in _CACHED_ARRAYS}
+        k = config.num_eigenpairs
+        expected = {"evals": (k,), "evecs": (n, k), "mass": (n,), "shot": (n, 352)}
+        for name, shape in expected.items():
+            if arrays[name].shape != shape:
+                raise ValueError(f"{name} has shape {arrays[name].shape}, expected {shape}")
+            if not np.isfinite(arrays[name]).all():
+                raise ValueError(f"{name} holds non-finite values")
+    except Exception as exc:  # any damage to the file means: recompute
+        logger.warning("cache file %s unusable (%s); recomputing", path, exc)
+        return None
+    logger.debug("cache hit %s", path)
+    return arrays
+
+
+def _write_cache(cache_dir: Path, key: str, arrays: dict[str, np.ndarray]) -> None:
+    path = _cache_path(cache_dir, key)
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        with open(tmp, "wb") as fh:
+            np.savez(fh, key=np.array(key), format=np.array(CACHE_FORMAT), **arrays)
+        os.replace(tmp, path)
+    except OSError as exc:
+        # A read-only or full cache must not fail the registration; the result is still returned.
+        logger.warning("could not write cache file %s: %s", path, exc)
+        try:
+            tmp.unlink(missing_ok=True)
+        except OSError:
+            pass

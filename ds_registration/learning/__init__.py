@@ -1,0 +1,5 @@
+"""Learning: the resumable unsupervised training loop of the feature network. Builds on :mod:`ds_registration.matching`."""
+
+from ds_registration.learning.training import TrainSettings, load_train_settings, model_from_checkpoint, train
+
+__all__ = ["TrainSettings", "load_train_settings", "model_from_checkpoint", "train"]

@@ -1,0 +1,274 @@
+r"""The global step: which rigid pose of the source, and which initial correspondence, the OT shells start from.
+
+Deep Shells assumes roughly aligned inputs (its initial matching and its product embedding contain the
+coordinates); real inputs come in any pose, and bodies are bilaterally symmetric, so descriptors alone
+confuse left with right and front-and-left with back-and-right. :func:`choose_start` makes that decision
+explicit: it builds candidate starts — the purely intrinsic one, the pose as given, the feature-guided
+rigid alignment (:func:`feature_rigid_alignment`) and that alignment turned by 180° about each principal
+axis of the target (the poses a symmetric body is confused with) — prunes those whose initial plan
+already disagrees with the features, runs the differentiable OT shells of the training schedule on a
+farthest-point subsample for the rest, and keeps the best by
+
+1. **orientation**: :func:`map_chirality` of the candidate's soft map must be at least
+   ``matching.min_chirality`` (a left-right flip is an intrinsic isometry that reverses orientation:
+   every small triangle is mapped inside out; SHOT's frames are chiral, but learned features may not be);
+2. **feature agreement**: the lowest expected feature distance :math:`\sum_{ij} P_{ij} D^F_{ij} / ar D^F`
+   under the final plan. A body turned around (front and back swapped, which is orientation-preserving)
+   puts the face on the back of the head and the toes on the heels: measured on rotated FAUST_r and
+   SCAPE pairs, it costs 5–15 % more than the right start, while the OT-shells energy (the criterion of
+   Smooth Shells) often prefers the wrong one.
+
+Every candidate's figures are returned, so the quality verdict can report how close the runner-up was.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+
+import numpy as np
+import scipy.spatial
+import torch
+
+from ds_registration.config import Config
+from ds_registration.geometry.rigid import weighted_kabsch
+from ds_registration.display import CompactRepr
+from ds_registration.matching.shells import SpectralShape, ot_shells, smooth_source, smooth_target, vertex_normals_torch
+from ds_registration.matching.sinkhorn import sinkhorn, squared_distances
+
+logger = logging.getLogger(__name__)
+
+
+__all__ = ["initial_cost", "select_init_weight", "feature_rigid_alignment", "Start", "GlobalChoice", "choose_start",
+           "half_turns", "map_chirality", "plan_chirality"]
+
+
+def initial_cost(fx, fy, x: SpectralShape, y: SpectralShape, xyz_weight: float, k: int) -> torch.Tensor:
+    r"""Cost of the initial matching: :math:`D/\bar D` of the features, plus ``xyz_weight`` times the
+    same for the coarse (k-smoothed) geometry, which presumes roughly aligned poses and breaks the
+    intrinsic symmetries that descriptors alone cannot."""
+    ix, iy = x.idx(), y.idx()
+    cost = squared_distances(torch.as_tensor(fx, dtype=torch.float32)[ix], torch.as_tensor(fy, dtype=torch.float32)[iy])
+    cost.div_(cost.mean().clamp_min(1e-30))  # in place: at 5k × 5k every copy is 100 MB
+    if xyz_weight > 0:
+        geo = squared_distances(smooth_source(x, k)[ix], smooth_target(y, k)[iy])
+        cost.add_(geo.mul_(xyz_weight / geo.mean().clamp_min(1e-30)))
+        del geo
+    return cost
+
+
+def select_init_weight(fx, fy, xs: SpectralShape, ys: SpectralShape, config: Config) -> tuple[float, list[float]]:
+    """Pick the initialisation whose OT-shells energy at the end of the training schedule is lowest.
+
+    Each candidate weight of the geometric term is run through the full differentiable schedule on
+    a farthest-point subsample (cheap); a wrong initialisation (a flipped or misaligned start) ends
+    in a visibly higher energy. Returns (chosen weight, energies).
+    """
+    mc = config.matching
+    weights = list(mc.init_xyz_weights)
+    if len(weights) == 1:
+        return weights[0], []
+    area = mc.marginals == "area"
+    energies = []
+    for w in weights:
+        cost = initial_cost(fx, fy, xs, ys, w, mc.schedule[0])
+        plan = sinkhorn(cost, 2.0 * mc.sigma**2, mc.feature_sinkhorn_iterations, xs.weights(area), ys.weights(area))
+        ot = ot_shells(
+            xs, ys, plan, mc.schedule, sigma=mc.sigma, iterations=mc.sinkhorn_iterations, area_marginals=area,
+            fac_spec=mc.fac_spec, fac_norm=mc.fac_norm, ridge=mc.ridge,
+        )
+        energies.append(float(ot.energies[-1]))
+    best = int(np.argmin(energies))
+    logger.debug("initialisation energies %s for xyz weights %s", energies, weights)
+    return weights[best], energies
+
+
+def feature_rigid_alignment(fx, fy, x: SpectralShape, y: SpectralShape, config: Config, rounds: int = 6):
+    """Rigidly align X to Y from the feature soft map, then refine with features plus geometry.
+
+    A weighted Procrustes fit to the soft correspondence (the barycentric targets of every source
+    point), repeated with the geometric term switched on: feature-guided ICP. Returns (R, t).
+    """
+    ix, iy = x.idx(), y.idx()
+    mc = config.matching
+    area = mc.marginals == "area"
+    a, b = x.weights(area), y.weights(area)
+    feat = initial_cost(fx, fy, x, y, 0.0, 0)
+    src = x.vertices[ix].double().numpy()
+    tgt = y.vertices[iy]
+    rotation, translation = np.eye(3), np.zeros(3)
+    for r in range(rounds):
+        cost = feat
+        if r > 0:
+            moved = torch.as_tensor(src @ rotation.T + translation, dtype=torch.float32)
+            geo = squared_distances(moved, tgt)
+            cost = feat + max(max(mc.init_xyz_weights), 1.0) * geo / geo.mean().clamp_min(1e-30)
+        plan = sinkhorn(cost, 2.0 * mc.sigma**2, mc.feature_sinkhorn_iterations, a, b)
+        soft_targets = plan.rows(tgt).double().numpy()
+        rotation, translation = weighted_kabsch(src, soft_targets, a.double().numpy())
+    return rotation, translation
+
+
+@dataclasses.dataclass(repr=False)
+class Start(CompactRepr):
+    """One candidate start: a rigid pose of the normalised source (``rotation``, ``translation``) and the
+    weight of the coarse-geometry term in the initial cost; its figures once evaluated (NaN if pruned)."""
+
+    name: str
+    rotation: np.ndarray
+    translation: np.ndarray
+    xyz_weight: float
+    initial_feature_cost: float = float("nan")
+    feature_cost: float = float("nan")
+    chirality: float = float("nan")
+    energy: float = float("nan")
+    plan: object = None  # the final OT plan on the subsample while the choice is made (dropped after)
+
+    _repr_fields = ("name", "xyz_weight", "initial_feature_cost", "feature_cost", "chirality", "energy")
+
+    def summary(self) -> dict:
+        return {"name": self.name, "xyz_weight": self.xyz_weight, "initial_feature_cost": self.initial_feature_cost,
+                "feature_cost": self.feature_cost, "chirality": self.chirality, "energy": self.energy}
+
+
+@dataclasses.dataclass(repr=False)
+class GlobalChoice(CompactRepr):
+    """The chosen start and every candidate considered (see :func:`choose_start`)."""
+
+    start: Start
+    candidates: list
+
+    @property
+    def runner_up(self) -> Start | None:
+        """The best evaluated candidate of another basin (a different pose), or None."""
+        others = [c for c in self.candidates if c is not self.start and np.isfinite(c.feature_cost)
+                  and not _same_pose(c, self.start)]
+        return min(others, key=lambda c: c.feature_cost, default=None)
+
+
+def _same_pose(a: Start, b: Start) -> bool:
+    return bool(np.allclose(a.rotation, b.rotation, atol=1e-6) and np.allclose(a.translation, b.translation, atol=1e-6))
+
+
+def half_turns(points: np.ndarray, weights: np.ndarray) -> list[tuple[str, np.ndarray, np.ndarray]]:
+    """``(name, rotation, centre)`` of the three 180° turns about the principal axes of ``points`` (weighted):
+    the poses an elongated, bilaterally symmetric body is confused with."""
+    w = weights / weights.sum()
+    centre = w @ points
+    centred = points - centre
+    _, axes = np.linalg.eigh((centred * w[:, None]).T @ centred)
+    return [(f"turn_{name}", 2.0 * np.outer(axes[:, i], axes[:, i]) - np.eye(3), centre)
+            for i, name in enumerate(("minor", "middle", "major"))]
+
+
+def map_chirality(source_points: np.ndarray, source_normals: np.ndarray, mapped_points: np.ndarray,
+                  mapped_normals: np.ndarray, weights: np.ndarray, neighbours: int = 8) -> float:
+    r"""Whether a map keeps or reverses orientation, from the map alone (free of pose and deformation).
+
+    For each source point :math:`x` with neighbours :math:`x_j`, the linear map :math:`A` that best carries
+    the offsets :math:`x_j - x` to the offsets of their images :math:`m(x_j) - m(x)` (least squares) is
+    applied to a tangent frame :math:`(t_1, t_2)` with :math:`t_1 \times t_2 = n_x`; the point votes
+
+    .. math:: s(x) = \operatorname{sign}\,\langle A t_1 \times A t_2,\; n_{m(x)}\rangle .
+
+    Returns the ``weights``-weighted mean vote in [-1, 1]: near +1 for an orientation-preserving map,
+    near −1 for a mirrored one (a reflection maps every small triangle inside out), in between for a map
+    flipped on part of the surface. Normals must be consistently oriented on both shapes.
+
+    References: orientation-aware correspondence, Ren et al., "Continuous and orientation-preserving
+    correspondences via functional maps" (BCICP), SIGGRAPH Asia 2018; Donati et al., DUO-FMNet, CVPR 2022.
+    """
+    n = source_points.shape[0]
+    k = min(neighbours + 1, n)
+    _, idx = scipy.spatial.cKDTree(source_points).query(source_points, k=k)
+    d = source_points[idx[:, 1:]] - source_points[:, None, :]
+    e = mapped_points[idx[:, 1:]] - mapped_points[:, None, :]
+    dtd = np.einsum("nki,nkj->nij", d, d)
+    dte = np.einsum("nki,nkj->nij", d, e)
+    ridge = 1e-12 + 1e-6 * np.trace(dtd, axis1=1, axis2=2)[:, None, None]
+    a = np.linalg.solve(dtd + ridge * np.eye(3), dte)
+    nx = source_normals / np.linalg.norm(source_normals, axis=1, keepdims=True).clip(1e-12)
+    helper = np.where(np.abs(nx[:, :1]) < 0.9, np.array([[1.0, 0.0, 0.0]]), np.array([[0.0, 1.0, 0.0]]))
+    t1 = np.cross(nx, helper)
+    t1 /= np.linalg.norm(t1, axis=1, keepdims=True).clip(1e-12)
+    t2 = np.cross(nx, t1)
+    image = np.cross(np.einsum("ni,nij->nj", t1, a), np.einsum("ni,nij->nj", t2, a))
+    vote = np.sign(np.einsum("ni,ni->n", image, mapped_normals))
+    return float((weights * vote).sum() / weights.sum())
+
+
+def plan_chirality(plan, x: SpectralShape, y: SpectralShape, weights: np.ndarray) -> float:
+    """:func:`map_chirality` of a soft plan on the OT samples; each image is the plan's barycentre on Y."""
+    ix, iy = x.idx(), y.idx()
+    normals_x = vertex_normals_torch(x.vertices, x.faces)[ix]
+    normals_y = vertex_normals_torch(y.vertices, y.faces)[iy]
+    return map_chirality(x.vertices[ix].double().numpy(), normals_x.double().numpy(),
+                         plan.rows(y.vertices[iy]).double().numpy(), plan.rows(normals_y).double().numpy(), weights)
+
+
+def _posed(shape: SpectralShape, start: Start) -> SpectralShape:
+    moved = shape.vertices.double().numpy() @ start.rotation.T + start.translation
+    return dataclasses.replace(shape, vertices=torch.as_tensor(moved, dtype=shape.vertices.dtype))
+
+
+def _expected(plan, cost: torch.Tensor, a: torch.Tensor) -> float:
+    """:math:`\sum_i a_i \sum_j p_{ij} C_{ij}` with p the row-normalised plan."""
+    return float((a * (plan.row_stochastic() * cost).sum(dim=1)).sum())
+
+
+def candidate_starts(fx, fy, xs: SpectralShape, ys: SpectralShape, config: Config) -> list[Start]:
+    """The candidate starts of :func:`choose_start` (see the module notes), before any evaluation."""
+    mc = config.matching
+    w = max(mc.init_xyz_weights)
+    eye, zero = np.eye(3), np.zeros(3)
+    starts = [Start("as_given", eye, zero, float(weight)) for weight in sorted(set(mc.init_xyz_weights))]
+    starts[0].name = "intrinsic" if starts[0].xyz_weight == 0 else starts[0].name
+    if mc.rigid_alignment == "none":
+        return starts
+    rotation, translation = feature_rigid_alignment(fx, fy, xs, ys, config)
+    starts.append(Start("features", rotation, translation, w))
+    if mc.rigid_alignment == "search":
+        y_points = ys.vertices.double().numpy()
+        for name, turn, centre in half_turns(y_points, ys.mass.double().numpy()):
+            starts.append(Start(f"features+{name}", turn @ rotation, turn @ (translation - centre) + centre, w))
+    return starts
+
+
+def choose_start(fx, fy, xs: SpectralShape, ys: SpectralShape, config: Config, keep_plans: bool = False) -> GlobalChoice:
+    """Evaluate the candidate starts on the subsamples ``xs``, ``ys`` and keep the best (module notes).
+
+    Candidates whose initial plan's feature cost exceeds the best one's by more than
+    ``matching.prune_margin`` (relative) are not run through the OT shells.
+    """
+    mc = config.matching
+    area = mc.marginals == "area"
+    a, b = xs.weights(area), ys.weights(area)
+    a_np = a.double().numpy()
+    feature = squared_distances(torch.as_tensor(fx, dtype=torch.float32)[xs.idx()], torch.as_tensor(fy, dtype=torch.float32)[ys.idx()])
+    feature.div_(feature.mean().clamp_min(1e-30))
+    starts = candidate_starts(fx, fy, xs, ys, config)
+    plans = []
+    for start in starts:
+        posed = _posed(xs, start)
+        plan = sinkhorn(initial_cost(fx, fy, posed, ys, start.xyz_weight, mc.schedule[0]), 2.0 * mc.sigma**2,
+                        mc.feature_sinkhorn_iterations, a, b)
+        start.initial_feature_cost = _expected(plan, feature, a)
+        plans.append((posed, plan))
+    best_initial = min(s.initial_feature_cost for s in starts)
+    for start, (posed, plan) in zip(starts, plans):
+        if len(starts) > 1 and start.initial_feature_cost > (1.0 + mc.prune_margin) * best_initial:
+            continue
+        ot = ot_shells(posed, ys, plan, mc.schedule, sigma=mc.sigma, iterations=mc.sinkhorn_iterations, area_marginals=area,
+                       fac_spec=mc.fac_spec, fac_norm=mc.fac_norm, ridge=mc.ridge)
+        start.energy = float(ot.energies[-1])
+        start.feature_cost = _expected(ot.plan, feature, a)
+        start.chirality = plan_chirality(ot.plan, posed, ys, a_np)
+        start.plan = ot.plan
+    evaluated = [s for s in starts if np.isfinite(s.feature_cost)]
+    upright = [s for s in evaluated if s.chirality >= mc.min_chirality]
+    best = min(upright or evaluated, key=lambda s: s.feature_cost)
+    logger.debug("global stage: chose %s among %s", best.name, [s.summary() for s in starts])
+    if not keep_plans:
+        for s in starts:
+            s.plan = None
+    return GlobalChoice(best, starts)

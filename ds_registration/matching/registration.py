@@ -1,0 +1,209 @@
+"""Non-rigid registration with Deep Shells, shaped like ``open3d.pipelines.registration.registration_icp``.
+
+    import open3d as o3d, ds_registration as dsr
+    result = dsr.registration_deep_shells(source_mesh, target_mesh)
+    result.correspondence_set      # (n_source, 2) int64 [source vertex, target vertex]
+    result.deformed_source_mesh()  # the source deformed onto the target, in the target's units
+
+This module strings the stages together; each lives in its own module: :mod:`.inputs` (prepared
+shapes, features), :mod:`.global_stage` (pose and initial correspondence), :mod:`.warm` (tracking's
+warm start), :mod:`.shells` (OT shells and the hard refinement), :mod:`.result` (the result in the
+caller's vertices), :mod:`.remeshed_inputs` (irregular inputs through a remeshed stand-in).
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from typing import Any
+
+import numpy as np
+import torch
+
+from ds_registration.config import Config, load_config
+from ds_registration.geometry.preprocess import PreparedShape
+from ds_registration.geometry.rigid import check_rigid_transform
+from ds_registration.geometry.shape import mesh_arrays
+from ds_registration.matching.adaptation import adapt_features
+from ds_registration.matching.features import SpectralConvFeatures
+from ds_registration.matching.global_stage import choose_start, initial_cost
+from ds_registration.matching.inputs import eigenpairs_needed, prepared_input, shape_features, spectral_shape
+from ds_registration.matching.remeshed_inputs import carry_back, regularise_input
+from ds_registration.matching.result import DeepShellsResult, assemble_result
+from ds_registration.matching.shells import SpectralShape, hard_maps_from_ot, ot_shells, refine_hard, refinement_schedule
+from ds_registration.matching.sinkhorn import flush_denormals, sinkhorn
+from ds_registration.matching.warm import warm_start_plan
+from ds_registration.matching.weights import load_weights
+
+logger = logging.getLogger(__name__)
+
+__all__ = ["DeepShellsResult", "registration_deep_shells"]
+
+
+def registration_deep_shells(
+    source: Any,
+    target: Any,
+    max_correspondence_distance: float | None = None,
+    config: Any = None,
+    weights: Any = None,
+    init: np.ndarray | None = None,
+    init_correspondence: np.ndarray | None = None,
+) -> DeepShellsResult:
+    r"""Register ``source`` onto ``target`` non-rigidly with Deep Shells (Eisenberger et al., NeurIPS 2020).
+
+    Pipeline (METHOD.md §2–5): per-shape preprocessing (cached); features — the learned spectral
+    convolution when ``weights`` is given, else the axiomatic features of ``config.features.untrained``;
+    an initial soft correspondence by Sinkhorn on feature distances; the OT smooth-shells levels of
+    ``config.matching.test_schedule``; nearest-neighbour hand-over to full resolution; hard-assignment
+    smooth shells up to ``config.refinement.k_max``. With ``config.remesh.irregular_inputs``, an
+    irregularly sampled input is remeshed internally and the result carried back to its vertices.
+
+    Parameters
+    ----------
+    source, target : open3d.geometry.TriangleMesh, trimesh.Trimesh, (V, F) pair, Shape or PreparedShape
+    max_correspondence_distance : float, optional
+        Inlier threshold for ``fitness``/``inlier_rmse``, in the target's units; default 2 % of
+        :math:`\sqrt{\mathrm{area}(Y)}`.
+    config : Config, mapping, YAML path or None
+    weights : path, SpectralConvFeatures or None
+        Trained feature weights (``torch.load(..., weights_only=True)``); ``None`` = untrained mode.
+    init : (4, 4) array, optional
+        Rigid pose of the source relative to the target (source units → target units), as Open3D's
+        ``init``: the matching sees the source in this pose. Because preprocessing is invariant to rigid
+        motions, a source given as a :class:`PreparedShape` is not prepared again for a new pose.
+    init_correspondence : (n_source,) int array, optional
+        A warm start: a target vertex for every source vertex (input indices), e.g. the previous
+        frame's result in tracking. The feature matching and OT stages are skipped; the source is
+        placed by the weighted Procrustes fit of these pairs and the hard refinement starts from them.
+
+    Returns
+    -------
+    DeepShellsResult
+    """
+    cfg = load_config(config)
+    with flush_denormals():
+        return _register_regularised(source, target, max_correspondence_distance, cfg, weights, init, init_correspondence)
+
+
+def _register_regularised(source, target, max_correspondence_distance, cfg: Config, weights, init=None, init_correspondence=None) -> DeepShellsResult:
+    t = time.perf_counter()
+    src, tgt = regularise_input(source, cfg), regularise_input(target, cfg)
+    remesh_seconds = time.perf_counter() - t
+    if init_correspondence is not None and (src[2] is not None or tgt[2] is not None):
+        raise ValueError("init_correspondence cannot be combined with remesh.irregular_inputs on irregular inputs")
+    result = _register(src[0], tgt[0], max_correspondence_distance, cfg, weights, init, init_correspondence)
+    if src[2] is None and tgt[2] is None:
+        return result
+    matched = tgt[0].input_vertices if isinstance(tgt[0], PreparedShape) else mesh_arrays(tgt[0])[0]
+    result = carry_back(result, matched, src[1], src[2], tgt[1], tgt[2], max_correspondence_distance)
+    result.timings["remesh_irregular"] = remesh_seconds
+    return result
+
+
+def _feature_model(weights: Any, cfg: Config) -> SpectralConvFeatures | None:
+    if weights is None or isinstance(weights, SpectralConvFeatures):
+        return weights
+    return load_weights(weights, expected={"in_channels": 352, "out_channels": cfg.features.out_channels})
+
+
+def _check_eigenpairs(px: PreparedShape, py: PreparedShape, cfg: Config) -> int:
+    k_needed = eigenpairs_needed(cfg)
+    for name, prepared in (("source", px), ("target", py)):
+        if prepared.evecs.shape[1] < k_needed:
+            raise ValueError(
+                f"the {name} was prepared with {prepared.evecs.shape[1]} eigenpairs; this configuration needs "
+                f"{k_needed} (refinement.k_max + 8, features.num_eigenpairs): prepare it with the same config"
+            )
+    return k_needed
+
+
+def _rotate(shapes, rotation: np.ndarray, translation: np.ndarray | None = None) -> None:
+    for shape in shapes:
+        moved = shape.vertices.double().numpy() @ rotation.T
+        if translation is not None:
+            moved = moved + translation
+        shape.vertices = torch.as_tensor(moved, dtype=shape.vertices.dtype)
+
+
+def _register(source: Any, target: Any, max_correspondence_distance: float | None, cfg: Config, weights: Any,
+              init=None, init_correspondence=None) -> DeepShellsResult:
+    """The pipeline on inputs used as they are (see :func:`registration_deep_shells`)."""
+    timings: dict[str, float] = {}
+    torch.manual_seed(cfg.seed)
+    t = time.perf_counter()
+    px, py = prepared_input(source, cfg), prepared_input(target, cfg)
+    timings["preprocess"] = time.perf_counter() - t
+
+    model = _feature_model(weights, cfg)
+    if cfg.adaptation.steps > 0:
+        t = time.perf_counter()
+        model = adapt_features(model, px, py, cfg)
+        timings["adaptation"] = time.perf_counter() - t
+    k_needed = _check_eigenpairs(px, py, cfg)
+    if init_correspondence is not None:
+        t = time.perf_counter()
+        x, y, plan, rotation, translation = warm_start_plan(px, py, init_correspondence, cfg, model)
+        timings["warm_start"] = time.perf_counter() - t
+        return _shells_from_plan(px, py, x, y, plan, cfg, timings, rotation, translation, max_correspondence_distance)
+    t = time.perf_counter()
+    fx, fy = shape_features(px, cfg, model), shape_features(py, cfg, model)
+    timings["features"] = time.perf_counter() - t
+
+    mc = cfg.matching
+    x = spectral_shape(px, k_needed, mc.max_points, cfg.seed)
+    y = spectral_shape(py, k_needed, mc.max_points, cfg.seed + 1)
+    area = mc.marginals == "area"
+
+    # Global decisions (rigid pose, which initialisation) are taken on a farthest-point subsample.
+    t = time.perf_counter()
+    k_select = max(mc.schedule) + 8
+    xs = spectral_shape(px, k_select, mc.selection_points, cfg.seed)
+    ys = spectral_shape(py, k_select, mc.selection_points, cfg.seed + 1)
+    rotation = np.eye(3)
+    if init is not None:
+        # Both shapes are centred on their vertex mean before scaling, so a rigid pose of the input is
+        # the same rotation of the normalised source, with no translation.
+        rotation = check_rigid_transform(init, "init")[:3, :3]
+        _rotate((x, xs), rotation)
+    with torch.no_grad():
+        choice = choose_start(fx, fy, xs, ys, cfg)
+        start = choice.start
+        _rotate((x,), start.rotation, start.translation)
+        rotation, translation = start.rotation @ rotation, start.translation
+        timings["global_stage"] = time.perf_counter() - t
+        t = time.perf_counter()
+        cost = initial_cost(fx, fy, x, y, start.xyz_weight, mc.schedule[0])
+        plan = sinkhorn(cost, 2.0 * mc.sigma**2, mc.feature_sinkhorn_iterations, x.weights(area), y.weights(area))
+        del cost
+        timings["initial_plan"] = time.perf_counter() - t
+    return _shells_from_plan(px, py, x, y, plan, cfg, timings, rotation, translation, max_correspondence_distance)
+
+
+def _shells_from_plan(px, py, x: SpectralShape, y: SpectralShape, plan, cfg: Config, timings: dict, rotation, translation,
+                      max_distance) -> DeepShellsResult:
+    """From the initial plan on: the OT shells, the hand-over, the hard refinement, the result."""
+    mc, rc = cfg.matching, cfg.refinement
+    area = mc.marginals == "area"
+    t = time.perf_counter()
+    with torch.no_grad():
+        ot = ot_shells(
+            x, y, plan, mc.test_schedule, sigma=mc.sigma, iterations=mc.sinkhorn_iterations, area_marginals=area,
+            fac_spec=mc.fac_spec, fac_norm=mc.fac_norm, ridge=mc.ridge,
+        )
+    del plan
+    timings["ot_shells"] = time.perf_counter() - t
+
+    t = time.perf_counter()
+    map_xy, map_yx = hard_maps_from_ot(x, y, ot, mc.fac_spec, mc.fac_norm)
+    schedule = refinement_schedule(rc.k_min, rc.k_max, rc.levels) if rc.enabled else [ot.k]
+    refined = refine_hard(
+        x, y, map_xy, map_yx, schedule, fac_spec=rc.fac_spec, fac_norm=rc.fac_norm, ridge=mc.ridge,
+        area_weights=area, exact_search_max_k=rc.exact_search_max_k, local_candidates=rc.local_candidates,
+    )
+    timings["refinement"] = time.perf_counter() - t
+
+    t = time.perf_counter()
+    result = assemble_result(px, py, refined, max_distance, timings, rotation, translation)
+    timings["assemble"] = time.perf_counter() - t
+    logger.info("%r", result)
+    return result

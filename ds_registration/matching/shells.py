@@ -1,0 +1,422 @@
+r"""Smooth shells: coarse-to-fine alignment in a product space of geometry, spectrum and normals.
+
+Two stages (Eisenberger et al., Deep Shells, NeurIPS 2020; Smooth Shells, CVPR 2020; METHOD.md §3, §5):
+
+* :func:`ot_shells` — the differentiable layer. For each spectral resolution :math:`k` of a schedule
+  it smooths both shapes, fits a deformation :math:`(C, \tau)` to the current soft correspondence by
+  stacked least squares, and computes a new soft correspondence by entropic OT in the product
+  embedding. It returns the per-level energies that the unsupervised loss averages.
+* :func:`refine_hard` — the test-time refinement up to :math:`k \approx 500` with hard assignments:
+  least squares on the current pairs, then new pairs by nearest neighbours in the product embedding,
+  in both directions.
+
+Notation: :math:`\Phi_{x,k}` first k eigenvectors of X (A-orthonormal), :math:`X_k = \Phi_{x,k}\Phi_{x,k}^\top
+A_x V_x` the smoothed source, :math:`X^*_k = X_k + \Phi_{x,k}\tau` the deformed one, :math:`C` (k × k)
+the functional map with :math:`\Phi_{x,k} C \approx \Pi\,\Phi_{y,k}`. Product embeddings:
+
+.. math::
+    e_x = [X^*_k,\ \alpha\,\Phi_{x,k}C,\ \beta\,n(X^*_k)], \qquad e_y = [Y_k,\ \alpha\,\Phi_{y,k},\ \beta\,n(Y_k)],
+
+:math:`\alpha = f_{spec}\lVert Y_k\rVert_F / \lVert\Phi_{y,k}\rVert_F`,
+:math:`\beta = f_{norm}\lVert Y_k\rVert_F / \lVert n(Y_k)\rVert_F`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import math
+import warnings
+from typing import Callable
+
+import numpy as np
+import scipy.spatial
+import torch
+
+from ds_registration.display import CompactRepr
+from ds_registration.matching.sinkhorn import TransportPlan, sinkhorn, squared_distances
+
+logger = logging.getLogger(__name__)
+
+__all__ = [
+    "SpectralShape",
+    "shell_weights",
+    "smooth_target",
+    "vertex_normals_torch",
+    "solve_deformation",
+    "solve_deformation_hard",
+    "ot_shells",
+    "OTShellsResult",
+    "refine_hard",
+    "RefinementResult",
+    "refinement_schedule",
+    "hard_maps_from_ot",
+    "surface_neighbours",
+]
+
+
+@dataclasses.dataclass(repr=False)
+class SpectralShape(CompactRepr):
+    """Torch view of a prepared shape: positions, eigenbasis, mass, faces, and an optional OT sample.
+
+    ``sample`` indexes the vertices that take part in the dense OT (all when ``None``);
+    ``sample_weights`` are their marginal masses (summing to one).
+    """
+
+    vertices: torch.Tensor  # (n, 3)
+    evecs: torch.Tensor  # (n, K)
+    evals: torch.Tensor  # (K,)
+    mass: torch.Tensor  # (n,)
+    faces: torch.Tensor  # (m, 3) int64
+    sample: torch.Tensor | None = None
+    sample_weights: torch.Tensor | None = None
+
+    @property
+    def n(self) -> int:
+        return int(self.vertices.shape[0])
+
+    def idx(self) -> torch.Tensor | slice:
+        return slice(None) if self.sample is None else self.sample
+
+    def weights(self, area: bool) -> torch.Tensor:
+        """Marginal masses of the OT points: area (vertex or sample areas) or uniform."""
+        if self.sample is None:
+            w = self.mass if area else torch.ones_like(self.mass)
+        else:
+            w = self.sample_weights if area and self.sample_weights is not None else torch.ones(len(self.sample), dtype=self.mass.dtype)
+        return w / w.sum()
+
+
+def shell_weights(k: int) -> tuple[int, np.ndarray]:
+    r"""The reference's sigmoid "shell" on the target: :math:`w_i = 1/(1 + e^{t(i - k)})`, i = 1..k′.
+
+    :math:`t = \ln 99 / 9`, :math:`k' = k + 8` for :math:`k \ge 10`; :math:`t = \ln 99/(k-1)`,
+    :math:`k' = 2k - 2` for :math:`2 \le k < 10` (so the weight falls from 0.99 to 0.01 over the band).
+    """
+    if k < 2:
+        raise ValueError(f"k must be at least 2, got {k}")
+    if k >= 10:
+        t, k_prime = math.log(99.0) / 9.0, k + 8
+    else:
+        t, k_prime = math.log(99.0) / (k - 1), 2 * k - 2
+    i = np.arange(1, k_prime + 1, dtype=np.float64)
+    return k_prime, 1.0 / (1.0 + np.exp(t * (i - k)))
+
+
+def smooth_source(shape: SpectralShape, k: int) -> torch.Tensor:
+    """:math:`X_k = \\Phi_k \\Phi_k^\\top A V` (hard truncation), all vertices."""
+    phi = shape.evecs[:, :k]
+    return phi @ (phi.T @ (shape.mass[:, None] * shape.vertices))
+
+
+def smooth_target(shape: SpectralShape, k: int) -> torch.Tensor:
+    """:math:`Y_k = \\Phi_{k'} \\mathrm{diag}(w) \\Phi_{k'}^\\top A V` with the sigmoid shell of :func:`shell_weights`."""
+    k_prime, w = shell_weights(k)
+    k_prime = min(k_prime, shape.evecs.shape[1])
+    w = torch.as_tensor(w[:k_prime], dtype=shape.vertices.dtype)
+    phi = shape.evecs[:, :k_prime]
+    return phi @ (w[:, None] * (phi.T @ (shape.mass[:, None] * shape.vertices)))
+
+
+def vertex_normals_torch(vertices: torch.Tensor, faces: torch.Tensor) -> torch.Tensor:
+    """Area-weighted vertex normals, differentiable; (n, 3), unit length."""
+    v0, v1, v2 = vertices[faces[:, 0]], vertices[faces[:, 1]], vertices[faces[:, 2]]
+    cross = torch.linalg.cross(v1 - v0, v2 - v0)
+    normals = torch.zeros_like(vertices)
+    for i in range(3):
+        normals = normals.index_add(0, faces[:, i], cross)
+    return normals / normals.norm(dim=1, keepdim=True).clamp_min(1e-12)
+
+
+def _embedding(geometry, spectral, normals, alpha, beta):
+    return torch.cat([geometry, alpha * spectral, beta * normals], dim=1)
+
+
+def _scales(y_geom: torch.Tensor, y_spec: torch.Tensor, y_normals: torch.Tensor, fac_spec: float, fac_norm: float):
+    y_norm = y_geom.norm()
+    return fac_spec * y_norm / y_spec.norm().clamp_min(1e-12), fac_norm * y_norm / y_normals.norm().clamp_min(1e-12)
+
+
+def solve_deformation(
+    phi_x: torch.Tensor,
+    phi_y: torch.Tensor,
+    x_k: torch.Tensor,
+    y_k: torch.Tensor,
+    to_x: Callable[[torch.Tensor], torch.Tensor],
+    to_y: Callable[[torch.Tensor], torch.Tensor],
+    ridge: float,
+    row_weights: tuple[torch.Tensor, torch.Tensor] | None = None,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    r"""Fit the functional map :math:`C` and the displacement coefficients :math:`\tau` to a correspondence.
+
+    .. math::
+        S_x = \begin{bmatrix}\Phi_x \\ p^{adj}\Phi_x\end{bmatrix},\;
+        S_y = \begin{bmatrix}p\,\Phi_y \\ \Phi_y\end{bmatrix},\;
+        R = \begin{bmatrix}p\,Y_k - X_k \\ Y_k - p^{adj}X_k\end{bmatrix},\quad
+        [C, \tau] = \arg\min \lVert W^{1/2}(S_x [C, \tau] - [S_y, R])\rVert^2 + \rho\lVert[C,\tau]\rVert^2
+
+    ``to_x`` maps a signal on Y's points to X's points (:math:`p\,\cdot`), ``to_y`` the other way
+    (:math:`p^{adj}\cdot`): soft plans or hard index maps. ``row_weights`` = (weights on X's rows,
+    weights on Y's rows), e.g. vertex areas, so the fit does not depend on vertex density. The ridge
+    :math:`\rho` is relative to the mean diagonal of the normal matrix. Solved through the normal
+    equations in float64 (k ≤ a few hundred).
+    """
+    s_x = torch.cat([phi_x, to_y(phi_x)], dim=0)
+    rhs = torch.cat([torch.cat([to_x(phi_y), phi_y], dim=0), torch.cat([to_x(y_k) - x_k, y_k - to_y(x_k)], dim=0)], dim=1)
+    if row_weights is not None:
+        w = torch.cat(row_weights)[:, None]
+        s_xw = s_x * w
+    else:
+        s_xw = s_x
+    normal = (s_xw.T @ s_x).double()
+    b = (s_xw.T @ rhs).double()
+    k = normal.shape[0]
+    normal = normal + (ridge * normal.diagonal().mean()) * torch.eye(k, dtype=normal.dtype)
+    sol = torch.linalg.solve(normal, b).to(phi_x.dtype)
+    return sol[:, :k], sol[:, k:]
+
+
+def solve_deformation_hard(
+    phi_x: torch.Tensor,
+    phi_y: torch.Tensor,
+    x_k: torch.Tensor,
+    y_k: torch.Tensor,
+    map_xy: torch.Tensor,
+    map_yx: torch.Tensor,
+    ridge: float,
+    row_weights: tuple[torch.Tensor, torch.Tensor] | None = None,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    r""":func:`solve_deformation` for hard maps, without stacking the rows.
+
+    The rows :math:`\Phi_x[\pi_{yx}]` of the second block repeat rows of :math:`\Phi_x`, so
+    :math:`S_x^\top W S_x = \Phi_x^\top \mathrm{diag}(w_x + \textstyle\sum_{j:\pi_{yx}(j)=i} w_j)\Phi_x` and the
+    right-hand side is one scatter-add and one product: half the flops and no n × k copies.
+    """
+    n_x, k = phi_x.shape
+    if row_weights is None:
+        w_x = torch.ones(n_x, dtype=phi_x.dtype)
+        w_y = torch.ones(phi_y.shape[0], dtype=phi_x.dtype)
+    else:
+        w_x, w_y = row_weights
+    counts = w_x + torch.zeros(n_x, dtype=phi_x.dtype).index_add(0, map_yx, w_y)
+    normal = (phi_x.T @ (counts[:, None] * phi_x)).double()
+    first = torch.cat([phi_y[map_xy], y_k[map_xy] - x_k], dim=1) * w_x[:, None]
+    second = torch.cat([phi_y, y_k - x_k[map_yx]], dim=1) * w_y[:, None]
+    rhs = (phi_x.T @ first.index_add(0, map_yx, second)).double()
+    normal = normal + (ridge * normal.diagonal().mean()) * torch.eye(k, dtype=normal.dtype)
+    sol = torch.linalg.solve(normal, rhs).to(phi_x.dtype)
+    return sol[:, :k], sol[:, k:]
+
+
+def _plan_maps(plan: TransportPlan):
+    return plan.rows, plan.cols
+
+
+@dataclasses.dataclass(repr=False)
+class OTShellsResult(CompactRepr):
+    """Output of :func:`ot_shells`: per-level energies (differentiable), final C, τ, plan and k."""
+
+    energies: list
+    C: torch.Tensor
+    tau: torch.Tensor
+    plan: TransportPlan
+    k: int
+
+
+def _row_weights(x: SpectralShape, y: SpectralShape, area: bool):
+    if not area:
+        return None
+    wx, wy = x.weights(True), y.weights(True)
+    # Scale to mean one so the ridge keeps its meaning.
+    return wx * wx.numel(), wy * wy.numel()
+
+
+def ot_shells(
+    x: SpectralShape,
+    y: SpectralShape,
+    plan: TransportPlan,
+    schedule: tuple[int, ...],
+    *,
+    sigma: float = 0.1,
+    iterations: int = 3,
+    area_marginals: bool = True,
+    fac_spec: float = 0.30,
+    fac_norm: float = 0.025,
+    ridge: float = 1e-6,
+) -> OTShellsResult:
+    r"""Differentiable OT smooth shells (Deep Shells §4.2): one level per k of ``schedule``.
+
+    Each level: fit :math:`(C, \tau)` to the current plan (:func:`solve_deformation`), deform
+    :math:`X^*_k`, recompute normals on the deformed and the smoothed geometry, build the product
+    embeddings, and compute a new plan by Sinkhorn on :math:`D/\bar D` with
+    :math:`\varepsilon = 2\sigma^2`. The level energy
+
+    .. math:: E_k = \sum_i \lVert X^*_k(i) - (pY_k)(i)\rVert^2 + \sum_j \lVert (p^{adj}X^*_k)(j) - Y_k(j)\rVert^2
+
+    is evaluated with the new plan on the OT points. Gradients flow through every Sinkhorn iteration
+    and every least-squares solve.
+    """
+    ix, iy = x.idx(), y.idx()
+    a, b = x.weights(area_marginals), y.weights(area_marginals)
+    row_w = _row_weights(x, y, area_marginals)
+    energies = []
+    C = tau = None
+    k = schedule[0]
+    for k in schedule:
+        phi_x, phi_y = x.evecs[:, :k], y.evecs[:, :k]
+        x_k, y_k = smooth_source(x, k), smooth_target(y, k)
+        to_x, to_y = _plan_maps(plan)
+        C, tau = solve_deformation(phi_x[ix], phi_y[iy], x_k[ix], y_k[iy], to_x, to_y, ridge, row_w)
+        x_star = x_k + phi_x @ tau
+        n_x, n_y = vertex_normals_torch(x_star, x.faces), vertex_normals_torch(y_k, y.faces)
+        alpha, beta = _scales(y_k[iy], phi_y[iy], n_y[iy], fac_spec, fac_norm)
+        e_x = _embedding(x_star[ix], (phi_x @ C)[ix], n_x[ix], alpha, beta)
+        e_y = _embedding(y_k[iy], phi_y[iy], n_y[iy], alpha, beta)
+        cost = squared_distances(e_x, e_y)
+        scale = cost.mean().detach().clamp_min(1e-30)
+        cost = cost / scale if cost.requires_grad else cost.div_(scale)
+        plan = sinkhorn(cost, 2.0 * sigma**2, iterations, a, b)
+        del cost
+        xs, ys = x_star[ix], y_k[iy]
+        energies.append(((xs - plan.rows(ys)) ** 2).sum() + ((plan.cols(xs) - ys) ** 2).sum())
+    return OTShellsResult(energies=energies, C=C, tau=tau, plan=plan, k=k)
+
+
+def refinement_schedule(k_min: int, k_max: int, levels: int) -> list[int]:
+    """``levels`` values log-spaced from k_min to k_max, rounded (as the reference: repeats allowed)."""
+    return [int(round(v)) for v in np.geomspace(k_min, k_max, levels)]
+
+
+@dataclasses.dataclass(repr=False)
+class RefinementResult(CompactRepr):
+    """Output of :func:`refine_hard` (all numpy, normalised units)."""
+
+    map_xy: np.ndarray  # (n_x,) for each source vertex, its target vertex
+    map_yx: np.ndarray  # (n_y,) for each target vertex, its source vertex
+    tau: np.ndarray  # (k, 3) displacement coefficients of the last level
+    C: np.ndarray  # (k, k) functional map of the last level
+    k: int
+    confidence: np.ndarray  # (n_x,) soft-assignment mass of the chosen target among its candidates
+    distance: np.ndarray  # (n_x,) embedding distance to the chosen target
+
+
+def _nearest(e_q: torch.Tensor, e_db: torch.Tensor, chunk: int = 2048) -> torch.Tensor:
+    """Exact nearest neighbour of each query row among the database rows (squared Euclidean)."""
+    db_sq = (e_db * e_db).sum(dim=1)[None, :]
+    out = torch.empty(e_q.shape[0], dtype=torch.long)
+    for s in range(0, e_q.shape[0], chunk):
+        out[s : s + chunk] = torch.addmm(db_sq, e_q[s : s + chunk], e_db.T, alpha=-2.0).argmin(dim=1)
+    return out
+
+
+def _nearest_local(e_q: torch.Tensor, e_db: torch.Tensor, start: torch.Tensor, neighbours: torch.Tensor):
+    """Nearest neighbour restricted to the surface neighbourhood of the previous match.
+
+    ``neighbours`` (n_db, c) lists, for each database point, its c nearest points on the surface
+    (itself included); the candidates of query i are the neighbours of ``start[i]``. Returns
+    (index, squared distances to all candidates, candidate indices).
+
+    The n × c dot products are a sampled dense–dense product (SDDMM) with the candidate pattern as a
+    sparse CSR matrix: no n × c × d copy of the database rows is made, about 13× faster at d = 500.
+    """
+    n = e_q.shape[0]
+    cand = neighbours[start]
+    c = cand.shape[1]
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", UserWarning)  # "sparse CSR support is in beta", "checks disabled"
+        pattern = torch.sparse_csr_tensor(
+            torch.arange(0, n * c + 1, c, dtype=torch.long), cand.reshape(-1), torch.zeros(n * c, dtype=e_q.dtype),
+            size=(n, e_db.shape[0]),
+        )
+        dots = torch.sparse.sampled_addmm(pattern, e_q, e_db.T, beta=0.0).values().view(n, c)
+    d = (e_db * e_db).sum(dim=1)[cand] + (e_q * e_q).sum(dim=1)[:, None] - 2.0 * dots
+    best = cand.gather(1, d.argmin(dim=1, keepdim=True))[:, 0]
+    return best, d, cand
+
+
+def surface_neighbours(vertices: np.ndarray, count: int) -> torch.Tensor:
+    """(n, count) indices of each vertex's nearest vertices in space (itself first), by kd-tree."""
+    count = min(count, vertices.shape[0])
+    _, idx = scipy.spatial.cKDTree(vertices).query(vertices, k=count)
+    return torch.as_tensor(idx.reshape(vertices.shape[0], count), dtype=torch.long)
+
+
+@torch.no_grad()
+def refine_hard(
+    x: SpectralShape,
+    y: SpectralShape,
+    map_xy: torch.Tensor,
+    map_yx: torch.Tensor,
+    schedule: list[int],
+    *,
+    fac_spec: float = 0.25,
+    fac_norm: float = 0.04,
+    ridge: float = 1e-6,
+    area_weights: bool = True,
+    exact_search_max_k: int = 64,
+    local_candidates: int = 32,
+) -> RefinementResult:
+    r"""Hard-assignment smooth shells up to the last k of ``schedule`` (Deep Shells test time, METHOD §5).
+
+    Each level fits :math:`(C, \tau)` to the current pairs in both directions
+    (:func:`solve_deformation` with index maps) and re-pairs every point with its nearest neighbour in
+    the product embedding, X → Y and Y → X. Up to ``exact_search_max_k`` the search is exact (dense);
+    above it, where the embedding has hundreds of dimensions and pairs move little between levels, it
+    is restricted to the ``local_candidates`` surface neighbours of the previous partner, which is what
+    keeps the refinement to about a second at 5k vertices.
+    """
+    dtype = x.vertices.dtype
+    rw = None
+    if area_weights:
+        rw = (x.mass / x.mass.mean(), y.mass / y.mass.mean())
+    neighbours_y = surface_neighbours(y.vertices.double().numpy(), local_candidates)
+    neighbours_x = surface_neighbours(x.vertices.double().numpy(), local_candidates)
+    C = tau = None
+    cand_d = cand_i = None
+    for k in schedule:
+        phi_x, phi_y = x.evecs[:, :k], y.evecs[:, :k]
+        x_k, y_k = smooth_source(x, k), smooth_target(y, k)
+        C, tau = solve_deformation_hard(phi_x, phi_y, x_k, y_k, map_xy, map_yx, ridge, rw)
+        x_star = x_k + phi_x @ tau
+        n_x, n_y = vertex_normals_torch(x_star, x.faces), vertex_normals_torch(y_k, y.faces)
+        alpha, beta = _scales(y_k, phi_y, n_y, fac_spec, fac_norm)
+        e_x = _embedding(x_star, phi_x @ C, n_x, alpha, beta).to(dtype)
+        e_y = _embedding(y_k, phi_y, n_y, alpha, beta).to(dtype)
+        if k <= exact_search_max_k:
+            map_xy, map_yx = _nearest(e_x, e_y), _nearest(e_y, e_x)
+            cand_d = None
+        else:
+            map_xy, cand_d, cand_i = _nearest_local(e_x, e_y, map_xy, neighbours_y)
+            map_yx, _, _ = _nearest_local(e_y, e_x, map_yx, neighbours_x)
+    if cand_d is None:  # the last level was exact: score the final pairs among their neighbourhoods
+        _, cand_d, cand_i = _nearest_local(e_x, e_y, map_xy, neighbours_y)
+    slot = (cand_i == map_xy[:, None]).float().argmax(dim=1, keepdim=True)
+    chosen = cand_d.gather(1, slot)[:, 0]
+    # Softmax over the partner's surface neighbourhood at the temperature of a typical matched pair:
+    # a distinct match scores near one, an ambiguous or distant one low.
+    prob = torch.softmax(-cand_d / chosen.median().clamp_min(1e-30), dim=1)
+    confidence = prob.gather(1, slot)[:, 0]
+    return RefinementResult(
+        map_xy=map_xy.numpy().astype(np.int64),
+        map_yx=map_yx.numpy().astype(np.int64),
+        tau=tau.double().numpy(),
+        C=C.double().numpy(),
+        k=schedule[-1],
+        confidence=confidence.double().numpy(),
+        distance=chosen.clamp_min(0).sqrt().double().numpy(),
+    )
+
+
+def hard_maps_from_ot(x: SpectralShape, y: SpectralShape, ot: OTShellsResult, fac_spec: float, fac_norm: float) -> tuple[torch.Tensor, torch.Tensor]:
+    """Full-resolution hard maps (X → Y, Y → X) from the OT stage's deformation: nearest neighbours in the
+    product embedding at every vertex (valid beyond the OT sample, since the deformation is spectral)."""
+    with torch.no_grad():
+        k = ot.k
+        phi_x, phi_y = x.evecs[:, :k], y.evecs[:, :k]
+        x_star = smooth_source(x, k) + phi_x @ ot.tau
+        y_k = smooth_target(y, k)
+        n_x, n_y = vertex_normals_torch(x_star, x.faces), vertex_normals_torch(y_k, y.faces)
+        alpha, beta = _scales(y_k, phi_y, n_y, fac_spec, fac_norm)
+        e_x = _embedding(x_star, phi_x @ ot.C, n_x, alpha, beta)
+        e_y = _embedding(y_k, phi_y, n_y, alpha, beta)
+        return _nearest(e_x, e_y), _nearest(e_y, e_x)

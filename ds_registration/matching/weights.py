@@ -1,0 +1,87 @@
+"""Trained feature weights on disk: saved with their architecture and format, loaded safely.
+
+Loading uses ``torch.load(..., weights_only=True)``: a weights file can hold tensors and plain values
+only, never code.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import torch
+
+from ds_registration.matching.features import SpectralConvFeatures
+
+__all__ = ["WeightsError", "WEIGHTS_FORMAT", "SHIPPED_WEIGHTS", "save_weights", "load_weights", "shipped_weights",
+           "resolve_weights"]
+
+WEIGHTS_FORMAT = 1
+SHIPPED_WEIGHTS = Path(__file__).resolve().parents[1] / "assets" / "weights" / "faust_r.pt"  # model card beside it
+
+
+class WeightsError(ValueError):
+    """Weights that are missing, of another format version, or of another architecture."""
+
+
+def save_weights(model: SpectralConvFeatures, path: str | os.PathLike, **metadata) -> None:
+    """Save weights with their architecture and format version (atomic write)."""
+    path = Path(path)
+    tmp = path.with_name(f".{path.name}.tmp")
+    torch.save(
+        {"format": WEIGHTS_FORMAT, "hyperparameters": model.hyperparameters(), "state_dict": model.state_dict(), "metadata": metadata},
+        tmp,
+    )
+    os.replace(tmp, path)
+
+
+def load_weights(path: str | os.PathLike, expected: dict | None = None) -> SpectralConvFeatures:
+    """Load a :class:`SpectralConvFeatures` saved by :func:`save_weights` (``weights_only=True``).
+
+    ``expected`` (e.g. ``{"in_channels": 352}``) names hyperparameters that must match; a mismatch,
+    a missing file, another format version or a malformed file raises :class:`WeightsError`.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise WeightsError(f"{path}: weights file not found")
+    try:
+        blob = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as exc:
+        raise WeightsError(f"{path}: not a readable weights file: {exc}") from exc
+    if not isinstance(blob, dict) or "state_dict" not in blob or "hyperparameters" not in blob:
+        raise WeightsError(f"{path}: not a ds_registration weights file (no state_dict/hyperparameters)")
+    if blob.get("format") != WEIGHTS_FORMAT:
+        raise WeightsError(f"{path}: weights format {blob.get('format')!r}, this version reads {WEIGHTS_FORMAT}")
+    hyper = dict(blob["hyperparameters"])
+    for name, value in (expected or {}).items():
+        if hyper.get(name) != value:
+            raise WeightsError(f"{path}: weights were trained with {name}={hyper.get(name)!r}, the config asks for {value!r}")
+    model = SpectralConvFeatures(**hyper)
+    try:
+        model.load_state_dict(blob["state_dict"])
+    except RuntimeError as exc:
+        raise WeightsError(f"{path}: weights do not fit the architecture: {exc}") from exc
+    model.eval()
+    return model
+
+
+def shipped_weights() -> Path:
+    """Path of the weights shipped with the package (trained on FAUST_r train; see its model card)."""
+    if not SHIPPED_WEIGHTS.is_file():
+        raise WeightsError(f"{SHIPPED_WEIGHTS}: the shipped weights are missing from this installation")
+    return SHIPPED_WEIGHTS
+
+
+def resolve_weights(value: "str | os.PathLike | None", base: "str | os.PathLike | None" = None) -> "Path | None":
+    """A weights option as users write it: ``None``/``"none"`` = untrained, ``"shipped"`` = the package's
+    weights, anything else a file (relative to ``base`` if given). A missing file is a :class:`WeightsError`."""
+    if value is None or str(value).strip().lower() in ("", "none"):
+        return None
+    if str(value).strip().lower() == "shipped":
+        return shipped_weights()
+    path = Path(value).expanduser()
+    if base is not None and not path.is_absolute():
+        path = Path(base) / path
+    if not path.is_file():
+        raise WeightsError(f"{path}: weights file not found")
+    return path.resolve()

@@ -1,0 +1,266 @@
+"""Scan to template in one call: mesh the scan, meet at one resolution, align rigidly, then Deep Shells.
+
+    result = register_scan_to_template(points, template_mesh)
+    result.deformed_template_vertices   # the template deformed onto the scan, in the scan's units
+
+Each stage is also callable alone: :func:`ds_registration.scan.meshing.mesh_point_cloud`,
+:func:`ds_registration.geometry.remesh.remesh`, :func:`ds_registration.scan.meshing.rigid_prealign`,
+:func:`ds_registration.matching.registration.registration_deep_shells`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import time
+from typing import Any, Callable
+
+import numpy as np
+import scipy.spatial
+
+from ds_registration.display import CompactRepr
+from ds_registration.config import Config, load_config
+from ds_registration.geometry.preprocess import PreparedShape
+from ds_registration.geometry.rigid import weighted_kabsch
+from ds_registration.matching.registration import DeepShellsResult, registration_deep_shells
+from ds_registration.scan.meshing import ScanError, ScanMesh, mesh_point_cloud
+from ds_registration.scan.prealign import rigid_prealign
+from ds_registration.geometry.shape import Shape, as_shape, mesh_arrays
+
+logger = logging.getLogger(__name__)
+
+__all__ = ["ScanRegistrationResult", "register_scan_to_template", "register_scan_mesh", "ScanError"]
+
+
+@dataclasses.dataclass(repr=False)
+class ScanRegistrationResult(CompactRepr):
+    """Template registered onto a scan; every array is in the scan's coordinates and units.
+
+    Attributes
+    ----------
+    deformed_template_vertices : (n_template, 3)
+        The template's vertices deformed onto the scan (faces: ``template_faces``).
+    template_faces : (m, 3) int64
+    template_to_scan_vertex : (n_template,) int64
+        For each template vertex, its corresponding vertex of the remeshed scan (``scan_mesh``).
+    template_to_scan_point : (n_template,) int64
+        For each template vertex, the index of the nearest original scan point to its deformed position.
+    residuals : (n_template,)
+        Distance from each deformed template vertex to that nearest original scan point.
+    rigid_transform : (4, 4)
+        The rigid pre-alignment, template coordinates → scan coordinates.
+    scan_mesh : ScanMesh
+        The scan meshed and remeshed to the unified resolution.
+    registration : DeepShellsResult
+        The non-rigid step (template → remeshed scan).
+    quality : dict
+        Flags and figures: fitness, rigid-alignment fitness, residual percentiles, warnings.
+    timings : dict
+        Seconds per stage.
+    """
+
+    deformed_template_vertices: np.ndarray
+    template_faces: np.ndarray
+    template_to_scan_vertex: np.ndarray
+    template_to_scan_point: np.ndarray
+    residuals: np.ndarray
+    rigid_transform: np.ndarray
+    scan_mesh: ScanMesh
+    registration: DeepShellsResult
+    quality: dict
+    timings: dict
+
+
+def _scan_as_mesh(scan: Any, normals, camera_locations, config: Config) -> tuple[ScanMesh, np.ndarray]:
+    """A point cloud goes through Poisson meshing; a mesh is cleaned and remeshed. Returns (mesh, points)."""
+    sc, rm = config.scan, config.remesh
+    is_mesh = (isinstance(scan, tuple) and len(scan) == 2 and np.asarray(scan[1]).ndim == 2) or hasattr(scan, "triangles")
+    if is_mesh:
+        from ds_registration.geometry.remesh import remesh
+
+        t = time.perf_counter()
+        vertices, faces = mesh_arrays(scan)
+        shape, _ = as_shape((vertices, faces), on_components="largest")
+        v, f = shape.vertices, shape.faces
+        if abs(shape.n_vertices - rm.target_vertices) > 0.1 * rm.target_vertices:
+            v, f = remesh(v, f, rm.target_vertices, seed=config.seed)
+        mesh = ScanMesh(v, f, np.ones(len(v)), {"seconds": {"remesh": time.perf_counter() - t}, "input": "mesh"})
+        return mesh, np.asarray(vertices, dtype=np.float64)
+    points = np.asarray(scan.points if hasattr(scan, "points") else scan, dtype=np.float64)
+    mesh = mesh_point_cloud(
+        scan, normals, depth=sc.poisson_depth, density_quantile=sc.density_quantile,
+        camera_locations=camera_locations, target_vertices=rm.target_vertices, seed=config.seed,
+    )
+    return mesh, points
+
+
+def register_scan_to_template(
+    scan: Any,
+    template: Any,
+    *,
+    normals: np.ndarray | None = None,
+    camera_locations: np.ndarray | None = None,
+    known_pose: np.ndarray | None = None,
+    config: Any = None,
+    weights: Any = None,
+    progress: Callable[[str], None] | None = None,
+) -> ScanRegistrationResult:
+    """Register ``template`` (a mesh) onto ``scan`` (a point cloud, or a mesh).
+
+    Stages: scan meshing (normals, Poisson, density trimming, repair) and remeshing to
+    ``config.remesh.target_vertices``; rigid pre-alignment of the template to the scan (FPFH + RANSAC
+    then point-to-plane ICP; ``known_pose`` skips the global step, ``config.scan.prealign = "none"``
+    skips both); Deep Shells from the aligned template to the remeshed scan.
+
+    Parameters
+    ----------
+    scan : (n, 3) array, open3d PointCloud, or a mesh (TriangleMesh, trimesh, (V, F))
+    template : mesh in any supported form, in the same units as the scan
+    normals : (n, 3), optional — scan normals (oriented towards the sensor)
+    camera_locations : (c, 3), optional — sensor positions, to orient estimated normals
+    known_pose : (4, 4), optional — template → scan pose if known (turntable, calibrated rig)
+
+    Raises
+    ------
+    ScanError
+        Empty, tiny or non-finite clouds; a scan that does not overlap the template after alignment.
+    """
+    cfg = load_config(config)
+    say = progress or (lambda message: logger.info("%s", message))
+    t = time.perf_counter()
+    say("meshing the scan")
+    scan_mesh, scan_points = _scan_as_mesh(scan, normals, camera_locations, cfg)
+    meshing = time.perf_counter() - t
+    say(f"  scan mesh: {scan_mesh.n_vertices} vertices ({meshing:.1f} s)")
+    result = register_scan_mesh(scan_mesh, scan_points, template, known_pose=known_pose, config=cfg, weights=weights, progress=say)
+    result.timings = {"scan_meshing": meshing, **result.timings}
+    return result
+
+
+def register_scan_mesh(
+    scan_mesh: ScanMesh,
+    scan_points: np.ndarray,
+    template: Any,
+    *,
+    known_pose: np.ndarray | None = None,
+    init_correspondence: np.ndarray | None = None,
+    config: Any = None,
+    weights: Any = None,
+    progress: Callable[[str], None] | None = None,
+) -> ScanRegistrationResult:
+    """The stages of :func:`register_scan_to_template` after meshing: rigid pre-alignment and Deep Shells.
+
+    ``template`` may be a :class:`~ds_registration.geometry.preprocess.PreparedShape`: preprocessing is invariant
+    to rigid motions, so one prepared template serves every scan (the pose reaches the matcher as
+    ``init``). ``init_correspondence`` — a scan-mesh vertex for every template vertex — is a warm start
+    (tracking): the rigid step and the global matching are skipped. ``scan_points`` are the raw points
+    the residuals are measured against.
+    """
+    cfg = load_config(config)
+    say = progress or (lambda message: logger.info("%s", message))
+    timings: dict[str, float] = {}
+    t = time.perf_counter()
+    template_v, template_f = _template_arrays(template)
+    transform = np.eye(4)
+    info: dict = {}
+    if init_correspondence is None:
+        if cfg.scan.prealign != "none":
+            say("rigid pre-alignment (global registration + ICP)")
+            transform, info = rigid_prealign(
+                template_v, scan_mesh.vertices, known_pose=known_pose, method=cfg.scan.prealign, seed=cfg.seed
+            )
+        elif known_pose is not None:
+            transform = np.asarray(known_pose, dtype=np.float64)
+        aligned = template_v @ transform[:3, :3].T + transform[:3, 3]
+        timings["rigid_alignment"] = time.perf_counter() - t
+        _check_overlap(aligned, scan_mesh.vertices, cfg.scan.min_overlap)
+
+    t = time.perf_counter()
+    say("Deep Shells registration" + (" (warm start)" if init_correspondence is not None else ""))
+    result = registration_deep_shells(
+        template, (scan_mesh.vertices, scan_mesh.faces), config=cfg, weights=weights,
+        init=None if init_correspondence is not None else transform, init_correspondence=init_correspondence,
+    )
+    timings["deep_shells"] = time.perf_counter() - t
+    for stage, seconds in result.timings.items():
+        timings[f"deep_shells.{stage}"] = seconds
+
+    t = time.perf_counter()
+    deformed = result.deformed_source_vertices
+    if init_correspondence is not None:  # the pose the matcher found, for the record
+        rotation, translation = weighted_kabsch(template_v, deformed, np.ones(len(template_v)))
+        transform = np.eye(4)
+        transform[:3, :3], transform[:3, 3] = rotation, translation
+    distance, nearest_point = scipy.spatial.cKDTree(scan_points).query(deformed)
+    scale = np.sqrt(Shape(scan_mesh.vertices, scan_mesh.faces).area)
+    quality = {
+        "fitness": result.fitness,
+        "inlier_rmse": result.inlier_rmse,
+        "rigid_fitness": info.get("fitness"),
+        "residual_median": float(np.median(distance)),
+        "residual_p95": float(np.percentile(distance, 95)),
+        "residual_median_over_sqrt_area": float(np.median(distance) / scale),
+        "cycle_error_mean_over_sqrt_area": _cycle_error(result, template_v, template_f),
+        "stretched_edge_fraction": _stretched_edge_fraction(template_v, deformed, template_f),
+        "warnings": [],
+    }
+    if result.fitness < 0.8:
+        quality["warnings"].append(f"low fitness {result.fitness:.2f}: parts of the template did not find the scan")
+    if quality["residual_median_over_sqrt_area"] > 0.02:
+        quality["warnings"].append("large residuals: the deformed template is far from the scan in places")
+    quality["ok"] = not quality["warnings"]
+    timings["outputs"] = time.perf_counter() - t
+    return ScanRegistrationResult(
+        deformed_template_vertices=deformed,
+        template_faces=template_f,
+        template_to_scan_vertex=result.source_to_target,
+        template_to_scan_point=nearest_point.astype(np.int64),
+        residuals=distance,
+        rigid_transform=transform,
+        scan_mesh=scan_mesh,
+        registration=result,
+        quality=quality,
+        timings=timings,
+    )
+
+
+def _template_arrays(template: Any) -> tuple[np.ndarray, np.ndarray]:
+    if isinstance(template, PreparedShape):
+        return np.asarray(template.input_vertices, dtype=np.float64), np.asarray(template.input_faces, dtype=np.int64)
+    v, f = mesh_arrays(template)
+    return np.asarray(v, dtype=np.float64), np.asarray(f, dtype=np.int64)
+
+
+def _cycle_error(result: DeepShellsResult, template_v: np.ndarray, template_f: np.ndarray) -> float:
+    """Mean distance on the template between a vertex and where template → scan → template brings
+    it, over sqrt(template area): near 0 for a consistent map, large where the map slides or folds."""
+    back = result.target_to_source[result.source_to_target]
+    distance = np.linalg.norm(template_v[back] - template_v, axis=1)
+    return float(np.mean(distance) / np.sqrt(Shape(template_v, template_f).area))
+
+
+def _stretched_edge_fraction(rest: np.ndarray, deformed: np.ndarray, faces: np.ndarray, factor: float = 2.0) -> float:
+    """Fraction of template edges whose length the deformation changes by more than ``factor``.
+
+    Articulated motion keeps the surface nearly isometric (about 1 % of edges here, at joints); a
+    limb matched to the wrong part of the scan has to tear the surface and shows as a jump (measured
+    on the walk recording: 1 % for good frames, 7-12 % for frames with a leg on the wrong leg), while
+    the residuals stay small because the torn template still lies on the scan."""
+    edges = np.unique(np.sort(np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]]), axis=1), axis=0)
+    before = np.linalg.norm(rest[edges[:, 0]] - rest[edges[:, 1]], axis=1)
+    after = np.linalg.norm(deformed[edges[:, 0]] - deformed[edges[:, 1]], axis=1)
+    ok = before > 0
+    ratio = np.abs(np.log(np.maximum(after[ok], 1e-300) / before[ok]))
+    return float(np.mean(ratio > np.log(factor)))
+
+
+def _check_overlap(template_vertices: np.ndarray, scan_vertices: np.ndarray, min_overlap: float) -> None:
+    """Fail clearly when, after alignment, too little of the template lies near the scan."""
+    extent = np.linalg.norm(scan_vertices.max(0) - scan_vertices.min(0))
+    distance, _ = scipy.spatial.cKDTree(scan_vertices).query(template_vertices)
+    overlap = float(np.mean(distance < 0.05 * extent))
+    if overlap < min_overlap:
+        raise ScanError(
+            f"the scan does not overlap the template: after rigid alignment only {overlap:.0%} of the template "
+            f"lies within 5 % of the scan's size of it (need {min_overlap:.0%}); check units, the object, or pass known_pose"
+        )
