@@ -40,6 +40,117 @@ def _existing(path: str | os.PathLike) -> Path:
     return path
 
 
+_PLY_SIZES = {"char": 1, "uchar": 1, "int8": 1, "uint8": 1, "short": 2, "ushort": 2, "int16": 2, "uint16": 2,
+              "int": 4, "uint": 4, "int32": 4, "uint32": 4, "float": 4, "float32": 4, "double": 8, "float64": 8}
+
+
+def _header_lines(path: Path, end: bytes, limit: int = 1 << 16) -> tuple[list[str], int]:
+    """The text lines of a file's header up to and including the line starting with ``end``, and the
+    header's length in bytes; a MeshFileError when there is no such line in the first ``limit`` bytes."""
+    with open(path, "rb") as fh:
+        head = fh.read(limit)
+    if not head:
+        raise MeshFileError(f"{path}: the file is empty (no points, no vertices)")
+    lines, offset = [], 0
+    for raw in head.splitlines(keepends=True):
+        offset += len(raw)
+        line = raw.decode("ascii", errors="replace").strip()
+        lines.append(line)
+        if raw.lstrip().startswith(end):
+            return lines, offset
+    raise MeshFileError(f"{path}: not a valid {path.suffix.lower()} file: no {end.decode()!r} line in its header")
+
+
+def _truncated(path: Path, what: str, need: int, have: int, unit: str) -> MeshFileError:
+    return MeshFileError(f"{path}: truncated or damaged: the header declares {what}, which needs at least {need:,} {unit} of data; the file holds {have:,} {unit}")
+
+
+def _plural(name: str, count: int) -> str:
+    return name if count == 1 else {"vertex": "vertices"}.get(name, name + "s")
+
+
+def _check_ply(path: Path) -> None:
+    """Compare a PLY file's header with the data it holds: a cut-off file is an error, not a smaller scan.
+
+    Binary files must hold at least the bytes of their fixed-size elements (every vertex), lists counted
+    at their minimum (a face at three indices); ASCII files at least one line per element.
+    """
+    lines, offset = _header_lines(path, b"end_header")
+    if not lines or lines[0] != "ply":
+        raise MeshFileError(f"{path}: not a valid .ply file: it does not start with 'ply'")
+    fmt, elements = "", []
+    for line in lines:
+        words = line.split()
+        if words[:1] == ["format"] and len(words) > 1:
+            fmt = words[1]
+        elif words[:1] == ["element"] and len(words) == 3 and words[2].isdigit():
+            elements.append([words[1], int(words[2]), 0])
+        elif words[:1] == ["property"] and elements and len(words) >= 3:
+            if words[1] == "list" and len(words) == 5 and words[2] in _PLY_SIZES and words[3] in _PLY_SIZES:
+                entries = 3 if elements[-1][0] == "face" else 0
+                elements[-1][2] += _PLY_SIZES[words[2]] + entries * _PLY_SIZES[words[3]]
+            elif words[1] in _PLY_SIZES:
+                elements[-1][2] += _PLY_SIZES[words[1]]
+            else:
+                raise MeshFileError(f"{path}: not a valid .ply file: unknown property line {line!r}")
+    declared = " and ".join(f"{count:,} {_plural(name, count)}" for name, count, _ in elements) or "no element"
+    data = path.stat().st_size - offset
+    if fmt.startswith("binary"):
+        need = sum(count * size for _, count, size in elements)
+        if data < need:
+            raise _truncated(path, declared, need, data, "bytes")
+    elif fmt == "ascii":
+        need = sum(count for _, count, _ in elements)
+        with open(path, "rb") as fh:
+            fh.seek(offset)
+            have = sum(1 for line in fh if line.strip())
+        if have < need:
+            raise _truncated(path, declared, need, have, "lines")
+    else:
+        raise MeshFileError(f"{path}: not a valid .ply file: unknown format {fmt!r}")
+
+
+_PCD_TYPES = {"ascii", "binary", "binary_compressed"}
+
+
+def _check_pcd(path: Path) -> None:
+    """Compare a PCD file's header (POINTS, SIZE, COUNT, DATA) with the data it holds."""
+    lines, offset = _header_lines(path, b"DATA")
+    fields = {}
+    for line in lines:
+        words = line.split()
+        if words and not words[0].startswith("#"):
+            fields[words[0].upper()] = words[1:]
+    try:
+        points = int(fields["POINTS"][0])
+        sizes = [int(v) for v in fields["SIZE"]]
+        counts = [int(v) for v in fields.get("COUNT", ["1"] * len(sizes))]
+        kind = fields["DATA"][0].lower()
+    except (KeyError, IndexError, ValueError) as exc:
+        raise MeshFileError(f"{path}: not a valid .pcd file: its header lacks or garbles {exc}") from None
+    if kind not in _PCD_TYPES:
+        raise MeshFileError(f"{path}: not a valid .pcd file: DATA {kind!r}")
+    data = path.stat().st_size - offset
+    declared = f"{points:,} points"
+    if kind == "binary":
+        need = points * sum(size * count for size, count in zip(sizes, counts))
+        if data < need:
+            raise _truncated(path, declared, need, data, "bytes")
+    elif kind == "binary_compressed":
+        with open(path, "rb") as fh:
+            fh.seek(offset)
+            sizes_word = fh.read(8)
+        compressed = int.from_bytes(sizes_word[:4], "little") if len(sizes_word) == 8 else 0
+        if data < 8 + compressed or (points and not compressed):
+            raise _truncated(path, declared, 8 + compressed, data, "bytes")
+    else:
+        with open(path, "rb") as fh:
+            fh.seek(offset)
+            have = sum(1 for line in fh if line.strip())
+        if have < points:
+            raise _truncated(path, declared, points, have, "lines")
+
+
 def read_mesh(path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray]:
     """Read a triangle mesh; returns ``(vertices (n, 3) float64, faces (m, 3) int64)`` in file order.
 
@@ -52,6 +163,8 @@ def read_mesh(path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray]:
     suffix = mesh_suffix(path)
     if suffix not in MESH_SUFFIXES:
         raise MeshFileError(f"{path}: unsupported mesh file type {suffix!r}; expected one of {', '.join(MESH_SUFFIXES)}")
+    if suffix == ".ply":
+        _check_ply(path)
     try:
         if suffix == ".off.gz":
             with gzip.open(path, "rb") as fh:
@@ -109,6 +222,9 @@ def read_point_cloud(path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray | 
         return array[:, :3], (array[:, 3:] if array.shape[1] == 6 else None)
     import open3d as o3d
 
+    # Open3D reads a cut-off file into a full-size cloud (the missing rows zero) with only a console
+    # message: the header is checked against the file's size first.
+    {".ply": _check_ply, ".pcd": _check_pcd}.get(suffix, lambda _: None)(path)
     cloud = o3d.io.read_point_cloud(str(path), format="auto")
     points = np.asarray(cloud.points, dtype=np.float64)
     if points.shape[0] == 0:

@@ -22,16 +22,20 @@ from ds_registration.display import CompactRepr
 from ds_registration.geometry import shot as _shot
 from ds_registration.geometry import spectral
 from ds_registration.config import CacheConfig, PreprocessConfig, config_to_dict, load_config
-from ds_registration.geometry.shape import CleanupReport, Shape, SimilarityTransform, as_shape, normalise
+from ds_registration.geometry.shape import CleanupReport, Shape, ShapeError, SimilarityTransform, as_shape, normalise
 
 logger = logging.getLogger(__name__)
 
-__all__ = ["PreparedShape", "preprocess", "cache_key"]
+__all__ = ["PreparedShape", "preprocess", "cache_key", "check_size", "MAX_VERTICES"]
 
 # Bump when the stored arrays or their meaning change: old cache files then read as stale.
 CACHE_FORMAT = 2
 _CACHED_ARRAYS = ("evals", "evecs", "mass", "shot")
 MASS_FLOOR = 1e-3  # relative to the mean vertex area
+#: Largest mesh preprocess accepts. At 100k vertices the 510 eigenpairs take ~2 min and ~4.6 GB here; the
+#: eigen-solve grows faster than linearly, so a 1M-vertex mesh would take tens of minutes and more memory
+#: than a workstation has. Larger meshes are refused with a message (remesh them to the unified resolution).
+MAX_VERTICES = 100_000
 
 
 @dataclasses.dataclass(frozen=True, eq=False, repr=False)
@@ -134,6 +138,7 @@ def preprocess(mesh: Any, config: Any = None, cache: "bool | str | os.PathLike" 
     cache_dir = _resolve_cache(cache, config)
     t0 = time.perf_counter()
     cleaned, report = as_shape(mesh, on_components=pconfig.on_components, on_non_manifold=pconfig.on_non_manifold)
+    check_size(cleaned.n_vertices, pconfig.num_eigenpairs)
     if cleaned.n_vertices <= pconfig.num_eigenpairs:
         raise ValueError(
             f"the mesh has {cleaned.n_vertices} vertices after cleaning, not more than "
@@ -154,6 +159,17 @@ def preprocess(mesh: Any, config: Any = None, cache: "bool | str | os.PathLike" 
         shape=shape, transform=transform, report=report, timings=timings, cache_hit=hit, key=key,
         input_vertices=input_vertices, input_faces=input_faces, **arrays,
     )
+
+
+def check_size(n_vertices: int, num_eigenpairs: int = 510) -> None:
+    """Refuse, naming the remedy, a mesh too large to preprocess in bounded time and memory (:data:`MAX_VERTICES`)."""
+    if n_vertices > MAX_VERTICES:
+        gigabytes = n_vertices * num_eigenpairs * 8 / 1e9
+        raise ShapeError(
+            f"the mesh has {n_vertices:,} vertices, more than preprocessing takes ({MAX_VERTICES:,}; its {num_eigenpairs} "
+            f"eigenvectors alone would need {gigabytes:.1f} GB): remesh it first, e.g. "
+            "ds_registration.remesh(vertices, faces, 5000) (about 10 s for 1M vertices)"
+        )
 
 
 def _input_arrays(mesh: Any, cleaned: Shape, report: CleanupReport) -> tuple[np.ndarray, np.ndarray]:

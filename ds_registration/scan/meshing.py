@@ -5,10 +5,11 @@ edge-manifold triangle mesh at the library's unified resolution:
 
 1. *validate*: an (n, 3) finite array of at least :data:`MIN_POINTS` points (:class:`ScanError` names
    what is wrong);
-2. *outliers*: statistical outlier removal (a point whose mean distance to its 20 nearest
+2. *downsample*: a voxel grid, only when there are more than ``max_points`` points, with the voxel
+   size chosen so that about ``max_points`` survive (so every later stage is bounded: a 5M-point
+   cloud costs about as much as a 300k one);
+3. *outliers*: statistical outlier removal (a point whose mean distance to its 20 nearest
    neighbours exceeds the cloud's mean by ``outlier_std_ratio`` standard deviations is dropped);
-3. *downsample*: a voxel grid, only when more than ``max_points`` remain, with the voxel size chosen
-   so that about ``max_points`` survive;
 4. *normals*: estimated when missing, by PCA over neighbours within ``normal_radius_factor`` times the
    median point spacing (Open3D ``KDTreeSearchParamHybrid``, at most 30), then oriented. With
    ``camera_locations``: towards a camera that sees the point (a coarse z-buffer per camera decides
@@ -341,14 +342,8 @@ def mesh_point_cloud(
     t = lap("validate", t_start)
 
     pcd = open3d_cloud(p, n)
-    if outlier_std_ratio is not None:
-        pcd, kept = pcd.remove_statistical_outlier(nb_neighbors=20, std_ratio=float(outlier_std_ratio))
-        if cams is not None and cams.shape[0] == p.shape[0]:
-            cams = cams[np.asarray(kept)]
-    counts["after_outlier_removal"] = len(pcd.points)
-    t = lap("outliers", t)
-
     if len(pcd.points) > max_points:
+        logger.info("%d points: voxel-downsampling to about max_points = %d", len(pcd.points), max_points)
         q = np.asarray(pcd.points)
         # Occupied voxels of a surface grow like 1 / voxel²: two corrections reach ~max_points.
         voxel = point_spacing(q, seed=seed) * np.sqrt(len(pcd.points) / max_points)
@@ -365,6 +360,15 @@ def mesh_point_cloud(
         params["voxel_size"] = float(voxel)
     counts["after_downsampling"] = len(pcd.points)
     t = lap("downsample", t)
+
+    # After the voxel grid: the 20-neighbour statistic costs ~70 s on 5M points, ~4 s on 300k; an
+    # isolated outlier stays an isolated voxel, so it is still found.
+    if outlier_std_ratio is not None:
+        pcd, kept = pcd.remove_statistical_outlier(nb_neighbors=20, std_ratio=float(outlier_std_ratio))
+        if cams is not None and cams.shape[0] == p.shape[0]:
+            cams = cams[np.asarray(kept)]
+    counts["after_outlier_removal"] = len(pcd.points)
+    t = lap("outliers", t)
     q = np.asarray(pcd.points)
     if q.shape[0] < MIN_POINTS:
         raise ScanError(f"only {q.shape[0]} points are left after outlier removal; at least {MIN_POINTS} are needed")

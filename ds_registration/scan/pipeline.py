@@ -29,7 +29,7 @@ from ds_registration.geometry.shape import Shape, as_shape, mesh_arrays
 
 logger = logging.getLogger(__name__)
 
-__all__ = ["ScanRegistrationResult", "register_scan_to_template", "register_scan_mesh", "ScanError"]
+__all__ = ["ScanRegistrationResult", "register_scan_to_template", "register_scan_mesh", "check_units", "ScanError"]
 
 
 @dataclasses.dataclass(repr=False)
@@ -71,11 +71,46 @@ class ScanRegistrationResult(CompactRepr):
     timings: dict
 
 
+def _is_mesh(scan: Any) -> bool:
+    return (isinstance(scan, tuple) and len(scan) == 2 and np.asarray(scan[1]).ndim == 2) or hasattr(scan, "triangles")
+
+
+#: Scan and template bounding-box diagonals further apart than this factor are a units mismatch.
+UNITS_RATIO = 20.0
+_UNIT_PAIRS = {1000.0: ("millimetres", "metres"), 100.0: ("centimetres", "metres"), 25.4: ("millimetres", "inches"),
+               39.37: ("inches", "metres")}
+
+
+def _diagonal(points: Any) -> float:
+    """Bounding-box diagonal of the finite rows of an (n, 3) array; NaN when there is nothing to measure."""
+    try:
+        p = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    except (TypeError, ValueError):
+        return float("nan")
+    p = p[np.isfinite(p).all(axis=1)]
+    return float(np.linalg.norm(p.max(axis=0) - p.min(axis=0))) if len(p) > 1 else float("nan")
+
+
+def check_units(scan_points: Any, template_vertices: Any, max_ratio: float = UNITS_RATIO) -> None:
+    """Fail with :class:`ScanError` when scan and template sizes differ by more than ``max_ratio``:
+    they are in different units (millimetres against metres, say), which no later stage can fix."""
+    ratio = _diagonal(scan_points) / _diagonal(template_vertices)
+    if not np.isfinite(ratio) or ratio <= 0 or 1.0 / max_ratio <= ratio <= max_ratio:
+        return  # same units, or nothing to measure (the stages' own checks name that)
+    factor = max(ratio, 1.0 / ratio)
+    known = min(_UNIT_PAIRS, key=lambda f: abs(np.log(factor / f)))
+    small, large = _UNIT_PAIRS[known] if abs(np.log(factor / known)) < 0.15 else ("", "")
+    guess = (f": {small} vs {large}?" if ratio > 1 else f": {large} vs {small}?") if small else ""
+    raise ScanError(
+        f"units differ (scan ~{float(f'{factor:.2g}'):g}× {'larger' if ratio > 1 else 'smaller'} than the template{guess}); "
+        "scale the scan or the template so that both use the same unit"
+    )
+
+
 def _scan_as_mesh(scan: Any, normals, camera_locations, config: Config) -> tuple[ScanMesh, np.ndarray]:
     """A point cloud goes through Poisson meshing; a mesh is cleaned and remeshed. Returns (mesh, points)."""
     sc, rm = config.scan, config.remesh
-    is_mesh = (isinstance(scan, tuple) and len(scan) == 2 and np.asarray(scan[1]).ndim == 2) or hasattr(scan, "triangles")
-    if is_mesh:
+    if _is_mesh(scan):
         from ds_registration.geometry.remesh import remesh
 
         t = time.perf_counter()
@@ -123,10 +158,14 @@ def register_scan_to_template(
     Raises
     ------
     ScanError
-        Empty, tiny or non-finite clouds; a scan that does not overlap the template after alignment.
+        Empty, tiny or non-finite clouds; scan and template in different units (:func:`check_units`); a
+        scan that does not overlap the template after alignment.
+    ShapeError
+        A template too large to preprocess (:data:`~ds_registration.geometry.preprocess.MAX_VERTICES`).
     """
     cfg = load_config(config)
     say = progress or (lambda message: logger.info("%s", message))
+    check_units(mesh_arrays(scan)[0] if _is_mesh(scan) else getattr(scan, "points", scan), _template_arrays(template)[0])
     t = time.perf_counter()
     say("meshing the scan")
     scan_mesh, scan_points = _scan_as_mesh(scan, normals, camera_locations, cfg)
@@ -161,6 +200,7 @@ def register_scan_mesh(
     timings: dict[str, float] = {}
     t = time.perf_counter()
     template_v, template_f = _template_arrays(template)
+    check_units(scan_mesh.vertices, template_v)
     transform = np.eye(4)
     info: dict = {}
     if init_correspondence is None:
