@@ -33,7 +33,10 @@ matching:
   init_xyz_weights: [0.0, 0.5]  # candidate weights of coarse geometry in the initial matching; lowest energy wins
   warm_prior_weight: 2.0     # warm start (tracking): weight of the previous pairs' positions in the initial cost
   selection_points: 1500     # subsample on which the candidates' OT-shells energies are compared
-  rigid_alignment: none      # "none" (poses already aligned) or "features" (feature-guided Procrustes/ICP)
+  rigid_alignment: search    # "search": candidate poses (any relative pose; see matching/global_stage.py), "features": one feature-guided pose, "none": poses aligned
+  prune_margin: 0.25         # global search: candidates whose initial feature cost exceeds the best by this (relative) are dropped
+  min_chirality: -0.25       # global search: starts whose soft map is mirrored (chirality below this) are not chosen
+  finalists: 2               # global search: the best starts of different basins run to the end; the features decide
   sigma: 0.1                 # log K = -D / (2 sigma^2), D normalised by its mean (reference)
   sinkhorn_iterations: 3     # row/column projections per OT level (reference; paper: 10)
   feature_sinkhorn_iterations: 10  # projections for the initial feature matching
@@ -53,6 +56,12 @@ refinement:
   fac_norm: 0.04             # normal channel weight, refinement (reference)
   exact_search_max_k: 6      # exact nearest neighbours up to this k; above, search the partner's neighbourhood
   local_candidates: 24       # surface neighbours searched per point above exact_search_max_k
+
+quality:                     # the verdict on every result (matching/quality.py)
+  min_chirality: 0.5         # below: the map reverses orientation (mirrored / left-right flipped)
+  max_stretched_edges: 0.05  # above this fraction of source edges stretched > 2x: torn (wrong parts matched)
+  max_cycle_error: 0.1       # above this mean source -> target -> source distance / sqrt(area): inconsistent maps
+  min_global_margin: 0.0     # below this relative feature-cost margin of the run-off's winner over the runner-up: ambiguous pose
 
 remesh:
   target_vertices: 5000      # the unified resolution scans and templates meet at

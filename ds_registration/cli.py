@@ -74,6 +74,9 @@ def _read_scan(path: str):
     return points, normals
 
 
+EXIT_NOT_OK = 3  # outputs written, but the quality verdict says the result is not to be trusted
+
+
 def _cmd_register(args) -> int:
     from ds_registration.geometry.io import read_mesh
     from ds_registration.scan.outputs import OutputFolder, write_scan_registration
@@ -93,6 +96,10 @@ def _cmd_register(args) -> int:
                                 extra={"scan": str(args.scan), "template": str(args.template)})
     flags = "ok" if result.quality["ok"] else "; ".join(result.quality["warnings"])
     _stage(f"fitness {result.quality['fitness']:.3f}, median residual {result.quality['residual_median']:.4g} ({flags}); wrote {args.output}")
+    if not result.quality["ok"]:
+        print(f"ds-registration: result not trustworthy: {'; '.join(result.quality['warnings'])} (outputs written to {args.output})",
+              file=sys.stderr)
+        return EXIT_NOT_OK
     return 0
 
 
@@ -196,7 +203,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("template", help="template mesh")
     p.add_argument("-o", "--output", required=True, help="output folder")
     p.add_argument("--config")
-    p.add_argument("--weights", help="trained feature weights: a file, or 'shipped' (default: untrained features)")
+    p.add_argument("--weights", default="auto", help="feature weights: a file, 'auto'/'shipped' (the package's trained weights; default) or 'none' (untrained features)")
     p.add_argument("--overwrite", action="store_true")
     p.set_defaults(func=_cmd_register)
 

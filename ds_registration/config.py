@@ -26,6 +26,7 @@ __all__ = [
     "FeatureConfig",
     "MatchingConfig",
     "RefinementConfig",
+    "QualityConfig",
     "AdaptationConfig",
     "TrackingConfig",
     "RemeshConfig",
@@ -99,6 +100,7 @@ class MatchingConfig:
     rigid_alignment: str = "search"  # "search" (candidate poses, any relative pose), "features" (one feature-guided pose) or "none" (poses aligned)
     prune_margin: float = 0.25  # global search: candidates whose initial feature cost exceeds the best by this (relative) are dropped
     min_chirality: float = -0.25  # global search: starts whose soft map is mirrored (chirality below this) are not chosen
+    finalists: int = 2  # global search: the best starts of different basins run to the end; the features decide
     sigma: float = 0.1  # reference: log K = -D / (2 sigma^2) with D normalised by its mean
     sinkhorn_iterations: int = 3  # reference: 3 row/column projections (paper: 10)
     feature_sinkhorn_iterations: int = 10  # initial feature matching
@@ -113,7 +115,7 @@ class MatchingConfig:
         _positive(self, "sigma", "warm_prior_weight", "selection_points", "sinkhorn_iterations", "feature_sinkhorn_iterations", "max_points", "memory_budget_mb")
         _choice(self, "marginals", ("uniform", "area"))
         _choice(self, "rigid_alignment", ("search", "features", "none"))
-        _positive(self, "prune_margin")
+        _positive(self, "prune_margin", "finalists")
         if not -1.0 <= self.min_chirality <= 1.0:
             raise ConfigError(f"matching.min_chirality must lie in [-1, 1], got {self.min_chirality}")
         for name in ("schedule", "test_schedule"):
@@ -122,6 +124,19 @@ class MatchingConfig:
                 raise ConfigError(f"matching.{name} must be an ascending list of ints >= 2, got {ks}")
         if not self.init_xyz_weights or min(self.init_xyz_weights) < 0:
             raise ConfigError(f"matching.init_xyz_weights must be a non-empty list of weights >= 0, got {list(self.init_xyz_weights)}")
+
+
+@dataclasses.dataclass(frozen=True)
+class QualityConfig:
+    min_chirality: float = 0.5  # below: the map reverses orientation (mirrored / left-right flipped)
+    max_stretched_edges: float = 0.05  # above this fraction of source edges stretched > 2x: torn (wrong parts matched)
+    max_cycle_error: float = 0.1  # above this mean source -> target -> source distance / sqrt(area): inconsistent maps
+    min_global_margin: float = 0.0  # below this relative feature-cost margin of the run-off's winner over the runner-up: ambiguous pose
+
+    def validate(self):
+        _positive(self, "max_stretched_edges", "max_cycle_error")
+        if not -1.0 <= self.min_chirality <= 1.0:
+            raise ConfigError(f"quality.min_chirality must lie in [-1, 1], got {self.min_chirality}")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -204,6 +219,7 @@ class Config:
     features: FeatureConfig = FeatureConfig()
     matching: MatchingConfig = MatchingConfig()
     refinement: RefinementConfig = RefinementConfig()
+    quality: QualityConfig = QualityConfig()
     remesh: RemeshConfig = RemeshConfig()
     scan: ScanConfig = ScanConfig()
     adaptation: AdaptationConfig = AdaptationConfig()

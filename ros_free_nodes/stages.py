@@ -41,7 +41,7 @@ def load_template(node: Node, value: str):
 
 
 def load_weights_param(node: Node, value: str):
-    """``none`` = untrained features, ``shipped`` = the package's trained weights, else a path."""
+    """``auto``/``shipped`` = the package's trained weights (the default), ``none`` = untrained features, else a path."""
     from ds_registration.matching.weights import WeightsError, resolve_weights
 
     try:
@@ -146,7 +146,7 @@ class DeepShells(Node):
     """Template → scan mesh, every frame on its own (:func:`ds_registration.scan.pipeline.register_scan_mesh`).
     Uses the pose of an upstream ``rigid_icp`` node when present, else runs the rigid step itself."""
 
-    PARAMS = {"template": "embedded", "weights": "none"}
+    PARAMS = {"template": "embedded", "weights": "auto"}
 
     def setup(self, context):
         super().setup(context)
@@ -174,7 +174,7 @@ class Tracking(Node):
     then warm starts from the previous frame, quality gates, automatic re-initialisation. On a resumed
     run the previous frame's result is read back from the run's frame store."""
 
-    PARAMS = {"template": "embedded", "weights": "none", "warm_start": True, "reinit_every": -1}
+    PARAMS = {"template": "embedded", "weights": "auto", "warm_start": True, "reinit_every": -1}
 
     def setup(self, context):
         super().setup(context)

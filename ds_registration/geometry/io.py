@@ -110,6 +110,23 @@ def _check_ply(path: Path) -> None:
         raise MeshFileError(f"{path}: not a valid .ply file: unknown format {fmt!r}")
 
 
+def _check_off(path: Path, data: bytes) -> None:
+    """Compare an ASCII OFF file's counts line with the lines it holds (one per vertex and per face)."""
+    lines = [line.split(b"#", 1)[0].strip() for line in data.splitlines()]
+    lines = [line for line in lines if line]
+    if not lines or not lines[0].split()[0].endswith(b"OFF") or b"BINARY" in lines[0]:
+        return  # not plain ASCII OFF: left to the reader
+    words = lines[0].split()[1:] or (lines[1].split() if len(lines) > 1 else [])
+    try:
+        n_vertices, n_faces = int(words[0]), int(words[1])
+    except (IndexError, ValueError):
+        raise MeshFileError(f"{path}: not a valid .off file: no vertex and face counts after 'OFF'") from None
+    have = len(lines) - (1 if lines[0].split()[1:] else 2)
+    if have < n_vertices + n_faces:
+        declared = f"{n_vertices:,} {_plural('vertex', n_vertices)} and {n_faces:,} {_plural('face', n_faces)}"
+        raise _truncated(path, declared, n_vertices + n_faces, have, "lines")
+
+
 _PCD_TYPES = {"ascii", "binary", "binary_compressed"}
 
 
@@ -166,12 +183,16 @@ def read_mesh(path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray]:
     if suffix == ".ply":
         _check_ply(path)
     try:
-        if suffix == ".off.gz":
-            with gzip.open(path, "rb") as fh:
-                data = io.BytesIO(fh.read())
-            mesh = trimesh.load(data, file_type="off", process=False, force="mesh")
+        if suffix in (".off", ".off.gz"):
+            opener = gzip.open if suffix == ".off.gz" else open
+            with opener(path, "rb") as fh:
+                data = fh.read()
+            _check_off(path, data)
+            mesh = trimesh.load(io.BytesIO(data), file_type="off", process=False, force="mesh")
         else:
             mesh = trimesh.load(str(path), file_type=suffix[1:], process=False, force="mesh")
+    except MeshFileError:
+        raise
     except (OSError, EOFError, gzip.BadGzipFile) as exc:
         raise MeshFileError(f"{path}: cannot read: {exc}") from exc
     except Exception as exc:  # trimesh raises many types for malformed content

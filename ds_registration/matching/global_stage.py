@@ -9,7 +9,7 @@ axis of the target (the poses a symmetric body is confused with) — prunes thos
 already disagrees with the features, runs the differentiable OT shells of the training schedule on a
 farthest-point subsample for the rest, and keeps the best by
 
-1. **orientation**: :func:`map_chirality` of the candidate's soft map must be at least
+1. **orientation**: :func:`~ds_registration.matching.quality.map_chirality` of the candidate's soft map must be at least
    ``matching.min_chirality`` (a left-right flip is an intrinsic isometry that reverses orientation:
    every small triangle is mapped inside out; SHOT's frames are chiral, but learned features may not be);
 2. **feature agreement**: the lowest expected feature distance :math:`\sum_{ij} P_{ij} D^F_{ij} / ar D^F`
@@ -27,12 +27,12 @@ import dataclasses
 import logging
 
 import numpy as np
-import scipy.spatial
 import torch
 
 from ds_registration.config import Config
 from ds_registration.geometry.rigid import weighted_kabsch
 from ds_registration.display import CompactRepr
+from ds_registration.matching.quality import map_chirality
 from ds_registration.matching.shells import SpectralShape, ot_shells, smooth_source, smooth_target, vertex_normals_torch
 from ds_registration.matching.sinkhorn import sinkhorn, squared_distances
 
@@ -40,7 +40,7 @@ logger = logging.getLogger(__name__)
 
 
 __all__ = ["initial_cost", "select_init_weight", "feature_rigid_alignment", "Start", "GlobalChoice", "choose_start",
-           "half_turns", "map_chirality", "plan_chirality"]
+           "half_turns", "plan_chirality", "posed_shape"]
 
 
 def initial_cost(fx, fy, x: SpectralShape, y: SpectralShape, xyz_weight: float, k: int) -> torch.Tensor:
@@ -123,6 +123,7 @@ class Start(CompactRepr):
     chirality: float = float("nan")
     energy: float = float("nan")
     plan: object = None  # the final OT plan on the subsample while the choice is made (dropped after)
+    sample_map: np.ndarray | None = None  # its hard map on the subsample, to tell basins apart
 
     _repr_fields = ("name", "xyz_weight", "initial_feature_cost", "feature_cost", "chirality", "energy")
 
@@ -137,6 +138,20 @@ class GlobalChoice(CompactRepr):
 
     start: Start
     candidates: list
+
+    def finalists(self, count: int, same_basin: float = 0.5) -> list[Start]:
+        """Up to ``count`` evaluated candidates, best first, each in a different basin: a candidate whose hard
+        map on the subsample agrees with an earlier finalist's on more than ``same_basin`` of the points is
+        skipped."""
+        ranked = sorted((c for c in self.candidates if c.sample_map is not None),
+                        key=lambda c: (c is not self.start, c.feature_cost))
+        chosen: list[Start] = []
+        for c in ranked:
+            if all(np.mean(c.sample_map == f.sample_map) <= same_basin for f in chosen):
+                chosen.append(c)
+            if len(chosen) == count:
+                break
+        return chosen
 
     @property
     def runner_up(self) -> Start | None:
@@ -161,42 +176,6 @@ def half_turns(points: np.ndarray, weights: np.ndarray) -> list[tuple[str, np.nd
             for i, name in enumerate(("minor", "middle", "major"))]
 
 
-def map_chirality(source_points: np.ndarray, source_normals: np.ndarray, mapped_points: np.ndarray,
-                  mapped_normals: np.ndarray, weights: np.ndarray, neighbours: int = 8) -> float:
-    r"""Whether a map keeps or reverses orientation, from the map alone (free of pose and deformation).
-
-    For each source point :math:`x` with neighbours :math:`x_j`, the linear map :math:`A` that best carries
-    the offsets :math:`x_j - x` to the offsets of their images :math:`m(x_j) - m(x)` (least squares) is
-    applied to a tangent frame :math:`(t_1, t_2)` with :math:`t_1 \times t_2 = n_x`; the point votes
-
-    .. math:: s(x) = \operatorname{sign}\,\langle A t_1 \times A t_2,\; n_{m(x)}\rangle .
-
-    Returns the ``weights``-weighted mean vote in [-1, 1]: near +1 for an orientation-preserving map,
-    near −1 for a mirrored one (a reflection maps every small triangle inside out), in between for a map
-    flipped on part of the surface. Normals must be consistently oriented on both shapes.
-
-    References: orientation-aware correspondence, Ren et al., "Continuous and orientation-preserving
-    correspondences via functional maps" (BCICP), SIGGRAPH Asia 2018; Donati et al., DUO-FMNet, CVPR 2022.
-    """
-    n = source_points.shape[0]
-    k = min(neighbours + 1, n)
-    _, idx = scipy.spatial.cKDTree(source_points).query(source_points, k=k)
-    d = source_points[idx[:, 1:]] - source_points[:, None, :]
-    e = mapped_points[idx[:, 1:]] - mapped_points[:, None, :]
-    dtd = np.einsum("nki,nkj->nij", d, d)
-    dte = np.einsum("nki,nkj->nij", d, e)
-    ridge = 1e-12 + 1e-6 * np.trace(dtd, axis1=1, axis2=2)[:, None, None]
-    a = np.linalg.solve(dtd + ridge * np.eye(3), dte)
-    nx = source_normals / np.linalg.norm(source_normals, axis=1, keepdims=True).clip(1e-12)
-    helper = np.where(np.abs(nx[:, :1]) < 0.9, np.array([[1.0, 0.0, 0.0]]), np.array([[0.0, 1.0, 0.0]]))
-    t1 = np.cross(nx, helper)
-    t1 /= np.linalg.norm(t1, axis=1, keepdims=True).clip(1e-12)
-    t2 = np.cross(nx, t1)
-    image = np.cross(np.einsum("ni,nij->nj", t1, a), np.einsum("ni,nij->nj", t2, a))
-    vote = np.sign(np.einsum("ni,ni->n", image, mapped_normals))
-    return float((weights * vote).sum() / weights.sum())
-
-
 def plan_chirality(plan, x: SpectralShape, y: SpectralShape, weights: np.ndarray) -> float:
     """:func:`map_chirality` of a soft plan on the OT samples; each image is the plan's barycentre on Y."""
     ix, iy = x.idx(), y.idx()
@@ -206,13 +185,14 @@ def plan_chirality(plan, x: SpectralShape, y: SpectralShape, weights: np.ndarray
                          plan.rows(y.vertices[iy]).double().numpy(), plan.rows(normals_y).double().numpy(), weights)
 
 
-def _posed(shape: SpectralShape, start: Start) -> SpectralShape:
+def posed_shape(shape: SpectralShape, start: Start) -> SpectralShape:
+    """A copy of ``shape`` with its vertices in the pose of ``start``."""
     moved = shape.vertices.double().numpy() @ start.rotation.T + start.translation
     return dataclasses.replace(shape, vertices=torch.as_tensor(moved, dtype=shape.vertices.dtype))
 
 
 def _expected(plan, cost: torch.Tensor, a: torch.Tensor) -> float:
-    """:math:`\sum_i a_i \sum_j p_{ij} C_{ij}` with p the row-normalised plan."""
+    r""":math:`\sum_i a_i \sum_j p_{ij} C_{ij}` with p the row-normalised plan."""
     return float((a * (plan.row_stochastic() * cost).sum(dim=1)).sum())
 
 
@@ -249,7 +229,7 @@ def choose_start(fx, fy, xs: SpectralShape, ys: SpectralShape, config: Config, k
     starts = candidate_starts(fx, fy, xs, ys, config)
     plans = []
     for start in starts:
-        posed = _posed(xs, start)
+        posed = posed_shape(xs, start)
         plan = sinkhorn(initial_cost(fx, fy, posed, ys, start.xyz_weight, mc.schedule[0]), 2.0 * mc.sigma**2,
                         mc.feature_sinkhorn_iterations, a, b)
         start.initial_feature_cost = _expected(plan, feature, a)
@@ -264,6 +244,7 @@ def choose_start(fx, fy, xs: SpectralShape, ys: SpectralShape, config: Config, k
         start.feature_cost = _expected(ot.plan, feature, a)
         start.chirality = plan_chirality(ot.plan, posed, ys, a_np)
         start.plan = ot.plan
+        start.sample_map = ot.plan.argmax_rows().numpy()
     evaluated = [s for s in starts if np.isfinite(s.feature_cost)]
     upright = [s for s in evaluated if s.chirality >= mc.min_chirality]
     best = min(upright or evaluated, key=lambda s: s.feature_cost)

@@ -26,14 +26,15 @@ from ds_registration.geometry.rigid import check_rigid_transform
 from ds_registration.geometry.shape import mesh_arrays
 from ds_registration.matching.adaptation import adapt_features
 from ds_registration.matching.features import SpectralConvFeatures
-from ds_registration.matching.global_stage import choose_start, initial_cost
+from ds_registration.matching.global_stage import choose_start, initial_cost, posed_shape
 from ds_registration.matching.inputs import eigenpairs_needed, prepared_input, shape_features, spectral_shape
 from ds_registration.matching.remeshed_inputs import carry_back, regularise_input
+from ds_registration.matching.quality import assess_figures, assess_map
 from ds_registration.matching.result import DeepShellsResult, assemble_result
 from ds_registration.matching.shells import SpectralShape, hard_maps_from_ot, ot_shells, refine_hard, refinement_schedule
 from ds_registration.matching.sinkhorn import flush_denormals, sinkhorn
 from ds_registration.matching.warm import warm_start_plan
-from ds_registration.matching.weights import load_weights
+from ds_registration.matching.weights import DEFAULT_WEIGHTS, load_weights, resolve_weights
 
 logger = logging.getLogger(__name__)
 
@@ -45,17 +46,22 @@ def registration_deep_shells(
     target: Any,
     max_correspondence_distance: float | None = None,
     config: Any = None,
-    weights: Any = None,
+    weights: Any = DEFAULT_WEIGHTS,
     init: np.ndarray | None = None,
     init_correspondence: np.ndarray | None = None,
 ) -> DeepShellsResult:
     r"""Register ``source`` onto ``target`` non-rigidly with Deep Shells (Eisenberger et al., NeurIPS 2020).
 
     Pipeline (METHOD.md §2–5): per-shape preprocessing (cached); features — the learned spectral
-    convolution when ``weights`` is given, else the axiomatic features of ``config.features.untrained``;
-    an initial soft correspondence by Sinkhorn on feature distances; the OT smooth-shells levels of
-    ``config.matching.test_schedule``; nearest-neighbour hand-over to full resolution; hard-assignment
-    smooth shells up to ``config.refinement.k_max``. With ``config.remesh.irregular_inputs``, an
+    convolution (the shipped weights by default), else the axiomatic features of ``config.features.untrained``;
+    the global stage (:func:`~ds_registration.matching.global_stage.choose_start`: candidate poses of the
+    source — as given, feature-guided, turned about the target's principal axes — scored on a subsample;
+    nothing is assumed about the relative pose); for the best ``config.matching.finalists`` starts of
+    different basins, an initial soft correspondence by Sinkhorn on feature (+ coarse geometry) distances,
+    the OT smooth-shells levels of ``config.matching.test_schedule``, nearest-neighbour hand-over to full
+    resolution and hard-assignment smooth shells up to ``config.refinement.k_max``; the finalist whose map
+    agrees best with the features wins. Every result carries a verdict, ``result.quality``
+    (:mod:`~ds_registration.matching.quality`). With ``config.remesh.irregular_inputs``, an
     irregularly sampled input is remeshed internally and the result carried back to its vertices.
 
     Parameters
@@ -65,8 +71,9 @@ def registration_deep_shells(
         Inlier threshold for ``fitness``/``inlier_rmse``, in the target's units; default 2 % of
         :math:`\sqrt{\mathrm{area}(Y)}`.
     config : Config, mapping, YAML path or None
-    weights : path, SpectralConvFeatures or None
-        Trained feature weights (``torch.load(..., weights_only=True)``); ``None`` = untrained mode.
+    weights : "auto", "shipped", path, SpectralConvFeatures or None
+        Feature weights (files are read with ``torch.load(..., weights_only=True)``). ``"auto"`` (default) and
+        ``"shipped"``: the package's trained weights; ``None`` (or ``"none"``): the untrained features.
     init : (4, 4) array, optional
         Rigid pose of the source relative to the target (source units → target units), as Open3D's
         ``init``: the matching sees the source in this pose. Because preprocessing is invariant to rigid
@@ -103,6 +110,10 @@ def _register_regularised(source, target, max_correspondence_distance, cfg: Conf
 def _feature_model(weights: Any, cfg: Config) -> SpectralConvFeatures | None:
     if weights is None or isinstance(weights, SpectralConvFeatures):
         return weights
+    if isinstance(weights, str) and weights.strip().lower() in ("auto", "shipped", "none", ""):
+        weights = resolve_weights(weights)
+        if weights is None:
+            return None
     return load_weights(weights, expected={"in_channels": 352, "out_channels": cfg.features.out_channels})
 
 
@@ -144,7 +155,7 @@ def _register(source: Any, target: Any, max_correspondence_distance: float | Non
         t = time.perf_counter()
         x, y, plan, rotation, translation = warm_start_plan(px, py, init_correspondence, cfg, model)
         timings["warm_start"] = time.perf_counter() - t
-        return _shells_from_plan(px, py, x, y, plan, cfg, timings, rotation, translation, max_correspondence_distance)
+        return _run_off([_shells_from_plan(px, py, x, y, plan, cfg, timings, rotation, translation, max_correspondence_distance)], cfg)
     t = time.perf_counter()
     fx, fy = shape_features(px, cfg, model), shape_features(py, cfg, model)
     timings["features"] = time.perf_counter() - t
@@ -167,20 +178,46 @@ def _register(source: Any, target: Any, max_correspondence_distance: float | Non
         _rotate((x, xs), rotation)
     with torch.no_grad():
         choice = choose_start(fx, fy, xs, ys, cfg)
-        start = choice.start
-        _rotate((x,), start.rotation, start.translation)
-        rotation, translation = start.rotation @ rotation, start.translation
-        timings["global_stage"] = time.perf_counter() - t
+    timings["global_stage"] = time.perf_counter() - t
+    # The run-off: the best starts of different basins each go through the whole pipeline; the final maps'
+    # agreement with the features decides (measured: it separates a body turned around from the right
+    # match where the subsample's figures cannot).
+    results = []
+    for start in choice.finalists(mc.finalists):
         t = time.perf_counter()
-        cost = initial_cost(fx, fy, x, y, start.xyz_weight, mc.schedule[0])
-        plan = sinkhorn(cost, 2.0 * mc.sigma**2, mc.feature_sinkhorn_iterations, x.weights(area), y.weights(area))
-        del cost
-        timings["initial_plan"] = time.perf_counter() - t
-    return _shells_from_plan(px, py, x, y, plan, cfg, timings, rotation, translation, max_correspondence_distance)
+        with torch.no_grad():
+            x_start = posed_shape(x, start)
+            cost = initial_cost(fx, fy, x_start, y, start.xyz_weight, mc.schedule[0])
+            plan = sinkhorn(cost, 2.0 * mc.sigma**2, mc.feature_sinkhorn_iterations, x_start.weights(area), y.weights(area))
+            del cost
+        run_timings = {**timings, "initial_plan": time.perf_counter() - t}
+        result = _shells_from_plan(px, py, x_start, y, plan, cfg, run_timings, start.rotation @ rotation, start.translation,
+                                   max_correspondence_distance, choice, (fx, fy), start)
+        results.append(result)
+    return _run_off(results, cfg)
+
+
+def _run_off(results: list[DeepShellsResult], cfg: Config) -> DeepShellsResult:
+    """The finalist whose map agrees best with the features, among those that keep orientation (if any)."""
+    upright = [r for r in results if r.quality.figures["chirality"] >= cfg.quality.min_chirality] or results
+    best = min(upright, key=lambda r: r.quality.figures.get("feature_cost", 0.0))
+    others = [r for r in results if r is not best]
+    if others:
+        second = min(others, key=lambda r: r.quality.figures["feature_cost"])
+        margin = (second.quality.figures["feature_cost"] - best.quality.figures["feature_cost"]) / best.quality.figures["feature_cost"]
+        best.quality = assess_figures(best.quality.figures | {"runoff_margin": float(margin),
+                                                              "runoff_runner_up": second.quality.figures.get("global_start")}, cfg)
+        for key in ("ot_shells", "refinement", "assemble", "quality", "initial_plan"):
+            best.timings[f"runoff.{key}"] = sum(r.timings.get(key, 0.0) for r in others)
+    if best.quality.ok:
+        logger.info("%r", best)
+    else:
+        logger.warning("registration result flagged: %s", "; ".join(best.quality.reasons))
+    return best
 
 
 def _shells_from_plan(px, py, x: SpectralShape, y: SpectralShape, plan, cfg: Config, timings: dict, rotation, translation,
-                      max_distance) -> DeepShellsResult:
+                      max_distance, choice=None, features=None, start=None) -> DeepShellsResult:
     """From the initial plan on: the OT shells, the hand-over, the hard refinement, the result."""
     mc, rc = cfg.matching, cfg.refinement
     area = mc.marginals == "area"
@@ -205,5 +242,9 @@ def _shells_from_plan(px, py, x: SpectralShape, y: SpectralShape, plan, cfg: Con
     t = time.perf_counter()
     result = assemble_result(px, py, refined, max_distance, timings, rotation, translation)
     timings["assemble"] = time.perf_counter() - t
-    logger.info("%r", result)
+    t = time.perf_counter()
+    deformed = px.vertices @ rotation.T + translation + px.evecs[:, : refined.tau.shape[0]] @ refined.tau
+    result.quality = assess_map(px.vertices, px.shape.faces, px.mass, py.vertices, py.shape.faces, refined.map_xy,
+                                refined.map_yx, deformed, cfg, choice, features, start)
+    timings["quality"] = time.perf_counter() - t
     return result

@@ -8,6 +8,7 @@ import numpy as np
 import scipy.spatial
 
 from ds_registration.geometry.preprocess import PreparedShape
+from ds_registration.matching.quality import RegistrationQuality
 
 
 __all__ = ['DeepShellsResult', 'follow_nearest_kept', 'assemble_result']
@@ -39,6 +40,12 @@ class DeepShellsResult:
         (a soft assignment); 0 for vertices dropped by cleaning (matched through a kept neighbour).
     timings : dict
         Seconds per stage.
+    max_correspondence_distance : float
+        The inlier threshold of ``fitness`` (target units).
+    quality : RegistrationQuality
+        The verdict (:mod:`ds_registration.matching.quality`): ``quality.ok``, ``quality.reasons`` (why not, in
+        words: a mirrored match, a torn deformation, inconsistent directions, an ambiguous pose) and
+        ``quality.figures``. Check it before trusting the maps: a wrong match can still fit closely.
     """
 
     correspondence_set: np.ndarray
@@ -51,6 +58,7 @@ class DeepShellsResult:
     confidence: np.ndarray
     timings: dict
     max_correspondence_distance: float
+    quality: RegistrationQuality | None = None
 
     @property
     def source_to_target(self) -> np.ndarray:
@@ -90,7 +98,7 @@ class DeepShellsResult:
         return (
             f"DeepShellsResult(source vertices={len(self.correspondence_set)}, target vertices="
             f"{len(self.inverse_correspondence_set)}, fitness={self.fitness:.4f}, inlier_rmse={self.inlier_rmse:.4g}, "
-            f"seconds={sum(self.timings.values()):.2f})"
+            f"seconds={sum(self.timings.values()):.2f}, {'ok' if self.quality is None or self.quality.ok else 'NOT ok: ' + '; '.join(self.quality.reasons)})"
         )
 
 

@@ -14,7 +14,7 @@ import torch
 from ds_registration.matching.features import SpectralConvFeatures
 
 __all__ = ["WeightsError", "WEIGHTS_FORMAT", "SHIPPED_WEIGHTS", "save_weights", "load_weights", "shipped_weights",
-           "resolve_weights"]
+           "resolve_weights", "DEFAULT_WEIGHTS"]
 
 WEIGHTS_FORMAT = 1
 SHIPPED_WEIGHTS = Path(__file__).resolve().parents[1] / "assets" / "weights" / "faust_r.pt"  # model card beside it
@@ -72,12 +72,20 @@ def shipped_weights() -> Path:
     return SHIPPED_WEIGHTS
 
 
+DEFAULT_WEIGHTS = "auto"
+
+
 def resolve_weights(value: "str | os.PathLike | None", base: "str | os.PathLike | None" = None) -> "Path | None":
-    """A weights option as users write it: ``None``/``"none"`` = untrained, ``"shipped"`` = the package's
-    weights, anything else a file (relative to ``base`` if given). A missing file is a :class:`WeightsError`."""
+    """A weights option as users write it: ``"auto"`` (the default) and ``"shipped"`` = the package's trained
+    weights, ``None``/``"none"`` = the untrained features, anything else a file (relative to ``base`` if given).
+    A missing file is a :class:`WeightsError`.
+
+    ``auto`` is the best measured choice (docs/benchmarks.md): the shipped weights, trained on human bodies,
+    beat the untrained features on humans (FAUST_r 1.70 vs 2.93) and, measured on SMAL animals, on those too.
+    """
     if value is None or str(value).strip().lower() in ("", "none"):
         return None
-    if str(value).strip().lower() == "shipped":
+    if str(value).strip().lower() in ("shipped", "auto"):
         return shipped_weights()
     path = Path(value).expanduser()
     if base is not None and not path.is_absolute():

@@ -16,6 +16,7 @@ Layout of a scan-to-template output folder:
 
 from __future__ import annotations
 
+import errno
 import json
 import os
 import shutil
@@ -27,7 +28,12 @@ import numpy as np
 from ds_registration.config import config_to_dict, load_config
 from ds_registration.geometry.io import write_mesh
 
-__all__ = ["OutputFolder", "write_scan_registration", "write_registration"]
+__all__ = ["OutputFolder", "OutputError", "write_scan_registration", "write_registration"]
+
+
+# Errors of writing itself (full disk, quota, read-only or failing file system), as opposed to errors of
+# the work done inside the ``with`` block, which pass through unchanged.
+_WRITE_ERRNOS = {errno.ENOSPC, errno.EDQUOT, errno.EFBIG, errno.EROFS, errno.EIO}
 
 
 class OutputFolder:
@@ -49,13 +55,42 @@ class OutputFolder:
         return self.tmp
 
     def __exit__(self, exc_type, exc, tb):
-        if exc_type is not None:
-            shutil.rmtree(self.tmp, ignore_errors=True)
-            return False
-        if self.path.exists():
-            shutil.rmtree(self.path)
-        os.replace(self.tmp, self.path)
+        if exc_type is None:
+            try:
+                self._move_into_place()
+                return False
+            except OSError as error:
+                exc = error
+        shutil.rmtree(self.tmp, ignore_errors=True)
+        if isinstance(exc, OSError) and (exc_type is None or exc.errno in _WRITE_ERRNOS):
+            # A full disk or a lost mount mid-write: name the folder and say that nothing is left of it.
+            raise OutputError(f"{self.path}: writing the outputs failed ({exc.strerror or exc}); nothing was written", exc.errno) from exc
         return False
+
+    def _move_into_place(self) -> None:
+        """Rename the finished folder onto ``path``; an old folder there (``overwrite``) is set aside
+        first and removed only after the rename, put back if the rename fails."""
+        old = None
+        if self.path.exists():
+            old = Path(tempfile.mkdtemp(prefix=f".{self.path.name}.old.", dir=self.tmp.parent))
+            os.replace(self.path, old / "previous")
+        try:
+            os.replace(self.tmp, self.path)
+        except OSError:
+            if old is not None:
+                os.replace(old / "previous", self.path)
+                old.rmdir()
+            raise
+        if old is not None:
+            shutil.rmtree(old, ignore_errors=True)
+
+
+class OutputError(OSError):
+    """The output folder could not be written; nothing of it is left on disk."""
+
+    def __init__(self, message: str, errno: int | None = None):
+        super().__init__(message)
+        self.errno = errno
 
 
 def _json_default(value):

@@ -19,9 +19,11 @@ import numpy as np
 import scipy.spatial
 
 from ds_registration.display import CompactRepr
+from ds_registration.matching.weights import DEFAULT_WEIGHTS
 from ds_registration.config import Config, load_config
 from ds_registration.geometry.preprocess import PreparedShape
 from ds_registration.geometry.rigid import weighted_kabsch
+from ds_registration.matching.quality import cycle_error, stretched_edge_fraction
 from ds_registration.matching.registration import DeepShellsResult, registration_deep_shells
 from ds_registration.scan.meshing import ScanError, ScanMesh, mesh_point_cloud
 from ds_registration.scan.prealign import rigid_prealign
@@ -137,7 +139,7 @@ def register_scan_to_template(
     camera_locations: np.ndarray | None = None,
     known_pose: np.ndarray | None = None,
     config: Any = None,
-    weights: Any = None,
+    weights: Any = DEFAULT_WEIGHTS,
     progress: Callable[[str], None] | None = None,
 ) -> ScanRegistrationResult:
     """Register ``template`` (a mesh) onto ``scan`` (a point cloud, or a mesh).
@@ -184,7 +186,7 @@ def register_scan_mesh(
     known_pose: np.ndarray | None = None,
     init_correspondence: np.ndarray | None = None,
     config: Any = None,
-    weights: Any = None,
+    weights: Any = DEFAULT_WEIGHTS,
     progress: Callable[[str], None] | None = None,
 ) -> ScanRegistrationResult:
     """The stages of :func:`register_scan_to_template` after meshing: rigid pre-alignment and Deep Shells.
@@ -240,10 +242,15 @@ def register_scan_mesh(
         "residual_median": float(np.median(distance)),
         "residual_p95": float(np.percentile(distance, 95)),
         "residual_median_over_sqrt_area": float(np.median(distance) / scale),
-        "cycle_error_mean_over_sqrt_area": _cycle_error(result, template_v, template_f),
-        "stretched_edge_fraction": _stretched_edge_fraction(template_v, deformed, template_f),
+        "cycle_error_mean_over_sqrt_area": cycle_error(template_v, result.source_to_target, result.target_to_source, np.sqrt(Shape(template_v, template_f).area)),
+        "stretched_edge_fraction": stretched_edge_fraction(template_v, deformed, template_f),
         "warnings": [],
     }
+    verdict = result.quality
+    if verdict is not None:
+        quality.update({key: value for key, value in verdict.figures.items() if key not in ("stretched_edge_fraction", "cycle_error")})
+        quality["warnings"].extend(verdict.reasons)
+    quality["verdict_ok"] = verdict is None or verdict.ok
     if result.fitness < 0.8:
         quality["warnings"].append(f"low fitness {result.fitness:.2f}: parts of the template did not find the scan")
     if quality["residual_median_over_sqrt_area"] > 0.02:
@@ -269,29 +276,6 @@ def _template_arrays(template: Any) -> tuple[np.ndarray, np.ndarray]:
         return np.asarray(template.input_vertices, dtype=np.float64), np.asarray(template.input_faces, dtype=np.int64)
     v, f = mesh_arrays(template)
     return np.asarray(v, dtype=np.float64), np.asarray(f, dtype=np.int64)
-
-
-def _cycle_error(result: DeepShellsResult, template_v: np.ndarray, template_f: np.ndarray) -> float:
-    """Mean distance on the template between a vertex and where template → scan → template brings
-    it, over sqrt(template area): near 0 for a consistent map, large where the map slides or folds."""
-    back = result.target_to_source[result.source_to_target]
-    distance = np.linalg.norm(template_v[back] - template_v, axis=1)
-    return float(np.mean(distance) / np.sqrt(Shape(template_v, template_f).area))
-
-
-def _stretched_edge_fraction(rest: np.ndarray, deformed: np.ndarray, faces: np.ndarray, factor: float = 2.0) -> float:
-    """Fraction of template edges whose length the deformation changes by more than ``factor``.
-
-    Articulated motion keeps the surface nearly isometric (about 1 % of edges here, at joints); a
-    limb matched to the wrong part of the scan has to tear the surface and shows as a jump (measured
-    on the walk recording: 1 % for good frames, 7-12 % for frames with a leg on the wrong leg), while
-    the residuals stay small because the torn template still lies on the scan."""
-    edges = np.unique(np.sort(np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]]), axis=1), axis=0)
-    before = np.linalg.norm(rest[edges[:, 0]] - rest[edges[:, 1]], axis=1)
-    after = np.linalg.norm(deformed[edges[:, 0]] - deformed[edges[:, 1]], axis=1)
-    ok = before > 0
-    ratio = np.abs(np.log(np.maximum(after[ok], 1e-300) / before[ok]))
-    return float(np.mean(ratio > np.log(factor)))
 
 
 def _check_overlap(template_vertices: np.ndarray, scan_vertices: np.ndarray, min_overlap: float) -> None:

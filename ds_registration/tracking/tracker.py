@@ -32,6 +32,7 @@ import numpy as np
 import scipy.spatial
 
 from ds_registration.display import CompactRepr
+from ds_registration.matching.weights import DEFAULT_WEIGHTS
 from ds_registration.config import Config, load_config
 from ds_registration.geometry.preprocess import PreparedShape, preprocess
 from ds_registration.scan.meshing import ScanMesh
@@ -73,10 +74,12 @@ class TrackedFrame(CompactRepr):
 
 
 def passes_gates(quality: dict, config: Config) -> bool:
-    """Whether a registration's quality figures pass the tracking gates of ``config.tracking``."""
+    """Whether a registration's quality figures pass the tracking gates of ``config.tracking`` and the
+    matcher's own verdict (``verdict_ok``: no mirrored, torn or inconsistent map)."""
     tc = config.tracking
     return (
-        quality["fitness"] >= tc.min_fitness
+        quality.get("verdict_ok", True)
+        and quality["fitness"] >= tc.min_fitness
         and quality["residual_median_over_sqrt_area"] <= tc.max_residual
         and quality["cycle_error_mean_over_sqrt_area"] <= tc.max_cycle_error
         and quality["stretched_edge_fraction"] <= tc.max_stretched_edges
@@ -87,7 +90,8 @@ def _badness(quality: dict, config: Config) -> float:
     """How far a result is past the gates (0 when it passes every one): the larger, the worse."""
     tc = config.tracking
     return (
-        max(0.0, tc.min_fitness - quality["fitness"]) / max(tc.min_fitness, 1e-9)
+        (0.0 if quality.get("verdict_ok", True) else 1.0)
+        + max(0.0, tc.min_fitness - quality["fitness"]) / max(tc.min_fitness, 1e-9)
         + max(0.0, quality["residual_median_over_sqrt_area"] / tc.max_residual - 1.0)
         + max(0.0, quality["cycle_error_mean_over_sqrt_area"] / tc.max_cycle_error - 1.0)
         + max(0.0, quality["stretched_edge_fraction"] / tc.max_stretched_edges - 1.0)
@@ -109,7 +113,7 @@ class DeformableTracker:
         Template → scan pose for the from-scratch frames, when the rig knows it.
     """
 
-    def __init__(self, template: Any, config: Any = None, weights: Any = None, known_pose: np.ndarray | None = None):
+    def __init__(self, template: Any, config: Any = None, weights: Any = DEFAULT_WEIGHTS, known_pose: np.ndarray | None = None):
         self.config = load_config(config)
         self.template = template if isinstance(template, PreparedShape) else preprocess(template, self.config, cache=self.config.cache.enabled)
         self.weights = weights
@@ -184,5 +188,6 @@ class DeformableTracker:
 
 
 def _gate_summary(record: dict) -> str:
-    return (f"fitness {record['fitness']:.2f}, residual {record['residual_median_over_sqrt_area']:.4f}, "
+    verdict = "" if record.get("verdict_ok", True) else "verdict not ok, "
+    return (f"{verdict}fitness {record['fitness']:.2f}, residual {record['residual_median_over_sqrt_area']:.4f}, "
             f"cycle {record['cycle_error_mean_over_sqrt_area']:.4f}, stretched edges {record['stretched_edge_fraction']:.3f}")

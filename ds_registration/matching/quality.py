@@ -1,0 +1,180 @@
+r"""The verdict on a registration: is the map right, or which way is it wrong?
+
+A dense map between two shapes can be wrong in ways that its fit does not show — the refinement can
+deform the source onto any assignment, so residuals and fitness stay small. The verdict therefore looks
+at the map itself:
+
+* **orientation** (:func:`map_chirality`): a left-right flip is an intrinsic isometry of a bilateral body,
+  so descriptors can prefer it, but it reverses orientation — every small triangle is mapped inside out.
+  Measured on FAUST_r (ground-truth maps): +0.88…0.92 for the true map, −0.66…−0.71 for the true map
+  composed with the left-right symmetry, about +0.1 when half the body is flipped;
+* **tearing** (:func:`stretched_edge_fraction`): a limb matched to the wrong limb or a body matched the
+  wrong way round has to tear the deformed source; the fraction of edges whose length changes by more
+  than 2× jumps (scans, walk recording: about 1 % when right, 3–12 % when wrong);
+* **consistency** (:func:`cycle_error`): source → target → source should come back near where it started;
+* **global ambiguity**: how close the runner-up start of the global stage came (reported, see
+  :mod:`ds_registration.matching.global_stage`).
+
+Each figure has a threshold in ``config.quality``; :class:`RegistrationQuality` lists every one that
+fails, in words, so a caller (the CLI, the pipeline nodes, the tracker) can refuse or redo the result.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import scipy.spatial
+
+from ds_registration.config import Config
+from ds_registration.display import CompactRepr
+
+__all__ = ["RegistrationQuality", "map_chirality", "stretched_edge_fraction", "cycle_error", "assess_map"]
+
+
+@dataclasses.dataclass(repr=False)
+class RegistrationQuality(CompactRepr):
+    """``ok`` when no check failed; ``reasons`` says which failed and how; ``figures`` holds every measure."""
+
+    ok: bool
+    reasons: list
+    figures: dict
+
+    def __bool__(self) -> bool:
+        return self.ok
+
+    def __repr__(self) -> str:
+        if self.ok:
+            return "RegistrationQuality(ok)"
+        return f"RegistrationQuality(NOT ok: {'; '.join(self.reasons)})"
+
+    def as_dict(self) -> dict:
+        return {"ok": self.ok, "reasons": list(self.reasons), **self.figures}
+
+
+def map_chirality(source_points: np.ndarray, source_normals: np.ndarray, mapped_points: np.ndarray,
+                  mapped_normals: np.ndarray, weights: np.ndarray, neighbours: int = 8) -> float:
+    r"""Whether a map keeps or reverses orientation, from the map alone (free of pose and deformation).
+
+    For each source point :math:`x` with neighbours :math:`x_j`, the linear map :math:`A` that best carries
+    the offsets :math:`x_j - x` to the offsets of their images :math:`m(x_j) - m(x)` (least squares) is
+    applied to a tangent frame :math:`(t_1, t_2)` with :math:`t_1 \times t_2 = n_x`; the point votes
+
+    .. math:: s(x) = \operatorname{sign}\,\langle A t_1 \times A t_2,\; n_{m(x)}\rangle .
+
+    Returns the ``weights``-weighted mean vote in [-1, 1]: near +1 for an orientation-preserving map,
+    near −1 for a mirrored one (a reflection maps every small triangle inside out), in between for a map
+    flipped on part of the surface. Normals must be consistently oriented on both shapes.
+
+    References: orientation-aware correspondence in BCICP (Ren et al., "Continuous and
+    orientation-preserving correspondences via functional maps", SIGGRAPH Asia 2018) and DUO-FMNet
+    (Donati et al., CVPR 2022).
+    """
+    n = source_points.shape[0]
+    k = min(neighbours + 1, n)
+    _, idx = scipy.spatial.cKDTree(source_points).query(source_points, k=k)
+    d = source_points[idx[:, 1:]] - source_points[:, None, :]
+    e = mapped_points[idx[:, 1:]] - mapped_points[:, None, :]
+    dtd = np.einsum("nki,nkj->nij", d, d)
+    dte = np.einsum("nki,nkj->nij", d, e)
+    ridge = 1e-12 + 1e-6 * np.trace(dtd, axis1=1, axis2=2)[:, None, None]
+    a = np.linalg.solve(dtd + ridge * np.eye(3), dte)
+    nx = source_normals / np.linalg.norm(source_normals, axis=1, keepdims=True).clip(1e-12)
+    helper = np.where(np.abs(nx[:, :1]) < 0.9, np.array([[1.0, 0.0, 0.0]]), np.array([[0.0, 1.0, 0.0]]))
+    t1 = np.cross(nx, helper)
+    t1 /= np.linalg.norm(t1, axis=1, keepdims=True).clip(1e-12)
+    t2 = np.cross(nx, t1)
+    image = np.cross(np.einsum("ni,nij->nj", t1, a), np.einsum("ni,nij->nj", t2, a))
+    vote = np.sign(np.einsum("ni,ni->n", image, mapped_normals))
+    return float((weights * vote).sum() / weights.sum())
+
+
+def mesh_edges(faces: np.ndarray) -> np.ndarray:
+    """(e, 2) unique undirected edges of a triangle mesh."""
+    f = np.asarray(faces, dtype=np.int64)
+    return np.unique(np.sort(np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]]), axis=1), axis=0)
+
+
+def stretched_edge_fraction(rest: np.ndarray, deformed: np.ndarray, faces: np.ndarray, factor: float = 2.0) -> float:
+    """Fraction of edges whose length the deformation changes by more than ``factor`` (either way).
+
+    Articulated motion keeps a body nearly isometric (about 1 % of edges change that much, at joints); a
+    limb matched to the wrong part of the target has to tear the surface and shows as a jump (measured on
+    the walk recording: 1 % for good frames, 7–12 % for frames with a leg on the wrong leg), while the
+    residuals stay small because the torn source still lies on the target."""
+    edges = mesh_edges(faces)
+    before = np.linalg.norm(rest[edges[:, 0]] - rest[edges[:, 1]], axis=1)
+    after = np.linalg.norm(deformed[edges[:, 0]] - deformed[edges[:, 1]], axis=1)
+    ok = before > 0
+    ratio = np.abs(np.log(np.maximum(after[ok], 1e-300) / before[ok]))
+    return float(np.mean(ratio > np.log(factor)))
+
+
+def cycle_error(source_vertices: np.ndarray, map_xy: np.ndarray, map_yx: np.ndarray, scale: float) -> float:
+    """Mean distance between a source vertex and where source → target → source brings it, over ``scale``
+    (e.g. sqrt of the source area): near 0 for a consistent pair of maps, large where they slide or fold."""
+    back = map_yx[map_xy]
+    return float(np.mean(np.linalg.norm(source_vertices[back] - source_vertices, axis=1)) / scale)
+
+
+def map_feature_cost(features_x: np.ndarray, features_y: np.ndarray, map_xy: np.ndarray, weights: np.ndarray,
+                     sample: int = 2000, seed: int = 0) -> float:
+    r"""How well a map agrees with the descriptors: :math:`\sum_i w_i \lVert f_x(i) - f_y(\pi(i))\rVert^2` over the
+    mean squared distance between random descriptor pairs (so 1 means "no better than chance")."""
+    rng = np.random.default_rng(seed)
+    i = rng.integers(0, features_x.shape[0], sample)
+    j = rng.integers(0, features_y.shape[0], sample)
+    chance = float(np.mean(np.sum((features_x[i] - features_y[j]) ** 2, axis=1)))
+    matched = np.sum((features_x - features_y[map_xy]) ** 2, axis=1)
+    return float((weights * matched).sum() / weights.sum() / max(chance, 1e-30))
+
+
+def assess_map(source_vertices: np.ndarray, source_faces: np.ndarray, source_weights: np.ndarray,
+               target_vertices: np.ndarray, target_faces: np.ndarray, map_xy: np.ndarray, map_yx: np.ndarray,
+               deformed_source: np.ndarray, config: Config, global_choice=None, features=None, start=None) -> RegistrationQuality:
+    """The verdict on a dense map X → Y (and back) with the source deformed onto the target.
+
+    All positions in one frame and unit (the normalised shapes). ``features`` = (F_x, F_y) adds the map's
+    feature agreement (:func:`map_feature_cost`); ``global_choice`` and ``start`` (from
+    :mod:`~ds_registration.matching.global_stage`) add the global stage's figures.
+    """
+    from ds_registration.geometry.shape import vertex_normals
+
+    normals_x = vertex_normals(source_vertices, source_faces)
+    normals_y = vertex_normals(target_vertices, target_faces)
+    scale = float(np.sqrt(source_weights.sum())) if source_weights.sum() > 0 else 1.0
+    figures = {
+        "chirality": map_chirality(source_vertices, normals_x, target_vertices[map_xy], normals_y[map_xy], source_weights),
+        "stretched_edge_fraction": stretched_edge_fraction(source_vertices, deformed_source, source_faces),
+        "cycle_error": cycle_error(source_vertices, map_xy, map_yx, scale),
+    }
+    if features is not None:
+        figures["feature_cost"] = map_feature_cost(features[0], features[1], map_xy, source_weights)
+    if global_choice is not None:
+        start = start or global_choice.start
+        figures["global_start"] = start.name
+        figures["global_candidates"] = [c.summary() for c in global_choice.candidates]
+    return assess_figures(figures, config)
+
+
+def assess_figures(figures: dict, config: Config) -> RegistrationQuality:
+    """The verdict from the figures of :func:`assess_map` (plus ``runoff_margin`` when several starts were
+    run to the end): every check of ``config.quality`` that fails becomes a reason in words."""
+    qc = config.quality
+    reasons = []
+    chirality = figures["chirality"]
+    if chirality < qc.min_chirality:
+        flipped = 100.0 * (1.0 - chirality) / 2.0
+        reasons.append(f"the map reverses orientation on about {flipped:.0f} % of the surface (chirality {chirality:+.2f} "
+                       f"< {qc.min_chirality:+.2f}): a mirrored or left-right flipped match")
+    if figures["stretched_edge_fraction"] > qc.max_stretched_edges:
+        reasons.append(f"the deformed source is torn: {100 * figures['stretched_edge_fraction']:.1f} % of its edges stretched "
+                       f"or shrunk more than 2x (limit {100 * qc.max_stretched_edges:.1f} %): parts matched to the wrong parts")
+    if figures["cycle_error"] > qc.max_cycle_error:
+        reasons.append(f"the two directions of the map disagree (cycle error {figures['cycle_error']:.3f} > {qc.max_cycle_error}): "
+                       "parts slide or fold")
+    margin = figures.get("runoff_margin")
+    if margin is not None and margin < qc.min_global_margin:
+        reasons.append(f"ambiguous global pose: the start {figures.get('runoff_runner_up')!r} ends almost as close to the "
+                       f"features ({100 * margin:.1f} % worse, need {100 * qc.min_global_margin:.1f} %)")
+    return RegistrationQuality(ok=not reasons, reasons=reasons, figures=figures)
