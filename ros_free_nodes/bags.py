@@ -164,8 +164,9 @@ def pointcloud2_to_array(msg: Any) -> tuple[np.ndarray, np.ndarray | None]:
     ------
     BagError
         If a field x, y or z is missing, a coordinate or normal field is not
-        FLOAT32/FLOAT64, a field does not fit in ``point_step``, or the data
-        length does not match ``height * row_step``.
+        FLOAT32/FLOAT64, a field does not fit in ``point_step``, the data
+        length does not match ``height * row_step``, or a message marked
+        ``is_dense`` holds NaN or inf points (damaged data).
     """
     height, width = int(msg.height), int(msg.width)
     point_step, row_step = int(msg.point_step), int(msg.row_step)
@@ -231,6 +232,12 @@ def pointcloud2_to_array(msg: Any) -> tuple[np.ndarray, np.ndarray | None]:
     records = packed.view(struct).reshape(n_total)
     points = np.stack([records[name].astype(np.float64) for name in _XYZ], axis=1)
     keep = np.isfinite(points).all(axis=1)
+    if not keep.all() and bool(getattr(msg, "is_dense", False)):
+        # is_dense promises no invalid point: NaN or inf here is damage (a bag has no checksum to tell)
+        raise BagError(
+            f"PointCloud2 is marked is_dense but {n_total - int(keep.sum())} of {n_total} points are NaN or "
+            "inf: the message is damaged"
+        )
     points = points[keep]
     normals = None
     if with_normals:
@@ -285,7 +292,8 @@ def array_to_pointcloud2(
     Returns
     -------
     object
-        The message (height 1, width n, little-endian, ``is_dense`` True),
+        The message (height 1, width n, little-endian, ``is_dense`` unless
+        a point is NaN or inf),
         ready for ``typestore.serialize_cdr`` or ``typestore.serialize_ros1``.
 
     Raises
@@ -328,7 +336,7 @@ def array_to_pointcloud2(
         point_step=point_step,
         row_step=point_step * len(pts),
         data=data.view(np.uint8).reshape(-1),
-        is_dense=True,
+        is_dense=bool(np.isfinite(data[:, :3]).all()),
     )
 
 

@@ -268,6 +268,7 @@ class Pipeline:
                             raise _Stopped
                         publish(node, message)
                         processed[node.name] += 1
+                        frame = None  # an error while reading the next frame is not this frame's
                 else:
                     q = inbox[node.name]
                     while True:

@@ -388,8 +388,12 @@ def _orient_outward(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray
         v0, v1, v2 = (vertices[fixed[:, i]] for i in range(3))
         if np.einsum("ij,ij->i", v0, np.cross(v1, v2)).sum() < 0:
             fixed = fixed[:, [0, 2, 1]]
-    flipped = int((fixed != faces).any(axis=1).sum())
-    return np.ascontiguousarray(fixed), flipped
+    # A face keeps its winding if its new index triple is a cyclic rotation of the old one (the repair
+    # may rotate indices without turning the face).
+    same = np.zeros(len(faces), dtype=bool)
+    for shift in range(3):
+        same |= (np.roll(fixed, shift, axis=1) == faces).all(axis=1)
+    return np.ascontiguousarray(fixed), int((~same).sum())
 
 
 def _edge_counts(faces: np.ndarray) -> tuple[int, int]:

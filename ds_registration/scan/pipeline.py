@@ -101,10 +101,13 @@ def check_units(scan_points: Any, template_vertices: Any, max_ratio: float = UNI
         return  # same units, or nothing to measure (the stages' own checks name that)
     factor = max(ratio, 1.0 / ratio)
     known = min(_UNIT_PAIRS, key=lambda f: abs(np.log(factor / f)))
-    small, large = _UNIT_PAIRS[known] if abs(np.log(factor / known)) < 0.15 else ("", "")
-    guess = (f": {small} vs {large}?" if ratio > 1 else f": {large} vs {small}?") if small else ""
+    if abs(np.log(factor / known)) < 0.15:  # within 15 % of a unit conversion: name it
+        small, large = _UNIT_PAIRS[known]
+        factor, guess = known, (f": {small} vs {large}?" if ratio > 1 else f": {large} vs {small}?")
+    else:
+        factor, guess = float(f"{factor:.2g}"), ""
     raise ScanError(
-        f"units differ (scan ~{float(f'{factor:.2g}'):g}× {'larger' if ratio > 1 else 'smaller'} than the template{guess}); "
+        f"units differ (scan ~{factor:g}× {'larger' if ratio > 1 else 'smaller'} than the template{guess}); "
         "scale the scan or the template so that both use the same unit"
     )
 
