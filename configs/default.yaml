@@ -61,6 +61,7 @@ quality:                     # the verdict on every result (matching/quality.py)
   min_chirality: 0.5         # below: the map reverses orientation (mirrored / left-right flipped)
   max_stretched_edges: 0.05  # above this fraction of source edges stretched > 2x: torn (wrong parts matched)
   max_cycle_error: 0.1       # above this mean source -> target -> source distance / sqrt(area): inconsistent maps
+  max_feature_cost: 1.0      # above: weak agreement with the descriptors (off; 0.2 suits humans with the shipped weights, docs/global_matching.md)
   min_global_margin: 0.0     # below this relative feature-cost margin of the run-off's winner over the runner-up: ambiguous pose
 
 remesh:

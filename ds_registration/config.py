@@ -131,10 +131,11 @@ class QualityConfig:
     min_chirality: float = 0.5  # below: the map reverses orientation (mirrored / left-right flipped)
     max_stretched_edges: float = 0.05  # above this fraction of source edges stretched > 2x: torn (wrong parts matched)
     max_cycle_error: float = 0.1  # above this mean source -> target -> source distance / sqrt(area): inconsistent maps
+    max_feature_cost: float = 1.0  # above: weak agreement with the descriptors (off by default; 0.2 separates human failures with the shipped weights, see docs/global_matching.md)
     min_global_margin: float = 0.0  # below this relative feature-cost margin of the run-off's winner over the runner-up: ambiguous pose
 
     def validate(self):
-        _positive(self, "max_stretched_edges", "max_cycle_error")
+        _positive(self, "max_stretched_edges", "max_cycle_error", "max_feature_cost")
         if not -1.0 <= self.min_chirality <= 1.0:
             raise ConfigError(f"quality.min_chirality must lie in [-1, 1], got {self.min_chirality}")
 

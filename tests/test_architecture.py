@@ -16,7 +16,7 @@ PACKAGES = ("ds_registration", "ros_free_nodes")
 
 # Bottom to top; a module may import from its own layer and those before it.
 LAYERS = [
-    {"ds_registration.config", "ds_registration.assets"},
+    {"ds_registration.config", "ds_registration.display", "ds_registration.assets"},
     {"ds_registration.geometry"},
     {"ds_registration.matching"},
     {"ds_registration.scan"},

@@ -15,7 +15,7 @@ from test_datasets import _fake_faust
 def test_evaluation_datasets_pair_lists_without_data(tmp_path):
     for name in EVALUATION_DATASETS:
         ds = evaluation_dataset(name, tmp_path / "missing")  # lazy: no data read yet
-        assert ds.name == name and ds.anisotropic == name.endswith("_anisotropic")
+        assert ds.name == name and ds.anisotropic == ("_anisotropic" in name) and ds.rotated == name.endswith("_rotated")
         pairs = ds.test_pairs()
         assert len(pairs) == 24 == len(set(pairs)) and pairs == ds.test_pairs(24)
         assert all(a in ds.test_ids and b in ds.test_ids and a != b for a, b in pairs)
@@ -87,7 +87,7 @@ def test_evaluate_command_harness_on_fake_data(tmp_path, capsys):
 CHEAP = """\
 preprocess: {num_eigenpairs: 70}
 features: {num_eigenpairs: 60}
-matching: {selection_points: 500}
+matching: {selection_points: 500, rigid_alignment: none}  # the command, not the global search, is under test
 refinement: {k_max: 60, levels: 8}
 """
 

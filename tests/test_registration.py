@@ -188,7 +188,11 @@ def test_rigid_init_places_the_source(blob):
     moved = v @ pose[:3, :3]  # the source turned away (rows: R^T v); the pose R turns it back
     result = registration_deep_shells((moved, f), (bent, f), config=CONFIG, init=pose)
     assert mean_euclidean_error((bent, f), result.source_to_target, np.arange(len(v))) < 0.06
-    lost = registration_deep_shells((moved, f), (bent, f), config=CONFIG)  # without it the turn is not undone
+    # Without it the global stage finds the pose itself (candidate poses, run-off).
+    found = registration_deep_shells((moved, f), (bent, f), config=CONFIG)
+    assert mean_euclidean_error((bent, f), found.source_to_target, np.arange(len(v))) < 0.06
+    aligned_only = {**CONFIG, "matching": {"rigid_alignment": "none"}}  # assuming aligned poses, the turn is not undone
+    lost = registration_deep_shells((moved, f), (bent, f), config=aligned_only, weights=None)
     assert mean_euclidean_error((bent, f), lost.source_to_target, np.arange(len(v))) > 0.1
     with pytest.raises(ValueError, match="rigid transform"):
         registration_deep_shells((v, f), (bent, f), config=CONFIG, init=np.diag([2.0, 2.0, 2.0, 1.0]))

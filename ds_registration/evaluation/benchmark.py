@@ -346,6 +346,7 @@ def _worker(spec_path: str) -> int:
         peak_mb = _peak_rss_mb()
         s2t = np.asarray(result.source_to_target, dtype=np.int64)
         timings = {k: float(v) for k, v in dict(result.timings).items()}
+        verdict = {"ok": bool(result.quality.ok), "reasons": list(result.quality.reasons)}
     else:  # xyz_nn: the stand-in map, to exercise this code path cheaply
         baseline_mb = _peak_rss_mb()
         t = time.perf_counter()
@@ -353,10 +354,11 @@ def _worker(spec_path: str) -> int:
         seconds = time.perf_counter() - t
         peak_mb = _peak_rss_mb()
         timings = {"match": seconds}
+        verdict = {"ok": True, "reasons": []}
     if s2t.shape != (mesh_a[0].shape[0],):
         raise ValueError(f"source_to_target has shape {s2t.shape}, expected ({mesh_a[0].shape[0]},)")
     np.savez(spec["output"], source_to_target=s2t, seconds=seconds, baseline_mb=baseline_mb, peak_mb=peak_mb,
-             timings=json.dumps(timings), code_fingerprint=code)
+             timings=json.dumps(timings), code_fingerprint=code, verdict=json.dumps(verdict))
     return 0
 
 
@@ -403,6 +405,7 @@ def _run_pair_in_subprocess(spec: dict, work: Path, log_path: Path, timeout: flo
             out["peak_mb"] = float(z["peak_mb"])
             out["timings"] = json.loads(str(z["timings"]))
             out["code_fingerprint"] = str(z["code_fingerprint"]) if "code_fingerprint" in z.files else None
+            out["verdict"] = json.loads(str(z["verdict"])) if "verdict" in z.files else None
     for p in (npz, spec_path):
         p.unlink(missing_ok=True)
     return out
@@ -465,6 +468,10 @@ def _summary(records: list[dict], errors: list[np.ndarray], nn_errors: list[np.n
         "points": int(pooled.size),
         "mean_error_x100": float(100 * pooled.mean()),
         "median_error_x100": float(100 * np.median(pooled)),
+        "median_pair_error_x100": float(np.median([r["mean_error_x100"] for r in records])),
+        "pairs_above_10": int(sum(r["mean_error_x100"] > 10 for r in records)),
+        "pairs_above_10_unflagged": int(sum(r["mean_error_x100"] > 10 and (r.get("verdict") or {}).get("ok", True) for r in records)),
+        "pairs_flagged": int(sum(not (r.get("verdict") or {}).get("ok", True) for r in records)),
         "mean_error_x100_by_kind": by_kind,
         "nn_xyz_mean_error_x100": float(100 * pooled_nn.mean()),
         "fraction_below_0.05": float(np.mean(pooled <= 0.05)),
@@ -520,7 +527,9 @@ def _markdown(results: dict, records: list[dict]) -> str:
         lines += [
             "",
             f"**{s['pairs_done']} pairs**: mean error ×100 **{s['mean_error_x100']:.2f}**"
-            + (f" ({kinds})" if kinds else "") + f", median {s['median_error_x100']:.2f}; "
+            + (f" ({kinds})" if kinds else "") + f", median {s['median_error_x100']:.2f}; median pair "
+            f"{s['median_pair_error_x100']:.2f}; pairs above 10: {s['pairs_above_10']} ({s['pairs_above_10_unflagged']} not flagged), "
+            f"flagged {s['pairs_flagged']}; "
             f"NN-xyz baseline {s['nn_xyz_mean_error_x100']:.2f}; MIPS median {_fmt(s['mips_median'])} "
             f"({100 * s['mips_fraction_finite']:.0f} % finite; NN-xyz {_fmt(s['nn_xyz_mips_median'])}); "
             f"median seconds {s['median_seconds']:.1f}; max peak {s['max_peak_mb']:.0f} MB.",
@@ -563,6 +572,7 @@ def _score_pair(ds: EvaluationDataset, a: int, b: int, run: dict, geodesics: "ev
         "peak_mb": run["peak_mb"], "baseline_mb": run["baseline_mb"], "rusage_maxrss_mb": run["rusage_maxrss_mb"],
         "finished": datetime.now(timezone.utc).isoformat(timespec="seconds"),
         "code_fingerprint": run["code_fingerprint"],
+        "verdict": run.get("verdict"),
     }
 
 

@@ -378,7 +378,8 @@ class EvaluationDataset:
     r"""Base of the evaluation datasets: the protocol :mod:`ds_registration.evaluation.benchmark` uses.
 
     ``name``
-        The dataset's name (``faust_r``, ``scape``, ``faust_r_anisotropic``, ``scape_anisotropic``).
+        The dataset's name (``faust_r``, ``scape``, ``faust_r_anisotropic``, ``scape_anisotropic``, and each of
+        them with ``_rotated``: every source turned by a uniformly random rotation, seeded by its id).
     ``shape(i) -> (V, F)``
         Shape ``i`` as a target (the plain shape).
     ``source_shape(i) -> (V, F)``
@@ -407,14 +408,15 @@ class EvaluationDataset:
     test_ids: tuple[int, ...] = ()
     has_gt_sym: bool = False
 
-    def __init__(self, root: "str | os.PathLike | None" = None, anisotropic: bool = False):
+    def __init__(self, root: "str | os.PathLike | None" = None, anisotropic: bool = False, rotated: bool = False):
         self._root = root
         self.anisotropic = bool(anisotropic)
-        self.name = self.base_name + ("_anisotropic" if self.anisotropic else "")
+        self.rotated = bool(rotated)
+        self.name = self.base_name + ("_anisotropic" if self.anisotropic else "") + ("_rotated" if self.rotated else "")
         self._sources: dict[int, tuple[np.ndarray, np.ndarray]] = {}
 
     def __repr__(self) -> str:
-        return f"{type(self).__name__}(root={self._root!r}, anisotropic={self.anisotropic})"
+        return f"{type(self).__name__}(root={self._root!r}, anisotropic={self.anisotropic}, rotated={self.rotated})"
 
     def _open(self):
         raise NotImplementedError
@@ -433,12 +435,19 @@ class EvaluationDataset:
         return self.base.shape(int(i))
 
     def source_shape(self, i: int) -> tuple[np.ndarray, np.ndarray]:
-        if not self.anisotropic:
+        if not (self.anisotropic or self.rotated):
             return self.shape(i)
         if int(i) not in self._sources:
-            from ds_registration.evaluation.synthetic import refine_region
+            v, f = self.shape(i)
+            if self.anisotropic:
+                from ds_registration.evaluation.synthetic import refine_region
 
-            v, f = refine_region(*self.shape(i), rounds=1)
+                v, f = refine_region(v, f, rounds=1)
+            if self.rotated:
+                from ds_registration.evaluation.synthetic import random_rotation
+
+                v = np.asarray(v, dtype=np.float64) @ random_rotation(ROTATION_SEED + int(i)).T
+            v, f = np.ascontiguousarray(v), np.ascontiguousarray(f)
             v.setflags(write=False)
             f.setflags(write=False)
             self._sources[int(i)] = (v, f)
@@ -508,13 +517,21 @@ class ScapeEvaluation(EvaluationDataset):
         return scape_test_pairs()
 
 
-EVALUATION_DATASETS: tuple[str, ...] = ("faust_r", "scape", "faust_r_anisotropic", "scape_anisotropic")
+# Seeds of the uniformly random rotation (synthetic.random_rotation) applied to source shape i of a *_rotated variant.
+ROTATION_SEED = 7000
+
+EVALUATION_DATASETS: tuple[str, ...] = (
+    "faust_r", "scape", "faust_r_anisotropic", "scape_anisotropic",
+    "faust_r_rotated", "scape_rotated", "faust_r_anisotropic_rotated", "scape_anisotropic_rotated",
+)
 
 
 def evaluation_dataset(name: str, root: "str | os.PathLike | None" = None) -> EvaluationDataset:
     """The evaluation dataset called ``name`` (one of :data:`EVALUATION_DATASETS`); reads no data yet."""
     if name not in EVALUATION_DATASETS:
         raise ValueError(f"unknown dataset {name!r}; known: {', '.join(EVALUATION_DATASETS)}")
-    base = name.removesuffix("_anisotropic")
+    rotated = name.endswith("_rotated")
+    plain = name.removesuffix("_rotated")
+    base = plain.removesuffix("_anisotropic")
     kind = {"faust_r": FaustREvaluation, "scape": ScapeEvaluation}[base]
-    return kind(root, anisotropic=base != name)
+    return kind(root, anisotropic=base != plain, rotated=rotated)

@@ -173,6 +173,10 @@ def assess_figures(figures: dict, config: Config) -> RegistrationQuality:
     if figures["cycle_error"] > qc.max_cycle_error:
         reasons.append(f"the two directions of the map disagree (cycle error {figures['cycle_error']:.3f} > {qc.max_cycle_error}): "
                        "parts slide or fold")
+    feature_cost = figures.get("feature_cost")
+    if feature_cost is not None and feature_cost > qc.max_feature_cost:
+        reasons.append(f"the map agrees weakly with the shape descriptors (feature cost {feature_cost:.3f} > {qc.max_feature_cost}): "
+                       "probably parts matched to symmetric or similar parts (a body turned around, swapped limbs)")
     margin = figures.get("runoff_margin")
     if margin is not None and margin < qc.min_global_margin:
         reasons.append(f"ambiguous global pose: the start {figures.get('runoff_runner_up')!r} ends almost as close to the "
