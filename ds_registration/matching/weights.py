@@ -47,7 +47,7 @@ def load_weights(path: str | os.PathLike, expected: dict | None = None) -> Spect
     try:
         blob = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as exc:
-        raise WeightsError(f"{path}: not a readable weights file: {exc}") from exc
+        raise WeightsError(f"{path}: not a readable weights file ({_load_failure(exc)}); nothing in it was run") from exc
     if not isinstance(blob, dict) or "state_dict" not in blob or "hyperparameters" not in blob:
         raise WeightsError(f"{path}: not a ds_registration weights file (no state_dict/hyperparameters)")
     if blob.get("format") != WEIGHTS_FORMAT:
@@ -63,6 +63,22 @@ def load_weights(path: str | os.PathLike, expected: dict | None = None) -> Spect
         raise WeightsError(f"{path}: weights do not fit the architecture: {exc}") from exc
     model.eval()
     return model
+
+
+# torch's own text around the reason, which also suggests loading with weights_only=False: not advice to pass on.
+_TORCH_BOILERPLATE = ("Weights only load failed", "Please file an issue", "Check the documentation", "In PyTorch 2.6")
+
+
+def _load_failure(exc: Exception) -> str:
+    """The reason ``torch.load`` gave, without its boilerplate: what is wrong with the file."""
+    import pickle
+
+    text = str(exc).replace("WeightsUnpickler error:", "\n")
+    lines = [line.strip() for line in text.splitlines() if line.strip() and not line.strip().startswith(_TORCH_BOILERPLATE)]
+    reason = lines[0] if lines else type(exc).__name__
+    if isinstance(exc, pickle.UnpicklingError):
+        return f"damaged, or holds more than tensors and plain values: {reason}"
+    return f"damaged or not a torch file: {reason.split('. ')[0]}"
 
 
 def shipped_weights() -> Path:

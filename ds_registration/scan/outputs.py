@@ -51,7 +51,11 @@ class OutputFolder:
             parent.mkdir(parents=True, exist_ok=True)
             self.tmp = Path(tempfile.mkdtemp(prefix=f".{self.path.name}.", dir=parent))
         except OSError as exc:
-            raise PermissionError(f"{self.path}: cannot write the output folder: {exc.strerror or exc}") from exc
+            blocker = next((p for p in parent.parents if p.exists() and not p.is_dir()), None)
+            if parent.exists() and not parent.is_dir():
+                blocker = parent
+            reason = f"{blocker} is a file, not a folder" if blocker else (exc.strerror or str(exc))
+            raise PermissionError(f"{self.path}: cannot write the output folder: {reason}") from exc
         return self.tmp
 
     def __exit__(self, exc_type, exc, tb):
