@@ -180,9 +180,17 @@ def cli(*argv: str) -> str:
 
 def register_scan_files(workdir: Path, scan: Path, template: Path | None = None, *extra: str,
                         target_vertices: int = 2500) -> str:
+    """``register SCAN TEMPLATE -o workdir/out`` with the small configuration; a failed run must leave no
+    output folder (or, when one was there before, leave it alone)."""
     out = workdir / "out"
-    note = cli("register", str(scan), str(template or template_file(workdir)), "-o", str(out),
-               "--config", str(small_config(workdir, target_vertices)), *extra)
+    existed = out.exists()
+    try:
+        note = cli("register", str(scan), str(template or template_file(workdir)), "-o", str(out),
+                   "--config", str(small_config(workdir, target_vertices)), *extra)
+    except CliFailure:
+        if not existed:
+            no_partial_output(workdir)
+        raise
     assert out.is_dir() and (out / "result.json").is_file(), "register exited 0 without its outputs"
     return note
 
@@ -360,17 +368,31 @@ def _(workdir):
     prepare((v, np.array([[0, 2, 1], [0, 1, 3], [0, 3, 2], [1, 2, 3]])))
 
 
+def wavy_sheet(n: int = 1000):
+    """An n × n grid (n² vertices) on a wavy unit square."""
+    x, y = np.meshgrid(np.linspace(0, 1, n), np.linspace(0, 1, n), indexing="ij")
+    v = np.c_[x.ravel(), y.ravel(), 0.05 * np.sin(6 * x.ravel()) * np.cos(4 * y.ravel())]
+    idx = np.arange(n * n).reshape(n, n)
+    a, b, c, d = idx[:-1, :-1].ravel(), idx[1:, :-1].ravel(), idx[1:, 1:].ravel(), idx[:-1, 1:].ravel()
+    return v, np.r_[np.c_[a, b, c], np.c_[a, c, d]]
+
+
 @case("mesh-1M-vertices", "a 1,000,000-vertex source mesh (1000 × 1000 grid)", "registration_deep_shells", "error",
       "1,000,000 vertices.*remesh it first", timeout=180)
 def _(workdir):
     import ds_registration as dsr
 
-    n = 1000
-    x, y = np.meshgrid(np.linspace(0, 1, n), np.linspace(0, 1, n), indexing="ij")
-    v = np.c_[x.ravel(), y.ravel(), 0.05 * np.sin(6 * x.ravel())]
-    idx = np.arange(n * n).reshape(n, n)
-    a, b, c, d = idx[:-1, :-1].ravel(), idx[1:, :-1].ravel(), idx[1:, 1:].ravel(), idx[:-1, 1:].ravel()
-    dsr.registration_deep_shells((v, np.r_[np.c_[a, b, c], np.c_[a, c, d]]), blob(), config=SMALL)
+    dsr.registration_deep_shells(wavy_sheet(), blob(), config=SMALL)
+
+
+@case("template-1M-vertices", "a 1,000,000-vertex template against a scan of the same sheet",
+      "register_scan_to_template", "error", "1,000,000 vertices.*remesh it first", timeout=180)
+def _(workdir):
+    import ds_registration as dsr
+
+    v, f = wavy_sheet()
+    scan = v[np.random.default_rng(0).choice(len(v), 30_000, replace=False)]
+    dsr.register_scan_to_template(scan, (v, f), config=SMALL)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -733,6 +755,18 @@ def _(workdir):
                             target_vertices=642)
     finally:
         no_partial_output(workdir)
+
+
+@case("output-read-only", "output location on a read-only file system (EROFS)", "CLI register", "error",
+      "cannot write the output folder: Read-only file system")
+def _(workdir):
+    import tempfile as tempfile_module
+
+    def read_only(*args, **kwargs):
+        raise OSError(errno.EROFS, os.strerror(errno.EROFS))
+
+    tempfile_module.mkdtemp = read_only  # this process only: creating the hidden output folder fails
+    register_scan_files(workdir, _mesh_scan(workdir))
 
 
 @case("register-human-scan", "the demo's human scan (20k points) and the shipped template (control)", "CLI register",
