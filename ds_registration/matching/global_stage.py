@@ -236,7 +236,7 @@ def choose_start(fx, fy, xs: SpectralShape, ys: SpectralShape, config: Config, k
         plans.append((posed, plan))
     best_initial = min(s.initial_feature_cost for s in starts)
     for start, (posed, plan) in zip(starts, plans):
-        if len(starts) > 1 and start.initial_feature_cost > (1.0 + mc.prune_margin) * best_initial:
+        if mc.rigid_alignment != "none" and start.initial_feature_cost > (1.0 + mc.prune_margin) * best_initial:
             continue
         ot = ot_shells(posed, ys, plan, mc.schedule, sigma=mc.sigma, iterations=mc.sinkhorn_iterations, area_marginals=area,
                        fac_spec=mc.fac_spec, fac_norm=mc.fac_norm, ridge=mc.ridge)
@@ -246,8 +246,13 @@ def choose_start(fx, fy, xs: SpectralShape, ys: SpectralShape, config: Config, k
         start.plan = ot.plan
         start.sample_map = ot.plan.argmax_rows().numpy()
     evaluated = [s for s in starts if np.isfinite(s.feature_cost)]
-    upright = [s for s in evaluated if s.chirality >= mc.min_chirality]
-    best = min(upright or evaluated, key=lambda s: s.feature_cost)
+    if mc.rigid_alignment == "none":
+        # Poses known to agree: the coarse geometry is trusted, and the lowest OT-shells energy decides (the
+        # reference behaviour; measured better than the feature cost on aligned FAUST_r).
+        best = min(evaluated, key=lambda s: s.energy)
+    else:
+        upright = [s for s in evaluated if s.chirality >= mc.min_chirality]
+        best = min(upright or evaluated, key=lambda s: s.feature_cost)
     logger.debug("global stage: chose %s among %s", best.name, [s.summary() for s in starts])
     if not keep_plans:
         for s in starts:

@@ -183,7 +183,8 @@ def _register(source: Any, target: Any, max_correspondence_distance: float | Non
     # agreement with the features decides (measured: it separates a body turned around from the right
     # match where the subsample's figures cannot).
     results = []
-    for start in choice.finalists(mc.finalists):
+    finalists = [choice.start] if mc.rigid_alignment == "none" else choice.finalists(mc.finalists)
+    for start in finalists:
         t = time.perf_counter()
         with torch.no_grad():
             x_start = posed_shape(x, start)
