@@ -36,7 +36,7 @@ matching:
   rigid_alignment: search    # "search": candidate poses (any relative pose; see matching/global_stage.py), "features": one feature-guided pose, "none": poses aligned
   prune_margin: 0.25         # global search: candidates whose initial feature cost exceeds the best by this (relative) are dropped
   min_chirality: -0.25       # global search: starts whose soft map is mirrored (chirality below this) are not chosen
-  finalists: 2               # global search: the best starts of different basins run to the end; the features decide
+  finalists: 3               # global search: the best starts of different basins run to the end; the features decide
   sigma: 0.1                 # log K = -D / (2 sigma^2), D normalised by its mean (reference)
   sinkhorn_iterations: 3     # row/column projections per OT level (reference; paper: 10)
   feature_sinkhorn_iterations: 10  # projections for the initial feature matching
@@ -59,7 +59,7 @@ refinement:
 
 quality:                     # the verdict on every result (matching/quality.py)
   min_chirality: 0.5         # below: the map reverses orientation (mirrored / left-right flipped)
-  max_stretched_edges: 0.05  # above this fraction of source edges stretched > 2x: torn (wrong parts matched)
+  max_stretched_edges: 0.1   # above this fraction of source edges stretched > 2x: torn (wrong parts matched)
   max_cycle_error: 0.1       # above this mean source -> target -> source distance / sqrt(area): inconsistent maps
   max_feature_cost: 1.0      # above: weak agreement with the descriptors (off; 0.2 suits humans with the shipped weights, docs/global_matching.md)
   min_global_margin: 0.0     # below this relative feature-cost margin of the run-off's winner over the runner-up: ambiguous pose

@@ -100,7 +100,7 @@ class MatchingConfig:
     rigid_alignment: str = "search"  # "search" (candidate poses, any relative pose), "features" (one feature-guided pose) or "none" (poses aligned)
     prune_margin: float = 0.25  # global search: candidates whose initial feature cost exceeds the best by this (relative) are dropped
     min_chirality: float = -0.25  # global search: starts whose soft map is mirrored (chirality below this) are not chosen
-    finalists: int = 2  # global search: the best starts of different basins run to the end; the features decide
+    finalists: int = 3  # global search: the best starts of different basins run to the end; the features decide
     sigma: float = 0.1  # reference: log K = -D / (2 sigma^2) with D normalised by its mean
     sinkhorn_iterations: int = 3  # reference: 3 row/column projections (paper: 10)
     feature_sinkhorn_iterations: int = 10  # initial feature matching
@@ -129,7 +129,7 @@ class MatchingConfig:
 @dataclasses.dataclass(frozen=True)
 class QualityConfig:
     min_chirality: float = 0.5  # below: the map reverses orientation (mirrored / left-right flipped)
-    max_stretched_edges: float = 0.05  # above this fraction of source edges stretched > 2x: torn (wrong parts matched)
+    max_stretched_edges: float = 0.1  # above this fraction of source edges stretched > 2x: torn (wrong parts matched)
     max_cycle_error: float = 0.1  # above this mean source -> target -> source distance / sqrt(area): inconsistent maps
     max_feature_cost: float = 1.0  # above: weak agreement with the descriptors (off by default; 0.2 separates human failures with the shipped weights, see docs/global_matching.md)
     min_global_margin: float = 0.0  # below this relative feature-cost margin of the run-off's winner over the runner-up: ambiguous pose

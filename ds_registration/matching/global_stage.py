@@ -140,14 +140,20 @@ class GlobalChoice(CompactRepr):
     candidates: list
 
     def finalists(self, count: int, same_basin: float = 0.5) -> list[Start]:
-        """Up to ``count`` evaluated candidates, best first, each in a different basin: a candidate whose hard
-        map on the subsample agrees with an earlier finalist's on more than ``same_basin`` of the points is
-        skipped."""
+        """Up to ``count`` evaluated candidates, best first, each different: a candidate whose hard map on the
+        subsample agrees with an earlier finalist's on more than ``same_basin`` of the points is skipped, unless
+        one of the two uses the coarse geometry and the other not (measured: from the same subsample basin the
+        whole pipeline can still end apart, e.g. FAUST_r 082→097: 24.8 from the intrinsic start, 3.0 from the
+        feature-guided pose)."""
         ranked = sorted((c for c in self.candidates if c.sample_map is not None),
                         key=lambda c: (c is not self.start, c.feature_cost))
         chosen: list[Start] = []
+
+        def same(c: Start, f: Start) -> bool:
+            return (c.xyz_weight > 0) == (f.xyz_weight > 0) and np.mean(c.sample_map == f.sample_map) > same_basin
+
         for c in ranked:
-            if all(np.mean(c.sample_map == f.sample_map) <= same_basin for f in chosen):
+            if not any(same(c, f) for f in chosen):
                 chosen.append(c)
             if len(chosen) == count:
                 break

@@ -1,0 +1,66 @@
+"""Scans in random poses: a FAUST_r subject, turned and moved at random, captured by the virtual depth scanner
+(8 views, depth noise, 1 % outliers, ~100k points), registered with ``register_scan_to_template`` onto another
+FAUST_r shape as the template.
+
+    python tools/scan_bench.py [--scans 4] [--views 8] [--weights auto|none|PATH] [--out rows.json]
+
+Per scan: the mean distance ×100 (over sqrt(subject area)) between the scan point each template ground-truth
+vertex was matched to and where that vertex's counterpart really lies on the posed subject, the seconds, and
+the quality verdict (``ok`` and its reasons). Research data (``$DS_REGISTRATION_DATA`` or ../shared/data) is
+read, never written.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import time
+
+import numpy as np
+
+import ds_registration as dsr
+from ds_registration.evaluation.datasets import evaluation_dataset
+from ds_registration.evaluation.scan_simulation import simulate_scan
+from ds_registration.evaluation.synthetic import random_rotation
+
+# (subject, template) pairs: inter- and intra-subject, as in the FAUST_r test split.
+PAIRS = [(80, 84), (81, 98), (90, 96), (82, 97), (93, 86), (85, 91), (88, 95), (99, 83)]
+
+
+def main() -> None:
+    p = argparse.ArgumentParser()
+    p.add_argument("--scans", type=int, default=4)
+    p.add_argument("--views", type=int, default=8)
+    p.add_argument("--weights", default="auto")
+    p.add_argument("--out", default=None)
+    args = p.parse_args()
+    logging.basicConfig(level=logging.ERROR)
+    ds = evaluation_dataset("faust_r")
+    rows = []
+    for n, (subject, template) in enumerate(PAIRS[: args.scans]):
+        vs, fs = (np.asarray(a) for a in ds.shape(subject))
+        vt, ft = (np.asarray(a) for a in ds.shape(template))
+        rotation = random_rotation(9000 + n)
+        posed = vs @ rotation.T + np.array([0.3, -0.2, 0.5])
+        scan = simulate_scan(posed, fs, n_cameras=args.views, seed=n, up=tuple(rotation[:, 1]))
+        t = time.perf_counter()
+        result = dsr.register_scan_to_template(scan.points, (vt, ft), weights=None if args.weights == "none" else args.weights)
+        seconds = time.perf_counter() - t
+        matched = scan.points[result.template_to_scan_point[ds.gt(template)]]
+        truth = posed[ds.gt(subject)]
+        error = 100 * np.linalg.norm(matched - truth, axis=1).mean() / np.sqrt(dsr.Shape(posed, fs).area)
+        row = {"subject": subject, "template": template, "error_x100": round(float(error), 2), "seconds": round(seconds, 1),
+               "ok": bool(result.quality["ok"]), "reasons": result.quality["warnings"]}
+        rows.append(row)
+        print(json.dumps(row), flush=True)
+    errors = np.array([r["error_x100"] for r in rows])
+    print(f"mean {errors.mean():.2f} median {np.median(errors):.2f} above 10: {(errors > 10).sum()}/{len(errors)} "
+          f"(unflagged {sum(r['error_x100'] > 10 and r['ok'] for r in rows)}), flagged {sum(not r['ok'] for r in rows)}")
+    if args.out:
+        with open(args.out, "w", encoding="utf-8") as fh:
+            json.dump(rows, fh)
+
+
+if __name__ == "__main__":
+    main()
