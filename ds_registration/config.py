@@ -99,8 +99,9 @@ class MatchingConfig:
     selection_points: int = 1500  # subsample on which the candidates' OT-shells energies are compared
     rigid_alignment: str = "search"  # "search" (candidate poses, any relative pose), "features" (one feature-guided pose) or "none" (poses aligned)
     prune_margin: float = 0.25  # global search: candidates whose initial feature cost exceeds the best by this (relative) are dropped
-    min_chirality: float = -0.25  # global search: starts whose soft map is mirrored (chirality below this) are not chosen
     finalists: int = 3  # global search: the best starts of different basins run to the end; the features decide
+    runoff_points: int = 2500  # the finalists' initial plan and OT level run on this many farthest points (refinement: all)
+    runoff_k: int = 60  # the finalists race through the refinement up to this k; only the winner goes on to refinement.k_max
     sigma: float = 0.1  # reference: log K = -D / (2 sigma^2) with D normalised by its mean
     sinkhorn_iterations: int = 3  # reference: 3 row/column projections (paper: 10)
     feature_sinkhorn_iterations: int = 10  # initial feature matching
@@ -115,9 +116,7 @@ class MatchingConfig:
         _positive(self, "sigma", "warm_prior_weight", "selection_points", "sinkhorn_iterations", "feature_sinkhorn_iterations", "max_points", "memory_budget_mb")
         _choice(self, "marginals", ("uniform", "area"))
         _choice(self, "rigid_alignment", ("search", "features", "none"))
-        _positive(self, "prune_margin", "finalists")
-        if not -1.0 <= self.min_chirality <= 1.0:
-            raise ConfigError(f"matching.min_chirality must lie in [-1, 1], got {self.min_chirality}")
+        _positive(self, "prune_margin", "finalists", "runoff_k", "runoff_points")
         for name in ("schedule", "test_schedule"):
             ks = list(getattr(self, name))
             if not ks or any(k < 2 for k in ks) or ks != sorted(ks):

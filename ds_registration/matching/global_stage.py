@@ -5,20 +5,19 @@ coordinates); real inputs come in any pose, and bodies are bilaterally symmetric
 confuse left with right and front-and-left with back-and-right. :func:`choose_start` makes that decision
 explicit: it builds candidate starts — the purely intrinsic one, the pose as given, the feature-guided
 rigid alignment (:func:`feature_rigid_alignment`) and that alignment turned by 180° about each principal
-axis of the target (the poses a symmetric body is confused with) — prunes those whose initial plan
-already disagrees with the features, runs the differentiable OT shells of the training schedule on a
-farthest-point subsample for the rest, and keeps the best by
+axis of the target (the poses a symmetric body is confused with) — computes each one's initial plan on a
+farthest-point subsample, drops those whose expected feature distance
+:math:`\sum_{ij} P_{ij} D^F_{ij} / \bar D^F` exceeds the best by ``matching.prune_margin`` (upside-down and
+sideways poses), and ranks the rest by it. :meth:`GlobalChoice.finalists` gives the best starts of
+different basins, which the registration runs through the pipeline (the run-off). Measured on rotated
+SCAPE pairs: neither the subsample's OT-shells energy (Smooth Shells' criterion), nor its feature cost, nor
+its chirality (:func:`plan_chirality`) after the training schedule tells the right start from a body
+turned around (front and back swapped: orientation-preserving); the final maps' agreement with the
+features does.
 
-1. **orientation**: :func:`~ds_registration.matching.quality.map_chirality` of the candidate's soft map must be at least
-   ``matching.min_chirality`` (a left-right flip is an intrinsic isometry that reverses orientation:
-   every small triangle is mapped inside out; SHOT's frames are chiral, but learned features may not be);
-2. **feature agreement**: the lowest expected feature distance :math:`\sum_{ij} P_{ij} D^F_{ij} / ar D^F`
-   under the final plan. A body turned around (front and back swapped, which is orientation-preserving)
-   puts the face on the back of the head and the toes on the heels: measured on rotated FAUST_r and
-   SCAPE pairs, it costs 5–15 % more than the right start, while the OT-shells energy (the criterion of
-   Smooth Shells) often prefers the wrong one.
-
-Every candidate's figures are returned, so the quality verdict can report how close the runner-up was.
+With ``matching.rigid_alignment: none`` (poses known to agree) the reference behaviour is kept: the
+candidates are the weights of the coarse-geometry term, run through the OT shells of the training
+schedule; the lowest energy wins and nothing else is run.
 """
 
 from __future__ import annotations
@@ -242,23 +241,26 @@ def choose_start(fx, fy, xs: SpectralShape, ys: SpectralShape, config: Config, k
         plans.append((posed, plan))
     best_initial = min(s.initial_feature_cost for s in starts)
     for start, (posed, plan) in zip(starts, plans):
-        if mc.rigid_alignment != "none" and start.initial_feature_cost > (1.0 + mc.prune_margin) * best_initial:
+        if mc.rigid_alignment == "none":
+            # Poses known to agree: the reference behaviour, the lowest OT-shells energy decides.
+            ot = ot_shells(posed, ys, plan, mc.schedule, sigma=mc.sigma, iterations=mc.sinkhorn_iterations,
+                           area_marginals=area, fac_spec=mc.fac_spec, fac_norm=mc.fac_norm, ridge=mc.ridge)
+            start.energy = float(ot.energies[-1])
+            start.feature_cost = _expected(ot.plan, feature, a)
+            start.chirality = plan_chirality(ot.plan, posed, ys, a_np)
+            plan = ot.plan
+        elif start.initial_feature_cost <= (1.0 + mc.prune_margin) * best_initial:
+            # The run-off decides among the survivors; here the initial plan only ranks them and tells basins apart.
+            start.feature_cost = start.initial_feature_cost
+        else:
             continue
-        ot = ot_shells(posed, ys, plan, mc.schedule, sigma=mc.sigma, iterations=mc.sinkhorn_iterations, area_marginals=area,
-                       fac_spec=mc.fac_spec, fac_norm=mc.fac_norm, ridge=mc.ridge)
-        start.energy = float(ot.energies[-1])
-        start.feature_cost = _expected(ot.plan, feature, a)
-        start.chirality = plan_chirality(ot.plan, posed, ys, a_np)
-        start.plan = ot.plan
-        start.sample_map = ot.plan.argmax_rows().numpy()
+        start.plan = plan
+        start.sample_map = plan.argmax_rows().numpy()
     evaluated = [s for s in starts if np.isfinite(s.feature_cost)]
     if mc.rigid_alignment == "none":
-        # Poses known to agree: the coarse geometry is trusted, and the lowest OT-shells energy decides (the
-        # reference behaviour; measured better than the feature cost on aligned FAUST_r).
         best = min(evaluated, key=lambda s: s.energy)
     else:
-        upright = [s for s in evaluated if s.chirality >= mc.min_chirality]
-        best = min(upright or evaluated, key=lambda s: s.feature_cost)
+        best = min(evaluated, key=lambda s: s.feature_cost)
     logger.debug("global stage: chose %s among %s", best.name, [s.summary() for s in starts])
     if not keep_plans:
         for s in starts:

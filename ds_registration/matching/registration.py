@@ -13,6 +13,7 @@ caller's vertices), :mod:`.remeshed_inputs` (irregular inputs through a remeshed
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import time
 from typing import Any
@@ -29,7 +30,8 @@ from ds_registration.matching.features import SpectralConvFeatures
 from ds_registration.matching.global_stage import choose_start, initial_cost, posed_shape
 from ds_registration.matching.inputs import eigenpairs_needed, prepared_input, shape_features, spectral_shape
 from ds_registration.matching.remeshed_inputs import carry_back, regularise_input
-from ds_registration.matching.quality import assess_figures, assess_map
+from ds_registration.geometry.shape import vertex_normals
+from ds_registration.matching.quality import assess_figures, assess_map, map_chirality, map_feature_cost
 from ds_registration.matching.result import DeepShellsResult, assemble_result
 from ds_registration.matching.shells import SpectralShape, hard_maps_from_ot, ot_shells, refine_hard, refinement_schedule
 from ds_registration.matching.sinkhorn import flush_denormals, sinkhorn
@@ -155,7 +157,8 @@ def _register(source: Any, target: Any, max_correspondence_distance: float | Non
         t = time.perf_counter()
         x, y, plan, rotation, translation = warm_start_plan(px, py, init_correspondence, cfg, model)
         timings["warm_start"] = time.perf_counter() - t
-        return _run_off([_shells_from_plan(px, py, x, y, plan, cfg, timings, rotation, translation, max_correspondence_distance)], cfg)
+        run = _Run(None, x, y, _refine_from_plan(x, y, plan, cfg, _refinement_schedule(cfg), timings), timings, {})
+        return _finish(px, py, run, [], cfg, rotation, translation, max_correspondence_distance)
     t = time.perf_counter()
     fx, fy = shape_features(px, cfg, model), shape_features(py, cfg, model)
     timings["features"] = time.perf_counter() - t
@@ -163,7 +166,6 @@ def _register(source: Any, target: Any, max_correspondence_distance: float | Non
     mc = cfg.matching
     x = spectral_shape(px, k_needed, mc.max_points, cfg.seed)
     y = spectral_shape(py, k_needed, mc.max_points, cfg.seed + 1)
-    area = mc.marginals == "area"
 
     # Global decisions (rigid pose, which initialisation) are taken on a farthest-point subsample.
     t = time.perf_counter()
@@ -179,73 +181,119 @@ def _register(source: Any, target: Any, max_correspondence_distance: float | Non
     with torch.no_grad():
         choice = choose_start(fx, fy, xs, ys, cfg)
     timings["global_stage"] = time.perf_counter() - t
-    # The run-off: the best starts of different basins each go through the whole pipeline; the final maps'
-    # agreement with the features decides (measured: it separates a body turned around from the right
-    # match where the subsample's figures cannot).
-    results = []
+    # The run-off: the best starts of different basins race through the OT stage and the refinement up to
+    # matching.runoff_k; the maps' agreement with the features decides (measured: it separates a body turned
+    # around from the right match where the subsample's figures cannot); only the winner goes on to k_max.
     finalists = [choice.start] if mc.rigid_alignment == "none" else choice.finalists(mc.finalists)
-    for start in finalists:
-        t = time.perf_counter()
-        with torch.no_grad():
-            x_start = posed_shape(x, start)
-            cost = initial_cost(fx, fy, x_start, y, start.xyz_weight, mc.schedule[0])
-            plan = sinkhorn(cost, 2.0 * mc.sigma**2, mc.feature_sinkhorn_iterations, x_start.weights(area), y.weights(area))
-            del cost
-        run_timings = {**timings, "initial_plan": time.perf_counter() - t}
-        result = _shells_from_plan(px, py, x_start, y, plan, cfg, run_timings, start.rotation @ rotation, start.translation,
-                                   max_correspondence_distance, choice, (fx, fy), start)
-        results.append(result)
-    return _run_off(results, cfg)
+    schedule = _refinement_schedule(cfg)
+    low = [k for k in schedule if k <= mc.runoff_k] if len(finalists) > 1 else schedule
+    if len(finalists) > 1 and mc.runoff_points < mc.max_points:
+        # The race's dense OT steps run on a coarser farthest-point sample (its refinement is at full resolution).
+        x = spectral_shape(px, k_needed, mc.runoff_points, cfg.seed)
+        y = spectral_shape(py, k_needed, mc.runoff_points, cfg.seed + 1)
+        _rotate((x,), rotation)
+    runs = [_race(px, py, posed_shape(x, start), y, start, cfg, fx, fy, low, timings) for start in finalists]
+    winner, figures = _run_off(runs, cfg)
+    return _finish(px, py, winner, schedule[len(low):], cfg, winner.start.rotation @ rotation, winner.start.translation,
+                   max_correspondence_distance, choice, (fx, fy), figures)
 
 
-def _run_off(results: list[DeepShellsResult], cfg: Config) -> DeepShellsResult:
-    """The finalist whose map agrees best with the features, among those that keep orientation (if any)."""
-    upright = [r for r in results if r.quality.figures["chirality"] >= cfg.quality.min_chirality] or results
-    best = min(upright, key=lambda r: r.quality.figures.get("feature_cost", 0.0))
-    others = [r for r in results if r is not best]
-    if others:
-        second = min(others, key=lambda r: r.quality.figures["feature_cost"])
-        margin = (second.quality.figures["feature_cost"] - best.quality.figures["feature_cost"]) / best.quality.figures["feature_cost"]
-        best.quality = assess_figures(best.quality.figures | {"runoff_margin": float(margin),
-                                                              "runoff_runner_up": second.quality.figures.get("global_start")}, cfg)
-        for key in ("ot_shells", "refinement", "assemble", "quality", "initial_plan"):
-            best.timings[f"runoff.{key}"] = sum(r.timings.get(key, 0.0) for r in others)
-    if best.quality.ok:
-        logger.info("%r", best)
-    else:
-        logger.warning("registration result flagged: %s", "; ".join(best.quality.reasons))
-    return best
+def _refinement_schedule(cfg: Config) -> list[int]:
+    rc, mc = cfg.refinement, cfg.matching
+    return refinement_schedule(rc.k_min, rc.k_max, rc.levels) if rc.enabled else [max(mc.test_schedule)]
 
 
-def _shells_from_plan(px, py, x: SpectralShape, y: SpectralShape, plan, cfg: Config, timings: dict, rotation, translation,
-                      max_distance, choice=None, features=None, start=None) -> DeepShellsResult:
-    """From the initial plan on: the OT shells, the hand-over, the hard refinement, the result."""
-    mc, rc = cfg.matching, cfg.refinement
+def _initial_plan(x: SpectralShape, y: SpectralShape, fx, fy, xyz_weight: float, cfg: Config):
+    mc = cfg.matching
     area = mc.marginals == "area"
+    cost = initial_cost(fx, fy, x, y, xyz_weight, mc.schedule[0])
+    plan = sinkhorn(cost, 2.0 * mc.sigma**2, mc.feature_sinkhorn_iterations, x.weights(area), y.weights(area))
+    del cost
+    return plan
+
+
+@dataclasses.dataclass
+class _Run:
+    """One start taken through the OT stage and (part of) the refinement."""
+
+    start: Any
+    x: SpectralShape
+    y: SpectralShape
+    refined: Any
+    timings: dict
+    figures: dict
+
+
+def _race(px, py, x: SpectralShape, y: SpectralShape, start, cfg: Config, fx, fy, schedule: list[int], timings: dict) -> _Run:
+    run_timings = dict(timings)
     t = time.perf_counter()
     with torch.no_grad():
-        ot = ot_shells(
-            x, y, plan, mc.test_schedule, sigma=mc.sigma, iterations=mc.sinkhorn_iterations, area_marginals=area,
-            fac_spec=mc.fac_spec, fac_norm=mc.fac_norm, ridge=mc.ridge,
-        )
-    del plan
-    timings["ot_shells"] = time.perf_counter() - t
+        plan = _initial_plan(x, y, fx, fy, start.xyz_weight, cfg)
+    run_timings["initial_plan"] = time.perf_counter() - t
+    refined = _refine_from_plan(x, y, plan, cfg, schedule, run_timings)
+    figures = {"feature_cost": map_feature_cost(fx, fy, refined.map_xy, px.mass),
+               "chirality": map_chirality(px.vertices, vertex_normals(px.vertices, px.shape.faces), py.vertices[refined.map_xy],
+                                          vertex_normals(py.vertices, py.shape.faces)[refined.map_xy], px.mass)}
+    return _Run(start, x, y, refined, run_timings, figures)
 
+
+def _run_off(runs: list[_Run], cfg: Config) -> tuple[_Run, dict]:
+    """The run whose map agrees best with the features, among those that keep orientation (if any)."""
+    if len(runs) == 1:
+        return runs[0], {}
+    upright = [r for r in runs if r.figures["chirality"] >= cfg.quality.min_chirality] or runs
+    best = min(upright, key=lambda r: r.figures["feature_cost"])
+    second = min((r for r in runs if r is not best), key=lambda r: r.figures["feature_cost"])
+    cost = best.figures["feature_cost"]
+    for key in ("initial_plan", "ot_shells", "refinement"):
+        best.timings[f"runoff.{key}"] = sum(r.timings.get(key, 0.0) for r in runs if r is not best)
+    return best, {"runoff_margin": float((second.figures["feature_cost"] - cost) / max(cost, 1e-30)),
+                  "runoff_runner_up": second.start.name if second.start is not None else None,
+                  "runoff_candidates": [{"start": r.start.name, **r.figures} for r in runs if r.start is not None]}
+
+
+def _refine_from_plan(x: SpectralShape, y: SpectralShape, plan, cfg: Config, schedule: list[int], timings: dict, maps=None):
+    """The OT shells from ``plan`` (skipped when ``maps`` are given), the hand-over, the hard refinement."""
+    mc, rc = cfg.matching, cfg.refinement
+    area = mc.marginals == "area"
+    if maps is None:
+        t = time.perf_counter()
+        with torch.no_grad():
+            ot = ot_shells(
+                x, y, plan, mc.test_schedule, sigma=mc.sigma, iterations=mc.sinkhorn_iterations, area_marginals=area,
+                fac_spec=mc.fac_spec, fac_norm=mc.fac_norm, ridge=mc.ridge,
+            )
+            maps = hard_maps_from_ot(x, y, ot, mc.fac_spec, mc.fac_norm)
+        timings["ot_shells"] = time.perf_counter() - t
     t = time.perf_counter()
-    map_xy, map_yx = hard_maps_from_ot(x, y, ot, mc.fac_spec, mc.fac_norm)
-    schedule = refinement_schedule(rc.k_min, rc.k_max, rc.levels) if rc.enabled else [ot.k]
     refined = refine_hard(
-        x, y, map_xy, map_yx, schedule, fac_spec=rc.fac_spec, fac_norm=rc.fac_norm, ridge=mc.ridge,
+        x, y, maps[0], maps[1], schedule, fac_spec=rc.fac_spec, fac_norm=rc.fac_norm, ridge=mc.ridge,
         area_weights=area, exact_search_max_k=rc.exact_search_max_k, local_candidates=rc.local_candidates,
     )
-    timings["refinement"] = time.perf_counter() - t
+    timings["refinement"] = timings.get("refinement", 0.0) + time.perf_counter() - t
+    return refined
 
+
+def _finish(px, py, run: _Run, rest: list[int], cfg: Config, rotation, translation, max_distance, choice=None, features=None,
+            extra_figures=None) -> DeepShellsResult:
+    """The winner's remaining refinement levels, the result in the caller's vertices, its verdict."""
+    timings = run.timings
+    refined = run.refined
+    if rest:
+        maps = (torch.as_tensor(refined.map_xy), torch.as_tensor(refined.map_yx))
+        refined = _refine_from_plan(run.x, run.y, None, cfg, rest, timings, maps)
+    start = run.start
     t = time.perf_counter()
     result = assemble_result(px, py, refined, max_distance, timings, rotation, translation)
     timings["assemble"] = time.perf_counter() - t
     t = time.perf_counter()
     deformed = px.vertices @ rotation.T + translation + px.evecs[:, : refined.tau.shape[0]] @ refined.tau
-    result.quality = assess_map(px.vertices, px.shape.faces, px.mass, py.vertices, py.shape.faces, refined.map_xy,
-                                refined.map_yx, deformed, cfg, choice, features, start)
+    quality = assess_map(px.vertices, px.shape.faces, px.mass, py.vertices, py.shape.faces, refined.map_xy,
+                         refined.map_yx, deformed, cfg, choice, features, start)
+    result.quality = assess_figures(quality.figures | (extra_figures or {}), cfg) if extra_figures else quality
     timings["quality"] = time.perf_counter() - t
+    if result.quality.ok:
+        logger.info("%r", result)
+    else:
+        logger.warning("registration result flagged: %s", "; ".join(result.quality.reasons))
     return result
