@@ -31,6 +31,7 @@ PAIRS = [(80, 84), (81, 98), (90, 96), (82, 97), (93, 86), (85, 91), (88, 95), (
 def main() -> None:
     p = argparse.ArgumentParser()
     p.add_argument("--scans", type=int, default=4)
+    p.add_argument("--first", type=int, default=0)
     p.add_argument("--views", type=int, default=8)
     p.add_argument("--weights", default="auto")
     p.add_argument("--out", default=None)
@@ -38,7 +39,7 @@ def main() -> None:
     logging.basicConfig(level=logging.ERROR)
     ds = evaluation_dataset("faust_r")
     rows = []
-    for n, (subject, template) in enumerate(PAIRS[: args.scans]):
+    for n, (subject, template) in enumerate(PAIRS[args.first: args.first + args.scans], start=args.first):
         vs, fs = (np.asarray(a) for a in ds.shape(subject))
         vt, ft = (np.asarray(a) for a in ds.shape(template))
         rotation = random_rotation(9000 + n)
