@@ -38,7 +38,7 @@ from ds_registration.matching.sinkhorn import sinkhorn, squared_distances
 logger = logging.getLogger(__name__)
 
 
-__all__ = ["initial_cost", "select_init_weight", "feature_rigid_alignment", "Start", "GlobalChoice", "choose_start",
+__all__ = ["initial_cost", "feature_rigid_alignment", "Start", "GlobalChoice", "choose_start",
            "half_turns", "plan_chirality", "posed_shape"]
 
 
@@ -54,32 +54,6 @@ def initial_cost(fx, fy, x: SpectralShape, y: SpectralShape, xyz_weight: float, 
         cost.add_(geo.mul_(xyz_weight / geo.mean().clamp_min(1e-30)))
         del geo
     return cost
-
-
-def select_init_weight(fx, fy, xs: SpectralShape, ys: SpectralShape, config: Config) -> tuple[float, list[float]]:
-    """Pick the initialisation whose OT-shells energy at the end of the training schedule is lowest.
-
-    Each candidate weight of the geometric term is run through the full differentiable schedule on
-    a farthest-point subsample (cheap); a wrong initialisation (a flipped or misaligned start) ends
-    in a visibly higher energy. Returns (chosen weight, energies).
-    """
-    mc = config.matching
-    weights = list(mc.init_xyz_weights)
-    if len(weights) == 1:
-        return weights[0], []
-    area = mc.marginals == "area"
-    energies = []
-    for w in weights:
-        cost = initial_cost(fx, fy, xs, ys, w, mc.schedule[0])
-        plan = sinkhorn(cost, 2.0 * mc.sigma**2, mc.feature_sinkhorn_iterations, xs.weights(area), ys.weights(area))
-        ot = ot_shells(
-            xs, ys, plan, mc.schedule, sigma=mc.sigma, iterations=mc.sinkhorn_iterations, area_marginals=area,
-            fac_spec=mc.fac_spec, fac_norm=mc.fac_norm, ridge=mc.ridge,
-        )
-        energies.append(float(ot.energies[-1]))
-    best = int(np.argmin(energies))
-    logger.debug("initialisation energies %s for xyz weights %s", energies, weights)
-    return weights[best], energies
 
 
 def feature_rigid_alignment(fx, fy, x: SpectralShape, y: SpectralShape, config: Config, rounds: int = 6):
@@ -121,7 +95,6 @@ class Start(CompactRepr):
     feature_cost: float = float("nan")
     chirality: float = float("nan")
     energy: float = float("nan")
-    plan: object = None  # the final OT plan on the subsample while the choice is made (dropped after)
     sample_map: np.ndarray | None = None  # its hard map on the subsample, to tell basins apart
 
     _repr_fields = ("name", "xyz_weight", "initial_feature_cost", "feature_cost", "chirality", "energy")
@@ -158,16 +131,6 @@ class GlobalChoice(CompactRepr):
                 break
         return chosen
 
-    @property
-    def runner_up(self) -> Start | None:
-        """The best evaluated candidate of another basin (a different pose), or None."""
-        others = [c for c in self.candidates if c is not self.start and np.isfinite(c.feature_cost)
-                  and not _same_pose(c, self.start)]
-        return min(others, key=lambda c: c.feature_cost, default=None)
-
-
-def _same_pose(a: Start, b: Start) -> bool:
-    return bool(np.allclose(a.rotation, b.rotation, atol=1e-6) and np.allclose(a.translation, b.translation, atol=1e-6))
 
 
 def half_turns(points: np.ndarray, weights: np.ndarray) -> list[tuple[str, np.ndarray, np.ndarray]]:
@@ -219,7 +182,7 @@ def candidate_starts(fx, fy, xs: SpectralShape, ys: SpectralShape, config: Confi
     return starts
 
 
-def choose_start(fx, fy, xs: SpectralShape, ys: SpectralShape, config: Config, keep_plans: bool = False) -> GlobalChoice:
+def choose_start(fx, fy, xs: SpectralShape, ys: SpectralShape, config: Config) -> GlobalChoice:
     """Evaluate the candidate starts on the subsamples ``xs``, ``ys`` and keep the best (module notes).
 
     Candidates whose initial plan's feature cost exceeds the best one's by more than
@@ -254,7 +217,6 @@ def choose_start(fx, fy, xs: SpectralShape, ys: SpectralShape, config: Config, k
             start.feature_cost = start.initial_feature_cost
         else:
             continue
-        start.plan = plan
         start.sample_map = plan.argmax_rows().numpy()
     evaluated = [s for s in starts if np.isfinite(s.feature_cost)]
     if mc.rigid_alignment == "none":
@@ -262,7 +224,4 @@ def choose_start(fx, fy, xs: SpectralShape, ys: SpectralShape, config: Config, k
     else:
         best = min(evaluated, key=lambda s: s.feature_cost)
     logger.debug("global stage: chose %s among %s", best.name, [s.summary() for s in starts])
-    if not keep_plans:
-        for s in starts:
-            s.plan = None
     return GlobalChoice(best, starts)

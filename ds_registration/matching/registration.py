@@ -192,7 +192,8 @@ def _register(source: Any, target: Any, max_correspondence_distance: float | Non
         x = spectral_shape(px, k_needed, mc.runoff_points, cfg.seed)
         y = spectral_shape(py, k_needed, mc.runoff_points, cfg.seed + 1)
         _rotate((x,), rotation)
-    runs = [_race(px, py, posed_shape(x, start), y, start, cfg, fx, fy, low, timings) for start in finalists]
+    normals = (vertex_normals(px.vertices, px.shape.faces), vertex_normals(py.vertices, py.shape.faces))
+    runs = [_race(px, py, posed_shape(x, start), y, start, cfg, fx, fy, normals, low, timings) for start in finalists]
     winner, figures = _run_off(runs, cfg)
     return _finish(px, py, winner, schedule[len(low):], cfg, winner.start.rotation @ rotation, winner.start.translation,
                    max_correspondence_distance, choice, (fx, fy), figures)
@@ -224,7 +225,7 @@ class _Run:
     figures: dict
 
 
-def _race(px, py, x: SpectralShape, y: SpectralShape, start, cfg: Config, fx, fy, schedule: list[int], timings: dict) -> _Run:
+def _race(px, py, x: SpectralShape, y: SpectralShape, start, cfg: Config, fx, fy, normals, schedule: list[int], timings: dict) -> _Run:
     run_timings = dict(timings)
     t = time.perf_counter()
     with torch.no_grad():
@@ -232,8 +233,7 @@ def _race(px, py, x: SpectralShape, y: SpectralShape, start, cfg: Config, fx, fy
     run_timings["initial_plan"] = time.perf_counter() - t
     refined = _refine_from_plan(x, y, plan, cfg, schedule, run_timings)
     figures = {"feature_cost": map_feature_cost(fx, fy, refined.map_xy, px.mass),
-               "chirality": map_chirality(px.vertices, vertex_normals(px.vertices, px.shape.faces), py.vertices[refined.map_xy],
-                                          vertex_normals(py.vertices, py.shape.faces)[refined.map_xy], px.mass)}
+               "chirality": map_chirality(px.vertices, normals[0], py.vertices[refined.map_xy], normals[1][refined.map_xy], px.mass)}
     return _Run(start, x, y, refined, run_timings, figures)
 
 
