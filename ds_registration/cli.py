@@ -1,4 +1,4 @@
-"""``ds-registration`` — the command line: demo, preprocess, register, train, evaluate, pipeline, bench.
+"""``ds-registration`` — the command line: demo, preprocess, register, batch, train, evaluate, pipeline, bench.
 
 Every command exits non-zero with a one-line message naming the problem on bad input; outputs are
 written to a temporary folder and moved into place only when complete.
@@ -9,6 +9,7 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import os
 import sys
 import time
 from pathlib import Path
@@ -60,18 +61,9 @@ def _cmd_preprocess(args) -> int:
 
 def _read_scan(path: str):
     """A scan file: a mesh (faces present) is used as a mesh, anything else as a point cloud."""
-    from ds_registration.geometry.io import MESH_SUFFIXES, MeshFileError, mesh_suffix, read_mesh, read_point_cloud
+    from ds_registration.batch.jobs import read_scan  # the same reader as the batch's tasks
 
-    suffix = mesh_suffix(path)
-    if suffix in MESH_SUFFIXES and suffix != ".ply":
-        return read_mesh(path), None
-    if suffix == ".ply":
-        try:
-            return read_mesh(path), None
-        except MeshFileError:
-            pass  # a .ply without faces is a point cloud
-    points, normals = read_point_cloud(path)
-    return points, normals
+    return read_scan(path)
 
 
 EXIT_NOT_OK = 3  # outputs written, but the quality verdict says the result is not to be trusted
@@ -144,7 +136,14 @@ def _cmd_evaluate(args) -> int:
                         ("--adapt-steps", args.adapt_steps), ("--data-root", args.data_root), ("--out", args.out)):
         argv += [] if value is None else [flag, str(value)]
     argv += [] if args.method == "deep_shells" else ["--method", args.method]
-    results = bench.run_benchmark(bench.settings_from_args(args, command=shlex.join(argv)))
+    map_unordered = None
+    if args.workers is not None or args.scheduler:  # the pairs go to the batch's Dask executor
+        from ds_registration.batch.engine import map_unordered as dask_map
+
+        executor = _executor(args)
+        argv += ["--workers", str(executor.workers)] + (["--scheduler", args.scheduler] if args.scheduler else [])
+        map_unordered = lambda fn, tasks: dask_map(fn, tasks, executor)  # noqa: E731
+    results = bench.run_benchmark(bench.settings_from_args(args, command=shlex.join(argv)), map_unordered=map_unordered)
     s = results["summary"]
     if s.get("pairs_done"):
         kinds = "".join(f", {k} {v:.2f}" for k, v in s["mean_error_x100_by_kind"].items())
@@ -156,6 +155,54 @@ def _cmd_evaluate(args) -> int:
         _stage("failed pairs: " + ", ".join(sorted(results["failed"])))
         return 1
     return 0
+
+
+def _executor(args):
+    """The Dask executor of ``--workers/--threads-per-worker/--scheduler/--memory-limit``."""
+    import logging as _logging
+
+    import distributed  # noqa: F401  (imported first: its own logging set-up would undo the level below)
+
+    from ds_registration.batch.engine import ExecutorSettings
+
+    if args.verbose < 2:
+        _logging.getLogger("distributed").setLevel(_logging.WARNING)
+    threads = getattr(args, "threads_per_worker", 1)
+    workers = args.workers or max(1, (os.cpu_count() or 1) // threads)
+    return ExecutorSettings(workers=workers, threads_per_worker=threads, scheduler=args.scheduler,
+                            memory_limit=getattr(args, "memory_limit", "auto"))
+
+
+def _batch_command(args, executor) -> str:
+    import shlex
+
+    argv = ["ds-registration", "batch", *args.scans, args.template, "-o", args.output, "--weights", str(args.weights)]
+    argv += ["--config", args.config] if args.config else []
+    argv += ["--scheduler", args.scheduler] if args.scheduler else ["--workers", str(executor.workers)]
+    return shlex.join(argv + ["--threads-per-worker", str(executor.threads_per_worker)])
+
+
+def _cmd_batch(args) -> int:
+    from ds_registration.batch.engine import batch_exit_status, run_batch
+
+    executor = _executor(args)
+    where = f"the Dask scheduler at {args.scheduler}" if args.scheduler else \
+        f"a local Dask cluster ({executor.workers} workers, {executor.threads_per_worker} compute threads each)"
+    _stage(f"registering template {args.template} onto the scans of {' '.join(args.scans)} on {where}")
+    summary = run_batch(args.scans, args.template, args.output, config=args.config, weights=args.weights, executor=executor,
+                        progress=not args.quiet, command=_batch_command(args, executor))
+    c = summary["counts"]
+    _stage(f"{summary['scans_total']} scans in {summary['seconds']:.1f} s: {c['ok']} ok, {c['not_ok']} not ok, "
+           f"{c['failed']} failed ({c['resumed']} done before, skipped); wrote {args.output}/summary.json")
+    code = batch_exit_status(summary)
+    if code:
+        bad = {stem: r for stem, r in summary["scans"].items() if r["status"] != "ok"}
+        for stem, record in sorted(bad.items()):
+            print(f"ds-registration: {stem}: {record['status']}: {record.get('reason')}", file=sys.stderr)
+        what = f"{c['failed']} scans failed (nothing written for them; a rerun retries them)" if c["failed"] else \
+            f"{c['not_ok']} results not trustworthy (outputs written)"
+        print(f"ds-registration: batch incomplete: {what}; see {args.output}/summary.json", file=sys.stderr)
+    return code
 
 
 def _cmd_pipeline(args) -> int:
@@ -178,6 +225,15 @@ def _cmd_bench(args) -> int:
     from ds_registration.evaluation import bench
 
     return bench.main([args.what, *args.rest])
+
+
+def _add_executor_arguments(p: argparse.ArgumentParser, threads: bool) -> None:
+    p.add_argument("--workers", type=int, metavar="N", help="local Dask worker processes" +
+                   (" (default: cores / threads per worker)" if threads else " (default: run the pairs one by one, no Dask)"))
+    if threads:
+        p.add_argument("--threads-per-worker", type=int, default=1, metavar="T", help="compute threads per scan (default 1)")
+        p.add_argument("--memory-limit", default="auto", metavar="BYTES", help="per local worker, e.g. 4GB (default: memory / workers)")
+    p.add_argument("--scheduler", metavar="ADDRESS", help="a running Dask scheduler (tcp://host:8786) instead of a local cluster")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -214,10 +270,20 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--steps", type=int)
     p.set_defaults(func=_cmd_train)
 
+    p = sub.add_parser("batch", help="register TEMPLATE onto every scan of SCANS on Dask (this machine or a cluster); resumes")
+    p.add_argument("scans", nargs="+", metavar="SCANS", help="a folder of scans, a glob ('scans/*.ply') or files")
+    p.add_argument("template", help="template mesh")
+    p.add_argument("-o", "--output", required=True, help="output folder: OUT/<scan stem>/ per scan, OUT/summary.json")
+    p.add_argument("--config")
+    p.add_argument("--weights", default="auto", help="as for register: a file, 'auto'/'shipped' (default) or 'none'")
+    _add_executor_arguments(p, threads=True)
+    p.set_defaults(func=_cmd_batch)
+
     from ds_registration.evaluation.benchmark import add_arguments as add_evaluate_arguments
 
     p = sub.add_parser("evaluate", help="evaluate the registration on a dataset's test pairs (geodesic error, MIPS)")
     add_evaluate_arguments(p, dataset_required=True)
+    _add_executor_arguments(p, threads=False)
     p.set_defaults(func=_cmd_evaluate)
 
     p = sub.add_parser("pipeline", help="ROS-free node graphs: run CONFIG.yaml | record OUT (generated walk recording)")

@@ -23,6 +23,7 @@ LAYERS = [
     {"ds_registration.tracking"},
     {"ds_registration.learning"},
     {"ds_registration.evaluation"},
+    {"ds_registration.batch"},  # Dask execution of many registrations (scan chain, evaluation executor)
     {"ds_registration.demo", "ds_registration.cli", "ros_free_nodes"},
 ]
 # The command line is the top of both packages: it may start the pipeline runner of ros_free_nodes;

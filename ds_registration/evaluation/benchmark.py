@@ -411,6 +411,16 @@ def _run_pair_in_subprocess(spec: dict, work: Path, log_path: Path, timeout: flo
     return out
 
 
+def run_pair_task(spec: dict, work: str, log_path: str, timeout: float) -> dict:
+    """One pair in its own process (what an executor runs per pair: ``evaluate --workers``); the run's record."""
+    return _run_pair_in_subprocess(spec, Path(work), Path(log_path), timeout)
+
+
+def _serial_map(fn, tasks):
+    for index, task in enumerate(tasks):
+        yield index, fn(*task)
+
+
 # ----------------------------------------------------------------------------------------------
 # the benchmark
 # ----------------------------------------------------------------------------------------------
@@ -592,8 +602,12 @@ def _weights_path(weights: "str | None") -> "str | None":
     return None if path is None else str(path)
 
 
-def run_benchmark(settings: BenchSettings) -> dict:
-    """Run (or resume) the evaluation; returns the results dict also written to ``results.json``."""
+def run_benchmark(settings: BenchSettings, map_unordered=None) -> dict:
+    """Run (or resume) the evaluation; returns the results dict also written to ``results.json``.
+
+    ``map_unordered(fn, tasks)`` — yielding ``(index, fn(*tasks[index]))`` as each finishes — runs the pairs
+    (default: one after the other here); ``ds-registration evaluate --workers`` passes the batch's Dask executor.
+    """
     from tqdm.auto import tqdm
 
     from ds_registration.config import config_to_dict
@@ -648,10 +662,12 @@ def run_benchmark(settings: BenchSettings) -> dict:
     spec = {"dataset": ds.name, "data_root": str(data_folder), "config": cfg_dict, "weights": weights,
             "method": settings.method}
     try:
-        for a, b in tqdm(todo, desc="pairs", unit="pair"):
+        tasks = [(dict(spec, source=a, target=b), str(work), str(out / "logs" / f"{_pair_key(a, b)}.log"), settings.timeout)
+                 for a, b in todo]
+        for index, run in tqdm((map_unordered or _serial_map)(run_pair_task, tasks), total=len(todo), desc="pairs", unit="pair"):
+            a, b = todo[index]
             key = _pair_key(a, b)
-            log_path = out / "logs" / f"{key}.log"
-            run = _run_pair_in_subprocess(dict(spec, source=a, target=b), work, log_path, settings.timeout)
+            log_path = Path(tasks[index][2])
             if "source_to_target" not in run:
                 tail = log_path.read_text(errors="replace").strip().splitlines()[-5:] if log_path.is_file() else []
                 results["failed"][key] = {"returncode": run["returncode"], "timed_out": run["timed_out"], "log_tail": tail}

@@ -1,0 +1,184 @@
+"""The template prepared once for a whole batch, and the task that registers one scan with it.
+
+Why a prepared template: preprocessing (eigenpairs, SHOT) is invariant to rigid motions, so one
+:class:`~ds_registration.geometry.preprocess.PreparedShape` serves every scan; with the feature network
+loaded once as well, the workers receive everything once (Dask scatters it) and no task repeats it.
+
+:func:`register_job` is what runs on a worker: it reads the scan, runs
+:func:`~ds_registration.scan.pipeline.register_scan_to_template` with ``threads`` compute threads (torch and
+BLAS), and writes the same files as ``ds-registration register``
+(:func:`~ds_registration.scan.outputs.write_scan_registration`) — exactly once: into a staging folder, then
+renamed onto ``OUT/<stem>/`` with a rename that fails if another attempt got there first (a retry after a
+lost worker, say). Errors of the scan are returned as a record, not raised, so the batch goes on.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import errno
+import logging
+import os
+import shutil
+import socket
+import time
+import traceback
+import uuid
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from ds_registration.config import Config, load_config
+from ds_registration.display import CompactRepr
+from ds_registration.geometry.io import read_mesh
+from ds_registration.geometry.preprocess import PreparedShape, preprocess
+from ds_registration.matching.remeshed_inputs import regularise_input
+from ds_registration.matching.weights import load_weights, resolve_weights
+from ds_registration.batch.jobs import ScanJob, is_finished, read_scan
+
+logger = logging.getLogger(__name__)
+
+__all__ = ["BatchTemplate", "prepare_template", "register_job", "STAGING", "quality_summary", "finished_record", "set_threads"]
+
+#: Hidden folder inside OUT where scans are written before they are renamed into place.
+STAGING = ".batch-staging"
+# The verdict's headline figures copied into summary.json (the full verdict is in each result.json).
+_QUALITY_KEYS = ("ok", "verdict_ok", "warnings", "fitness", "inlier_rmse", "residual_median", "residual_p95",
+                 "stretched_edge_fraction", "cycle_error_mean_over_sqrt_area")
+
+
+@dataclasses.dataclass(frozen=True, eq=False, repr=False)
+class BatchTemplate(CompactRepr):
+    """Everything a task needs besides its scan, built once on the client and sent to every worker once.
+
+    Attributes
+    ----------
+    path : the template file, for the records.
+    vertices, faces : the template mesh as read (template units), for the pictures.
+    matched : what the matcher takes — the :class:`PreparedShape` (normalised, eigenpairs, SHOT), or the
+        raw ``(V, F)`` when the config remeshes irregular inputs and the template is one (the matcher then
+        works on a remeshed stand-in, which a prepared shape would skip).
+    model : the loaded feature network, or None (untrained features).
+    weights : the weights file used (or None), for the records.
+    config : the effective configuration.
+    seconds : how long the preparation took.
+    """
+
+    path: str
+    vertices: np.ndarray
+    faces: np.ndarray
+    matched: Any
+    model: Any
+    weights: "str | None"
+    config: Config
+    seconds: float
+
+
+def prepare_template(path: "str | os.PathLike", config: Any = None, weights: Any = "auto") -> BatchTemplate:
+    """Read and prepare the template (cached on disk like every preprocessing) and load the weights once."""
+    t = time.perf_counter()
+    cfg = load_config(config)
+    vertices, faces = read_mesh(path)
+    matched: Any = (vertices, faces)
+    if regularise_input(matched, cfg)[2] is None:  # used as it is: prepare it here, once
+        matched = preprocess(matched, cfg, cache=cfg.cache.enabled)
+    else:
+        logger.info("%s is irregularly sampled: each worker matches through a remeshed stand-in (prepared there)", path)
+    weights_path = resolve_weights(weights)
+    model = None
+    if weights_path is not None:
+        model = load_weights(weights_path, expected={"in_channels": 352, "out_channels": cfg.features.out_channels})
+    return BatchTemplate(str(path), vertices, faces, matched, model, None if weights_path is None else str(weights_path), cfg,
+                         time.perf_counter() - t)
+
+
+def quality_summary(quality: dict) -> dict:
+    """The headline of a scan's quality verdict (``result.json`` has all of it)."""
+    return {k: quality[k] for k in _QUALITY_KEYS if k in quality}
+
+
+def finished_record(job: ScanJob, out: Path, **extra) -> dict:
+    """The record of a scan whose folder is already there, read from its ``result.json``."""
+    import json
+
+    summary = json.loads((out / job.stem / "result.json").read_text(encoding="utf-8"))
+    quality = summary.get("quality", {})
+    return {"scan": job.path, "output": str(out / job.stem), "status": "ok" if quality.get("ok") else "not_ok",
+            "reason": None if quality.get("ok") else "; ".join(quality.get("warnings", [])) or "quality verdict failed",
+            "timings": summary.get("timings", {}), "quality": quality_summary(quality),
+            "write_id": summary.get("batch", {}).get("write_id"), **extra}
+
+
+def set_threads(threads: int) -> None:
+    """Compute threads of this task: torch's intra-op pool and the BLAS/OpenMP pools (process-wide)."""
+    import torch
+    from threadpoolctl import threadpool_limits
+
+    if torch.get_num_threads() != threads:
+        torch.set_num_threads(threads)
+    threadpool_limits(limits=threads)
+
+
+def _write_once(out: Path, job: ScanJob, result, points: np.ndarray, template: BatchTemplate, extra: dict, write_id: str) -> bool:
+    """Write the scan's folder exactly once; False when another attempt already wrote it."""
+    from ds_registration.scan.outputs import OutputFolder, write_scan_registration
+
+    staged = out / STAGING / f"{job.stem}.{write_id}"
+    with OutputFolder(staged) as folder:  # complete or absent, full-disk errors named
+        write_scan_registration(folder, result, points, template.vertices, config=template.config, extra=extra)
+    try:
+        os.rename(staged, out / job.stem)  # atomic; fails when a non-empty folder is already there
+    except OSError as exc:
+        shutil.rmtree(staged, ignore_errors=True)
+        if exc.errno in (errno.ENOTEMPTY, errno.EEXIST):
+            return False
+        raise
+    return True
+
+
+def register_job(job: ScanJob, template: BatchTemplate, out: "str | os.PathLike", threads: int = 1) -> dict:
+    """Register ``template`` onto one scan and write ``OUT/<stem>/``; returns the scan's record.
+
+    The record: ``status`` ``"ok"`` (written, verdict ok), ``"not_ok"`` (written, the verdict failed:
+    ``reason`` says why) or ``"failed"`` (nothing written: ``reason`` is the error); ``timings`` (seconds
+    per stage, plus ``read`` and ``write``), ``quality`` (the verdict's headline), ``worker``, ``seconds``.
+    """
+    from ds_registration.scan.pipeline import register_scan_to_template
+
+    out = Path(out)
+    t0 = time.perf_counter()
+    worker = _worker_name()
+    if is_finished(out, job.stem):  # a retry after the worker that wrote it was lost
+        return finished_record(job, out, worker=worker, seconds=0.0, note="written by an earlier attempt")
+    set_threads(threads)
+    write_id = uuid.uuid4().hex[:12]
+    try:
+        t = time.perf_counter()
+        scan, normals = read_scan(job.path)
+        read_seconds = time.perf_counter() - t
+        result = register_scan_to_template(scan, template.matched, normals=normals, config=template.config, weights=template.model)
+        t = time.perf_counter()
+        points = np.asarray(scan[0] if isinstance(scan, tuple) else scan)  # a mesh scan: its vertices
+        extra = {"scan": job.path, "template": template.path, "batch": {"write_id": write_id, "worker": worker, "threads": threads}}
+        written = _write_once(out, job, result, points, template, extra, write_id)
+        timings = {"read": read_seconds, **result.timings, "write": time.perf_counter() - t}
+    except Exception as exc:  # any failure of this scan is its record; the batch goes on
+        logger.warning("scan %s failed: %s", job.path, exc)
+        return {"scan": job.path, "output": None, "status": "failed", "reason": f"{type(exc).__name__}: {exc}",
+                "traceback": traceback.format_exc(limit=6), "worker": worker, "seconds": time.perf_counter() - t0}
+    if not written:
+        return finished_record(job, out, worker=worker, seconds=time.perf_counter() - t0, note="written by another attempt")
+    quality = result.quality
+    return {"scan": job.path, "output": str(out / job.stem), "status": "ok" if quality["ok"] else "not_ok",
+            "reason": None if quality["ok"] else "; ".join(quality["warnings"]), "timings": timings,
+            "quality": quality_summary(quality), "write_id": write_id, "worker": worker, "seconds": time.perf_counter() - t0}
+
+
+def _worker_name() -> str:
+    """The Dask worker's address when running on one, else host and process id."""
+    try:
+        from distributed import get_worker
+
+        return get_worker().address
+    except (ImportError, ValueError):
+        return f"{socket.gethostname()}:{os.getpid()}"
