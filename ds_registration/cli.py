@@ -104,23 +104,41 @@ def _cmd_demo(args) -> int:
 
 
 def _cmd_train(args) -> int:
+    import dataclasses
+
+    if args.config is None and not args.shapes:
+        args.config = "configs/train_faust_r.yaml"
+    if args.output is None:
+        args.output = "runs/faust_r" if not args.shapes else f"runs/{Path(args.shapes).name}"
+
     from ds_registration import preprocess
     from ds_registration.config import load_config
     from ds_registration.evaluation.datasets import FaustR
-    from ds_registration.learning.training import load_train_settings, plot_loss_curve, train
+    from ds_registration.learning.training import TrainSettings, load_train_settings, plot_loss_curve, train, train_folder
 
-    settings, data, method = load_train_settings(args.config)
-    if args.steps is not None:
-        settings = type(settings)(**{**settings.__dict__, "steps": args.steps})
-    if data.get("dataset", "faust_r") != "faust_r":
-        raise ValueError(f"data.dataset {data.get('dataset')!r} is not supported yet (faust_r is)")
+    if args.config:
+        settings, data, method = load_train_settings(args.config)
+    else:
+        settings, data, method = TrainSettings(), {}, {}
+    overrides = {k: v for k, v in (("steps", args.steps), ("seed", args.seed)) if v is not None}
+    if overrides:
+        settings = dataclasses.replace(settings, **overrides)
     cfg = load_config(method)
+    folder = args.shapes or data.get("folder")
+    if folder:
+        _stage(f"training on the shapes in {folder}: {settings.steps} steps x {settings.pairs_per_step} pairs; run folder {args.output}")
+        run = train_folder(folder, args.output, settings, cfg, val_pairs=args.val_pairs or data.get("val_pairs"),
+                           gt_dir=args.gt or data.get("gt"), device=args.device, licence=args.licence or data.get("licence", ""))
+        _stage(f"wrote {run.weights} ({run.steps} steps), {run.model_card}, metrics.jsonl, loss_curve.png")
+        return 0
+    if data.get("dataset", "faust_r") != "faust_r":
+        raise ValueError(f"data.dataset {data.get('dataset')!r} is not supported (faust_r is; or train on a folder with --shapes)")
     ds = FaustR(args.data_root or data.get("root") or None)
     ids = data.get("shapes") or ds.train_ids
     _stage(f"preparing {len(ids)} training shapes (cached)")
     shapes = [preprocess(ds.shape(i), cfg) for i in ids]
     _stage(f"training {settings.steps} steps x {settings.pairs_per_step} pairs; checkpoints in {args.output}")
-    train(shapes, args.output, settings, config=cfg)
+    train(shapes, args.output, settings, config=cfg, device=args.device)
     plot_loss_curve(Path(args.output) / "metrics.jsonl", Path(args.output) / "loss_curve.png")
     _stage(f"wrote {args.output}/checkpoint.pt, metrics.jsonl, loss_curve.png")
     return 0
@@ -264,10 +282,16 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=_cmd_register)
 
     p = sub.add_parser("train", help="unsupervised training of the features (resumes from OUT/checkpoint.pt)")
-    p.add_argument("--config", default="configs/train_faust_r.yaml")
-    p.add_argument("-o", "--output", default="runs/faust_r")
+    p.add_argument("--shapes", metavar="DIR", help="train on every mesh/scan in DIR (.off .off.gz .ply .obj .stl, clouds); no labels")
+    p.add_argument("--val-pairs", metavar="FILE", help="labelled validation pairs: 'SOURCE TARGET' names per line (.vts ground truth)")
+    p.add_argument("--gt", metavar="DIR", help="folder of the .vts ground truth (default: corres/ in or beside DIR)")
+    p.add_argument("--config", help="training YAML (default: configs/train_faust_r.yaml without --shapes, built-in settings with it)")
+    p.add_argument("-o", "--output", default=None, help="run folder (resumes from its checkpoint)")
     p.add_argument("--data-root")
     p.add_argument("--steps", type=int)
+    p.add_argument("--seed", type=int)
+    p.add_argument("--device", default=None, help="torch device for the loss, e.g. cuda (default: cpu)")
+    p.add_argument("--licence", help="the training data's terms, written into the model card")
     p.set_defaults(func=_cmd_train)
 
     p = sub.add_parser("batch", help="register TEMPLATE onto every scan of SCANS on Dask (this machine or a cluster); resumes")

@@ -158,3 +158,190 @@ def test_shipped_weights_beat_the_untrained_mode_on_a_hard_faust_pair(shared_dat
         errors[name] = 100 * geodesic_error(vb, fb, result.source_to_target[ds.gt(81)], ds.gt(98)).mean()
     assert errors["trained"] < 3.5 and errors["trained"] < 0.6 * errors["untrained"], errors
     assert errors["untrained, searched"] < 3.5, errors
+
+
+# ------------------------------------------------------------------------------------------------
+# the fused loss (hand-written Sinkhorn backward) against the plain autograd reference
+# ------------------------------------------------------------------------------------------------
+def test_fused_sinkhorn_readouts_match_autograd_through_sinkhorn():
+    from ds_registration.matching.sinkhorn import sinkhorn, sinkhorn_readouts, squared_distances
+
+    g = torch.Generator().manual_seed(0)
+    n, m = 70, 90
+    f64 = dict(generator=g, dtype=torch.float64)  # in double precision the two must agree to rounding, not to float32
+    leaves = [torch.randn(n, 5, **f64), torch.randn(m, 5, **f64), torch.randn(m, 4, **f64), torch.randn(n, 3, **f64)]
+    a = torch.rand(n, **f64) + 0.5
+    b = torch.rand(m, **f64) + 0.5
+    a, b = a / a.sum(), b / b.sum()
+    w_rows, w_cols = torch.randn(n, 4, **f64), torch.randn(m, 3, **f64)
+
+    def run(fused):
+        x, y, s1, s2 = (t.clone().requires_grad_(True) for t in leaves)
+        if fused:
+            rows, cols = sinkhorn_readouts(x, y, 0.02, 3, a, b, s1, s2)
+        else:
+            cost = squared_distances(x, y)
+            plan = sinkhorn(cost / cost.mean().detach(), 0.02, 3, a, b)
+            rows, cols = plan.rows(s1), plan.cols(s2)
+        loss = (rows * w_rows).sum() + ((cols * w_cols) ** 2).sum()
+        loss.backward()
+        return rows.detach(), cols.detach(), [t.grad for t in (x, y, s1, s2)]
+
+    reference, fused = run(False), run(True)
+    for r, f in zip(reference[:2], fused[:2]):
+        torch.testing.assert_close(f, r, rtol=1e-10, atol=1e-12)
+    for r, f in zip(reference[2], fused[2]):
+        torch.testing.assert_close(f, r, rtol=1e-8, atol=1e-10)
+
+
+@pytest.mark.parametrize("rotated", [False, True])
+def test_fast_pair_loss_matches_the_reference_loss_and_gradients(shapes, rotated):
+    """The same random draws, the same loss and the same weight gradients (float tolerance) as the plain
+    autograd code it replaces, with and without the rotation augmentation."""
+    from ds_registration.config import load_config
+    from ds_registration.learning.folder import random_rotations
+    from ds_registration.matching.features import SpectralConvFeatures
+    from ds_registration.matching.loss import pair_loss_reference
+
+    cfg = load_config({**CONFIG, "features": {"num_eigenpairs": 50, "out_channels": 16}})
+    torch.manual_seed(0)
+    model = SpectralConvFeatures(352, 16, 16, 2.5e4).init_lowpass(training.lowpass_principal_directions(shapes, 16, 50))
+    with torch.no_grad():
+        model.filter.weight.normal_(0, 0.02)
+    rotations = tuple(random_rotations(np.random.default_rng(5), 2, 40.0)) if rotated else None
+    results = []
+    for fn in (pair_loss_reference, pair_loss):
+        model.zero_grad()
+        loss = fn(model, shapes[0], shapes[2], cfg, np.random.default_rng(11), 400, rotations=rotations)
+        loss.backward()
+        results.append((float(loss.detach()), model.filter.weight.grad.clone(), model.filter.bias.grad.clone()))
+    (l_ref, w_ref, b_ref), (l_fast, w_fast, b_fast) = results
+    assert abs(l_fast - l_ref) <= 1e-5 * abs(l_ref)
+    assert float((w_fast - w_ref).norm() / w_ref.norm()) < 1e-3
+    assert float((b_fast - b_ref).norm() / b_ref.norm()) < 1e-3
+
+
+def test_features_at_the_samples_equal_the_model_output(shapes):
+    from ds_registration.matching import loss as loss_module
+    from ds_registration.matching.features import SpectralConvFeatures
+
+    torch.manual_seed(1)
+    model = SpectralConvFeatures(352, 16, 16, 2.5e4)
+    p = shapes[1]
+    full = model(torch.tensor(p.shot, dtype=torch.float32), torch.tensor(p.evals[:50], dtype=torch.float32),
+                 torch.tensor(p.evecs[:, :50], dtype=torch.float32), torch.tensor(p.mass, dtype=torch.float32))
+    sample = torch.arange(0, p.n_vertices, 7)
+    at = loss_module._features_at(model, loss_module._constants(p, 50, 50, torch.device("cpu")), sample, 50)
+    torch.testing.assert_close(at, full[sample], rtol=1e-4, atol=1e-5)
+
+
+# ------------------------------------------------------------------------------------------------
+# training on a folder of shapes
+# ------------------------------------------------------------------------------------------------
+FOLDER_CONFIG = {**CONFIG, "features": {"num_eigenpairs": 50, "out_channels": 16}, "cache": {"enabled": False},
+                 "matching": {"rigid_alignment": "none"}}
+
+
+@pytest.fixture(scope="module")
+def shape_folder(tmp_path_factory):
+    from ds_registration.geometry.io import write_mesh
+
+    root = tmp_path_factory.mktemp("category")
+    folder = root / "shapes"
+    folder.mkdir()
+    (root / "corres").mkdir()
+    for name, seed, angle in (("a", 0, 0.0), ("b", 0, 0.5), ("c", 1, 0.3)):
+        v, f = synthetic.blob(3, seed=seed)
+        write_mesh(folder / (f"{name}.off" if name != "c" else "c.ply"), synthetic.bend(v, angle) if angle else v, f)
+        np.savetxt(root / "corres" / f"{name}.vts", np.arange(1, len(v) + 1), fmt="%d")
+    (root / "pairs.txt").write_text("# source target\na b\nb c\n")
+    return folder
+
+
+def _folder_settings(**kw):
+    return TrainSettings(**{"steps": 4, "pairs_per_step": 2, "samples": 300, "checkpoint_every": 2, "seed": 3,
+                            "augment_rotation_deg": 30.0, "augment_anisotropic": 0.5, **kw})
+
+
+def test_folder_training_resumes_after_a_kill_to_the_same_weights(shape_folder, tmp_path, monkeypatch):
+    from ds_registration.learning import train_folder
+
+    straight = train_folder(shape_folder, tmp_path / "straight", _folder_settings(), FOLDER_CONFIG, progress=False)
+    real = training.pair_loss
+    calls = {"n": 0}
+
+    def dying(*args, **kwargs):  # the process dies in the middle of step 3 (after the checkpoint of step 2)
+        calls["n"] += 1
+        if calls["n"] == 6:
+            raise KeyboardInterrupt
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(training, "pair_loss", dying)
+    with pytest.raises(KeyboardInterrupt):
+        train_folder(shape_folder, tmp_path / "killed", _folder_settings(), FOLDER_CONFIG, progress=False)
+    monkeypatch.setattr(training, "pair_loss", real)
+    resumed = train_folder(shape_folder, tmp_path / "killed", _folder_settings(), FOLDER_CONFIG, progress=False)
+
+    from ds_registration.matching.weights import load_weights
+
+    a, b = load_weights(straight.weights).state_dict(), load_weights(resumed.weights).state_dict()
+    for name, value in a.items():
+        torch.testing.assert_close(b[name], value, rtol=1e-5, atol=1e-7)
+    assert [json.loads(r)["step"] for r in (tmp_path / "killed" / "metrics.jsonl").read_text().splitlines()] == [1, 2, 3, 4]
+    card = resumed.model_card.read_text()
+    assert "4 of 4 steps" in card and "a, b, c" in card and "anisotropic copies with probability 0.5" in card
+
+
+def test_folder_training_validates_on_labelled_pairs_and_writes_the_card(shape_folder, tmp_path):
+    from ds_registration.cli import main
+
+    out = tmp_path / "run"
+    cfg = tmp_path / "t.yaml"
+    cfg.write_text("train:\n  steps: 2\n  pairs_per_step: 1\n  samples: 300\n  validate_every: 1\n  snapshot_every: 1\n"
+                   "method:\n  preprocess: {num_eigenpairs: 60}\n  features: {num_eigenpairs: 50, out_channels: 16}\n"
+                   "  refinement: {k_max: 50}\n  cache: {enabled: false}\n  matching: {rigid_alignment: none}\n")
+    assert main(["-q", "train", "--shapes", str(shape_folder), "--val-pairs", str(shape_folder.parent / "pairs.txt"),
+                 "--config", str(cfg), "-o", str(out), "--licence", "CC0 test shapes"]) == 0
+    rows = [json.loads(r) for r in (out / "validation.jsonl").read_text().splitlines()]
+    assert [r["step"] for r in rows] == [1, 2] and set(rows[0]["pairs"]) == {"a->b", "b->c"}
+    assert all(np.isfinite(r["mean"]) for r in rows)
+    assert sorted(p.name for p in (out / "snapshots").iterdir()) == ["weights_step_000001.pt", "weights_step_000002.pt"]
+    card = (out / "MODEL_CARD.md").read_text()
+    assert "CC0 test shapes" in card and "| 2 |" in card
+    from ds_registration.matching.weights import load_weights
+
+    assert load_weights(out / "weights.pt").out_channels == 16
+
+
+def test_a_wrong_or_empty_shape_folder_is_a_clear_error(tmp_path, capsys):
+    from ds_registration.cli import main
+
+    (tmp_path / "empty").mkdir()
+    (tmp_path / "notes.txt").write_text("x")
+    for folder, message in ((tmp_path / "missing", "no such folder"), (tmp_path / "empty", "no shape files in it"),
+                            (tmp_path / "notes.txt", "not a folder")):
+        assert main(["-q", "train", "--shapes", str(folder), "-o", str(tmp_path / "run")]) == 2
+        assert message in capsys.readouterr().err
+    assert not (tmp_path / "run" / "checkpoint.pt").exists()
+
+
+def test_anisotropic_copy_is_a_valid_mesh_of_the_same_surface():
+    from ds_registration.learning.folder import anisotropic_copy
+
+    v, f = synthetic.blob(3, seed=2)
+    v2, f2 = anisotropic_copy(v, f, np.random.default_rng(0))
+    np.testing.assert_array_equal(v2[: len(v)], v)  # original vertices keep their indices
+    assert 1.5 * len(v) < len(v2) < 3.5 * len(v)
+    edges = np.sort(np.concatenate([f2[:, [0, 1]], f2[:, [1, 2]], f2[:, [2, 0]]]), axis=1)
+    _, counts = np.unique(edges, axis=0, return_counts=True)
+    assert (counts == 2).all()  # closed and conforming: every edge has exactly two faces (no T-junctions)
+
+    def areas(vv, ff):
+        t = vv[ff]
+        return 0.5 * np.linalg.norm(np.cross(t[:, 1] - t[:, 0], t[:, 2] - t[:, 0]), axis=1)
+
+    assert areas(v2, f2).min() > 1e-6 * areas(v, f).mean()  # no degenerate triangles
+    np.testing.assert_allclose(areas(v2, f2).sum(), areas(v, f).sum(), rtol=1e-10)  # the same surface
+    # and the orientation is kept: the signed volume is unchanged
+    vol = lambda vv, ff: np.einsum("ij,ij->i", vv[ff[:, 0]], np.cross(vv[ff[:, 1]], vv[ff[:, 2]])).sum() / 6
+    np.testing.assert_allclose(vol(v2, f2), vol(v, f), rtol=1e-10)

@@ -38,7 +38,8 @@ import torch
 
 from ds_registration.display import CompactRepr
 
-__all__ = ["TransportPlan", "sinkhorn", "squared_distances", "sinkhorn_dense_log", "flush_denormals"]
+__all__ = ["TransportPlan", "sinkhorn", "squared_distances", "sinkhorn_dense_log", "flush_denormals",
+           "sinkhorn_readouts", "AbsorptionNeeded"]
 
 # Scalings beyond this range are absorbed into the potentials (exp(±50) is far from float64 limits).
 _ABSORB = math.exp(50.0)
@@ -218,3 +219,165 @@ def sinkhorn_dense_log(cost: torch.Tensor, epsilon: float, iterations: int, a=No
         f = log_a - torch.logsumexp(log_k + g[None, :], dim=1)
         g = log_b - torch.logsumexp(log_k + f[:, None], dim=0)
     return torch.exp(log_k + f[:, None] + g[None, :])
+
+
+class AbsorptionNeeded(RuntimeError):
+    """:func:`sinkhorn_readouts` met scalings outside the safe range: use :func:`sinkhorn` (which absorbs them)."""
+
+
+def sinkhorn_readouts(
+    x: torch.Tensor,
+    y: torch.Tensor,
+    epsilon: float,
+    iterations: int,
+    a: torch.Tensor,
+    b: torch.Tensor,
+    rows_signal: torch.Tensor,
+    cols_signal: torch.Tensor,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    r"""Sinkhorn on the mean-normalised cost :math:`D/\bar D`, :math:`D_{ij} = \lVert x_i - y_j\rVert^2`, and
+    the plan's two read-outs, fused into one differentiable step with a hand-written backward pass.
+
+    Returns ``(plan.rows(rows_signal), plan.cols(cols_signal))`` for ``plan = sinkhorn(cost, epsilon,
+    iterations, a, b)`` with ``cost = squared_distances(x, y) / mean`` (the mean detached) — the same
+    arithmetic as those functions, so the values agree to float rounding; ``rows_signal`` is (m, c1) on
+    Y, ``cols_signal`` (n, c2) on X (pass every signal the plan will be applied to, concatenated).
+
+    Why: autograd through the unrolled iterations and read-outs materialises one n × m gradient per
+    matrix–vector product and sums them. Every one of those gradients is an outer product, so
+    :math:`\partial L/\partial \tilde K = A B^\top` with thin A (n × R), B (m × R); here it is formed
+    once, and the rest of the backward pass (through the stabilising minima, the clamp and the squared
+    distances) runs in place on that one matrix. The forward pass keeps a single n × m buffer (the cost,
+    turned into the kernel in place).
+
+    Differences from autograd, below float precision: kernel entries at the exponent floor
+    (:math:`e^{-60}`) pass their (negligible) gradient instead of zero. Raises :class:`AbsorptionNeeded`
+    when a scaling leaves the safe range (where :func:`sinkhorn` would absorb it into the kernel): the
+    caller falls back to the autograd path.
+    """
+    return _SinkhornReadouts.apply(x, y, a, b, rows_signal, cols_signal, float(epsilon), int(iterations))
+
+
+class _BufferPool:
+    """n × m work matrices handed from one fused Sinkhorn step to the next.
+
+    A fresh 16 MB tensor costs its first touch (page faults: measured here, a copy into a new 2000 × 2000
+    buffer took 10–20 ms against 2 ms into a used one), and training makes dozens per pair. The kernels
+    saved for the backward pass and its gradient buffer come back here when that pass is done.
+    """
+
+    def __init__(self, keep: int = 24):
+        self.keep = keep
+        self._free: dict = {}
+
+    def take(self, shape, dtype, device) -> torch.Tensor:
+        free = self._free.get((tuple(shape), dtype, str(device)))
+        return free.pop() if free else torch.empty(shape, dtype=dtype, device=device)
+
+    def give(self, tensor: torch.Tensor) -> None:
+        free = self._free.setdefault((tuple(tensor.shape), tensor.dtype, str(tensor.device)), [])
+        if len(free) < self.keep:
+            free.append(tensor)
+
+
+_POOL = _BufferPool()
+
+
+class _SinkhornReadouts(torch.autograd.Function):
+    @staticmethod
+    def forward(ctx, x, y, a, b, rows_signal, cols_signal, epsilon, iterations):
+        n, m = x.shape[0], y.shape[0]
+        dtype, device = x.dtype, x.device
+        a, b = a.to(dtype), b.to(dtype)
+        # squared_distances (gradient form): xx + yy - 2 x yᵀ, clamped at zero
+        xx = (x * x).sum(dim=1, keepdim=True)
+        yy = (y * y).sum(dim=1)[None, :]
+        work = torch.addmm(yy, x, y.T, alpha=-2.0, out=_POOL.take((n, m), dtype, device)).add_(xx)
+        negative = (work < 0).nonzero() if bool(work.min() < 0) else torch.empty((0, 2), dtype=torch.long, device=device)
+        work.clamp_min_(0.0)
+        scale = work.mean().clamp_min(1e-30)
+        work.div_(scale)
+        # _stabilised_kernel: r = row minima, c = column minima of cost - r
+        r, arg_r = work.min(dim=1)
+        work.sub_(r[:, None])
+        c = work.amin(dim=0)
+        # torch.min's index (the first minimum) without its slow strided pass: the first row holding c_j
+        hits = (work == c[None, :]).nonzero()
+        arg_c = torch.full((m,), n, dtype=torch.long, device=device).scatter_reduce_(0, hits[:, 1], hits[:, 0], "amin")
+        kernel = work.sub_(c[None, :]).div_(-epsilon).clamp_min_(_MIN_EXPONENT).exp_()
+        u = torch.ones(n, dtype=dtype, device=device)
+        v = torch.ones(m, dtype=dtype, device=device)
+        trace = []
+        for _ in range(iterations):
+            v_prev = v
+            p = kernel @ v
+            u = a / p
+            q = u @ kernel
+            v = b / q
+            trace.append((v_prev, p, u, q, v))
+            if (u.max() > _ABSORB) or (v.max() > _ABSORB) or (u.min() < 1 / _ABSORB):
+                raise AbsorptionNeeded("Sinkhorn scalings left the safe range")
+        c1 = rows_signal.shape[1]
+        c2 = cols_signal.shape[1]
+        rk = kernel @ torch.cat([v[:, None] * rows_signal, v[:, None]], dim=1)  # (n, c1 + 1): K(v s), K v
+        ck = (torch.cat([u[:, None] * cols_signal, u[:, None]], dim=1).T @ kernel).T  # (m, c2 + 1): Kᵀ(u s), Kᵀ u
+        kv, ktu = rk[:, c1], ck[:, c2]
+        rows_out = rk[:, :c1] / kv[:, None]
+        cols_out = ck[:, :c2] / ktu[:, None]
+        ctx.save_for_backward(x, y, kernel, rows_signal, cols_signal, rows_out, cols_out, kv, ktu, arg_r, arg_c, negative)
+        ctx.trace, ctx.scale, ctx.epsilon, ctx.spent = trace, scale, epsilon, False
+        return rows_out, cols_out
+
+    @staticmethod
+    def backward(ctx, g_rows, g_cols):
+        if ctx.spent:
+            raise RuntimeError("sinkhorn_readouts: backward through the same step twice is not supported")
+        ctx.spent = True
+        x, y, kernel, s1, s2, rows_out, cols_out, kv, ktu, arg_r, arg_c, negative = ctx.saved_tensors
+        trace = ctx.trace
+        n, m = kernel.shape
+        u, v = trace[-1][2], trace[-1][4]
+        if g_rows is None:
+            g_rows = torch.zeros_like(rows_out)
+        if g_cols is None:
+            g_cols = torch.zeros_like(cols_out)
+        # read-outs: rows = N / kv with N = K (v s1); cols = N' / ktu with N' = Kᵀ(u s2)
+        d_n = g_rows / kv[:, None]
+        d_kv = -(g_rows * rows_out).sum(dim=1) / kv
+        d_n2 = g_cols / ktu[:, None]
+        d_ktu = -(g_cols * cols_out).sum(dim=1) / ktu
+        c1, c2 = s1.shape[1], s2.shape[1]
+        kt_rows = (torch.cat([d_n, d_kv[:, None]], dim=1).T @ kernel).T  # (m, c1 + 1)
+        k_cols = kernel @ torch.cat([d_n2, d_ktu[:, None]], dim=1)  # (n, c2 + 1)
+        dv = (s1 * kt_rows[:, :c1]).sum(dim=1) + kt_rows[:, c1]
+        du = (s2 * k_cols[:, :c2]).sum(dim=1) + k_cols[:, c2]
+        d_s1 = v[:, None] * kt_rows[:, :c1] if ctx.needs_input_grad[4] else None
+        d_s2 = u[:, None] * k_cols[:, :c2] if ctx.needs_input_grad[5] else None
+        left = [d_n, d_kv[:, None], u[:, None] * s2, u[:, None]]  # ∂L/∂K = Σ left_r right_rᵀ
+        right = [v[:, None] * s1, v[:, None], d_n2, d_ktu[:, None]]
+        for v_prev, p, u_t, q, v_t in reversed(trace):
+            d_q = -dv * v_t / q  # v = b / q
+            du = du + kernel @ d_q  # q = uᵀ K
+            left.append(u_t[:, None])
+            right.append(d_q[:, None])
+            d_p = -du * u_t / p  # u = a / p
+            dv = d_p @ kernel  # p = K v_prev
+            left.append(d_p[:, None])
+            right.append(v_prev[:, None])
+            du = torch.zeros_like(du)
+        grad = torch.mm(torch.cat(left, dim=1), torch.cat(right, dim=1).T, out=_POOL.take((n, m), kernel.dtype, kernel.device))  # ∂L/∂K
+        grad.mul_(kernel).mul_(-1.0 / ctx.epsilon)  # through exp and the division by -ε: ∂L/∂cost, direct part
+        d_c = -grad.sum(dim=0)
+        d_r = -grad.sum(dim=1)
+        cols = torch.arange(m, device=grad.device)
+        grad.index_put_((arg_c, cols), d_c, accumulate=True)  # c_j = min_i (cost_ij - r_i)
+        d_r = d_r - torch.zeros_like(d_r).index_add_(0, arg_c, d_c)
+        grad.index_put_((torch.arange(n, device=grad.device), arg_r), d_r, accumulate=True)  # r_i = min_j cost_ij
+        grad.div_(ctx.scale)
+        if negative.numel():
+            grad[negative[:, 0], negative[:, 1]] = 0.0  # clamp_min(0) of the squared distances
+        d_x = 2.0 * x * grad.sum(dim=1)[:, None] - 2.0 * (grad @ y) if ctx.needs_input_grad[0] else None
+        d_y = 2.0 * y * grad.sum(dim=0)[:, None] - 2.0 * (x.T @ grad).T if ctx.needs_input_grad[1] else None
+        _POOL.give(grad)
+        _POOL.give(kernel)
+        return d_x, d_y, None, None, d_s1, d_s2, None, None
