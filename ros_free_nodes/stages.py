@@ -50,8 +50,11 @@ def load_weights_param(node: Node, value: str):
         raise node.error(str(exc)) from exc
 
 
-def frame_error(ground_truth: np.ndarray | None, deformed: np.ndarray, matched: np.ndarray) -> dict | None:
-    """Errors against a generated recording's ground truth (template vertex positions), in its units."""
+def frame_error(ground_truth: np.ndarray | None, deformed: np.ndarray, matched: np.ndarray,
+                faces: np.ndarray | None = None) -> dict | None:
+    """Errors against a generated recording's ground truth (template vertex positions), in its units;
+    with the template's ``faces`` also ``deformed_template_over_sqrt_area_x100`` (mean distance over the
+    square root of the true surface's area, ×100)."""
     if ground_truth is None:
         return None
     gt = np.asarray(ground_truth, dtype=np.float64)
@@ -59,8 +62,13 @@ def frame_error(ground_truth: np.ndarray | None, deformed: np.ndarray, matched: 
         raise ValueError(f"ground truth has shape {gt.shape}, the template {deformed.shape}")
     corr = np.linalg.norm(matched - gt, axis=1)
     dense = np.linalg.norm(deformed - gt, axis=1)
-    return {"correspondence_mean": float(corr.mean()), "correspondence_median": float(np.median(corr)),
-            "deformed_template_mean": float(dense.mean()), "deformed_template_p95": float(np.percentile(dense, 95))}
+    out = {"correspondence_mean": float(corr.mean()), "correspondence_median": float(np.median(corr)),
+           "deformed_template_mean": float(dense.mean()), "deformed_template_p95": float(np.percentile(dense, 95))}
+    if faces is not None:
+        from ds_registration.geometry.shape import Shape
+
+        out["deformed_template_over_sqrt_area_x100"] = float(100.0 * dense.mean() / np.sqrt(Shape(gt, np.asarray(faces)).area))
+    return out
 
 
 @register("meshing")
@@ -133,7 +141,7 @@ def _registration_msg(message: MeshMsg, result, mode: str, extra_timings: dict) 
         template_faces=result.template_faces, template_to_scan_vertex=result.template_to_scan_vertex,
         scan_vertices=result.scan_mesh.vertices, scan_faces=result.scan_mesh.faces, quality=quality, timings=timings,
         mode=mode, rigid_transform=result.rigid_transform,
-        error=frame_error(message.ground_truth, result.deformed_template_vertices, matched),
+        error=frame_error(message.ground_truth, result.deformed_template_vertices, matched, result.template_faces),
     )
 
 
@@ -171,8 +179,13 @@ class DeepShells(Node):
 @register("tracking")
 class Tracking(Node):
     """Deformable tracking (:class:`ds_registration.tracking.tracker.DeformableTracker`): frame 0 from scratch,
-    then warm starts from the previous frame, quality gates, automatic re-initialisation. On a resumed
-    run the previous frame's result is read back from the run's frame store."""
+    then warm starts from the previous frame, quality gates, automatic re-initialisation.
+
+    Point clouds in (``PointCloudMsg``, straight from a source): the warm path — the template deformed
+    in its own spectral basis onto the points, no meshing (``correspondences`` index the frame's points;
+    ``scan_mesh.ply`` holds the points). Meshes in (``MeshMsg``, after a ``meshing`` node): the earlier
+    warm start on the scan mesh. On a resumed run the previous frame's result is read back from the
+    run's frame store."""
 
     PARAMS = {"template": "embedded", "weights": "auto", "warm_start": True, "reinit_every": -1}
 
@@ -190,7 +203,8 @@ class Tracking(Node):
     def process(self, message):
         from .store import FrameStore
 
-        _expect(self, message, MeshMsg)
+        if not isinstance(message, (PointCloudMsg, MeshMsg)):
+            raise self.error(f"expects PointCloudMsg or MeshMsg messages, got {type(message).__name__} (check the graph's topics)")
         i = message.header.frame
         if self.tracker.previous_index != i - 1 and (i - 1) in self.context.completed:
             self.tracker.restore(i - 1, FrameStore(self.context.output_dir).deformed_template(i - 1))
@@ -198,8 +212,30 @@ class Tracking(Node):
         elif self.tracker.previous_index is not None and self.tracker.previous_index != i - 1:
             logger.warning("frame %d follows frame %d: a frame is missing, registering from scratch", i, self.tracker.previous_index)
             self.tracker.reset()
-        tracked = self.tracker.track(_scan_mesh(message), message.points, i)
-        msg = _registration_msg(message, tracked.result, tracked.mode, {"registration": tracked.seconds})
+        if isinstance(message, MeshMsg):
+            tracked = self.tracker.track(_scan_mesh(message), message.points, i)
+            msg = _registration_msg(message, tracked.result, tracked.mode, {"registration": tracked.seconds})
+        else:
+            tracked = self.tracker.track(message.points, index=i, normals=message.normals, camera_locations=message.camera_locations)
+            msg = _point_registration_msg(message, tracked, self.tracker.template_faces)
         msg.quality["tracking_ok"] = tracked.quality_ok
         msg.quality["attempts"] = tracked.attempts
         return msg
+
+
+def _point_registration_msg(message: PointCloudMsg, tracked, template_faces: np.ndarray) -> RegistrationMsg:
+    """A tracked point-cloud frame as a registration message: the ``scan`` is the frame's points (no faces)."""
+    points = message.points
+    matched = points[tracked.template_to_point]
+    timings = {**tracked.timings, "registration": tracked.seconds}
+    return RegistrationMsg(
+        header=message.header, deformed_template_vertices=tracked.deformed_template_vertices,
+        template_faces=np.asarray(template_faces, dtype=np.int64), template_to_scan_vertex=tracked.template_to_point,
+        scan_vertices=points, scan_faces=np.zeros((0, 3), dtype=np.int64), quality=dict(tracked.quality), timings=timings,
+        mode=tracked.mode, rigid_transform=_rigid_of(tracked),
+        error=frame_error(message.ground_truth, tracked.deformed_template_vertices, matched, template_faces),
+    )
+
+
+def _rigid_of(tracked) -> np.ndarray | None:
+    return None if tracked.result is None else tracked.result.rigid_transform

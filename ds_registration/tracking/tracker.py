@@ -1,24 +1,28 @@
 """Deformable tracking: one template followed through the frames of a recording.
 
-Frame 0 is registered from scratch (:func:`~ds_registration.scan.pipeline.register_scan_mesh`: rigid
-pre-alignment, feature matching, OT shells, refinement). Every later frame starts from the previous
-result: each template vertex is paired with the scan vertex nearest to where it was last seen, and
-only the hard refinement runs (the feature matching, the OT stage and the rigid search are skipped).
+Two ways to feed it:
 
-Drift control: the shape is never chained — every frame deforms the *rest* template anew, so the
-geometry cannot accumulate error; only the starting pairs come from the past. A frame whose result
-fails the quality gates (``tracking.min_fitness``, ``max_residual``, ``max_cycle_error``,
-``max_stretched_edges``; the cycle error measures how far template → scan → template moves a vertex,
-which grows when the map slides, and the stretched-edge fraction catches a limb matched to the wrong
-part of the scan, which tears the template while its residuals stay small)
-is registered again from scratch, and the better of the two results is kept; ``reinit_every`` forces
-a from-scratch frame periodically. Every frame carries its mode and a quality flag.
+* **A bare point cloud** per frame — ``tracker.track(points)`` with an (n, 3) / (n, 6) array, an
+  ``open3d.geometry.PointCloud`` or anything with ``.points`` (and ``.normals``) — or a whole stream,
+  ``tracker.track_frames(frames)`` (a list, a generator, a live source). Frame 0 and every
+  re-initialisation run the full chain (Poisson meshing, :func:`~ds_registration.scan.pipeline.register_scan_mesh`:
+  rigid pre-alignment, Deep Shells); every other frame takes the **warm path**
+  (:mod:`ds_registration.tracking.warm_fit`): the template deformed in its own spectral basis from the
+  previous frame's state straight onto the points — no mesh of the frame, no eigenpairs of it.
+* **A meshed frame** — ``tracker.track(scan_mesh, points)`` — the earlier warm start: the hard
+  refinement of Deep Shells on the scan mesh, started from the previous frame's pairs.
+
+Drift control: the geometry is never chained — every frame deforms the *rest* template anew; the
+previous state is only the start (and a weak prior) of the fit. A warm result that fails the gates
+(:func:`passes_warm_gates`: explained points, point residual, stretched edges, folded faces; the
+stretched-edge fraction catches a limb matched to the wrong part of the frame, the explained fraction
+a pose or object the template no longer covers) is registered again from scratch and the better of the
+two is kept; ``tracking.reinit_every`` forces a from-scratch frame periodically. A frame whose kept
+result still fails never becomes the next frame's start. Every frame carries its mode and a quality flag.
 
     tracker = DeformableTracker(template_mesh, config=cfg)
-    for points in frames:
-        scan_mesh = mesh_point_cloud(points, ...)
-        frame = tracker.track(scan_mesh, points)
-        frame.result.deformed_template_vertices, frame.mode, frame.quality_ok
+    for frame in tracker.track_frames(clouds):
+        frame.deformed_template_vertices, frame.template_to_point, frame.mode, frame.quality_ok
 """
 
 from __future__ import annotations
@@ -26,7 +30,7 @@ from __future__ import annotations
 import dataclasses
 import logging
 import time
-from typing import Any
+from typing import Any, Iterable, Iterator
 
 import numpy as np
 import scipy.spatial
@@ -35,12 +39,15 @@ from ds_registration.display import CompactRepr
 from ds_registration.matching.weights import DEFAULT_WEIGHTS
 from ds_registration.config import Config, load_config
 from ds_registration.geometry.preprocess import PreparedShape, preprocess
-from ds_registration.scan.meshing import ScanMesh
+from ds_registration.scan.meshing import ScanMesh, mesh_point_cloud
 from ds_registration.scan.pipeline import ScanRegistrationResult, register_scan_mesh
+from ds_registration.tracking.basis import TemplateBasis, WarmState, extrapolate, state_from_vertices, template_basis
+from ds_registration.tracking.frames import as_cloud
+from ds_registration.tracking.warm_fit import PreparedFrame, WarmFitParams, fit_figures, prepare_frame, warm_fit
 
 logger = logging.getLogger(__name__)
 
-__all__ = ["TrackedFrame", "DeformableTracker", "passes_gates"]
+__all__ = ["TrackedFrame", "DeformableTracker", "passes_gates", "passes_warm_gates", "warm_fit_params"]
 
 
 @dataclasses.dataclass(repr=False)
@@ -51,8 +58,8 @@ class TrackedFrame(CompactRepr):
     ----------
     index : int
         Frame index.
-    result : ScanRegistrationResult
-        The kept registration (template deformed onto this frame's scan).
+    result : ScanRegistrationResult or None
+        The kept from-scratch registration (``None`` for a warm point-cloud frame, which has no mesh).
     mode : str
         ``"scratch"`` (first frame, or warm start off), ``"warm"`` (from the previous result),
         ``"reinit"`` (the warm result failed a gate and was registered again from scratch), or
@@ -60,17 +67,33 @@ class TrackedFrame(CompactRepr):
     quality_ok : bool
         The kept result passes every gate.
     seconds : float
-        Wall time of the registration (meshing excluded), all attempts included.
+        Wall time of the registration (meshing excluded for meshed frames, included for point
+        clouds), all attempts included.
     attempts : list of dict
         Mode, seconds and quality of each attempt (a re-initialised frame has two).
+    deformed_template_vertices : (n_template, 3)
+        The template deformed onto the frame, in the frame's units.
+    template_to_point : (n_template,) int64
+        Index of the frame point nearest each deformed template vertex (into the points as given).
+    residuals : (n_template,)
+        That distance.
+    quality : dict
+        The kept attempt's figures (JSON-able).
+    timings : dict
+        Seconds per stage of the kept attempt.
     """
 
     index: int
-    result: ScanRegistrationResult
+    result: ScanRegistrationResult | None
     mode: str
     quality_ok: bool
     seconds: float
     attempts: list
+    deformed_template_vertices: np.ndarray | None = None
+    template_to_point: np.ndarray | None = None
+    residuals: np.ndarray | None = None
+    quality: dict = dataclasses.field(default_factory=dict)
+    timings: dict = dataclasses.field(default_factory=dict)
 
 
 def passes_gates(quality: dict, config: Config) -> bool:
@@ -86,6 +109,27 @@ def passes_gates(quality: dict, config: Config) -> bool:
     )
 
 
+def passes_warm_gates(figures: dict, config: Config) -> bool:
+    """The gates of a point-cloud frame (:func:`~ds_registration.tracking.warm_fit.fit_figures`):
+    ``tracking.min_explained`` of the frame's points lie on the deformed template, the median point
+    residual is at most ``max_point_residual`` × sqrt(area), at most ``max_stretched_edges`` of the
+    edges are torn and ``max_folded_faces`` of the faces folded, and the matcher's verdict (from-scratch
+    frames) is ok."""
+    return _warm_badness(figures, config) == 0.0
+
+
+def _warm_badness(figures: dict, config: Config) -> float:
+    """How far a point-cloud result is past the gates (0 when it passes every one)."""
+    tc = config.tracking
+    return (
+        (0.0 if figures.get("verdict_ok", True) else 1.0)
+        + max(0.0, tc.min_explained - figures["explained_fraction"]) / max(tc.min_explained, 1e-9)
+        + max(0.0, figures["point_residual_median_over_sqrt_area"] / tc.max_point_residual - 1.0)
+        + max(0.0, figures["stretched_edge_fraction"] / tc.max_stretched_edges - 1.0)
+        + max(0.0, figures["folded_face_fraction"] / tc.max_folded_faces - 1.0)
+    )
+
+
 def _badness(quality: dict, config: Config) -> float:
     """How far a result is past the gates (0 when it passes every one): the larger, the worse."""
     tc = config.tracking
@@ -95,6 +139,19 @@ def _badness(quality: dict, config: Config) -> float:
         + max(0.0, quality["residual_median_over_sqrt_area"] / tc.max_residual - 1.0)
         + max(0.0, quality["cycle_error_mean_over_sqrt_area"] / tc.max_cycle_error - 1.0)
         + max(0.0, quality["stretched_edge_fraction"] / tc.max_stretched_edges - 1.0)
+    )
+
+
+def warm_fit_params(config: Config) -> WarmFitParams:
+    """The warm fit's settings from ``config.tracking`` (the rest keep :class:`WarmFitParams` defaults)."""
+    tc = config.tracking
+    levels = tuple(k for k in WarmFitParams().levels if k < tc.k_max) + (tc.k_max,)
+    base = WarmFitParams()
+    iterations = base.iterations[: len(levels) - 1] + (base.iterations[-1],)
+    return dataclasses.replace(
+        base, levels=levels, iterations=iterations, normal_weight=tc.normal_weight, smoothness=tc.smoothness,
+        prior_weight=tc.prior_weight, max_distance_start=tc.max_distance_start, max_distance_end=tc.max_distance_end,
+        seed=config.seed,
     )
 
 
@@ -118,8 +175,19 @@ class DeformableTracker:
         self.template = template if isinstance(template, PreparedShape) else preprocess(template, self.config, cache=self.config.cache.enabled)
         self.weights = weights
         self.known_pose = known_pose
-        self.previous: np.ndarray | None = None  # deformed template vertices of the last frame
+        self.previous: np.ndarray | None = None  # deformed template vertices of the last good frame
         self.previous_index: int | None = None
+        self.state: WarmState | None = None  # the warm path's state of the last good frame
+        self.state_before: WarmState | None = None  # and of the good frame before it (velocity)
+        self._basis: TemplateBasis | None = None
+        self.params = warm_fit_params(self.config)
+
+    @property
+    def basis(self) -> TemplateBasis:
+        """The template's spectral basis for the warm path (built on first use)."""
+        if self._basis is None:
+            self._basis = template_basis(self.template, self.config.tracking.k_max)
+        return self._basis
 
     @property
     def template_vertices(self) -> np.ndarray:
@@ -137,11 +205,14 @@ class DeformableTracker:
                 f"restored frame {index}: expected finite {self.template_vertices.shape} template vertices, got {deformed.shape}"
             )
         self.previous, self.previous_index = deformed, int(index)
+        self.state, self.state_before = None, None
 
     def reset(self) -> None:
         """Forget the previous frame: the next one is registered from scratch."""
         self.previous = self.previous_index = None
+        self.state = self.state_before = None
 
+    # -- meshed frames (the earlier warm start: Deep Shells refinement on the scan mesh) -----------------
     def _attempt(self, mode: str, scan_mesh: ScanMesh, scan_points: np.ndarray) -> tuple[ScanRegistrationResult, dict]:
         t = time.perf_counter()
         init = None
@@ -156,10 +227,31 @@ class DeformableTracker:
                   **{k: v for k, v in result.quality.items() if k != "warnings"}}
         return result, record
 
-    def track(self, scan_mesh: ScanMesh, scan_points: np.ndarray, index: int | None = None) -> TrackedFrame:
-        """Register the template onto one frame's scan mesh (``scan_points``: the raw points)."""
+    def _next_index(self, index: int | None) -> int:
+        return (0 if self.previous_index is None else self.previous_index + 1) if index is None else int(index)
+
+    def track(self, frame: Any, scan_points: np.ndarray | None = None, index: int | None = None, *,
+              normals: np.ndarray | None = None, camera_locations: np.ndarray | None = None) -> TrackedFrame:
+        """Register the template onto one frame.
+
+        ``frame`` is a bare point cloud — an (n, 3)/(n, 6) array, an ``open3d.geometry.PointCloud`` or an
+        object with ``.points`` (see :func:`~ds_registration.tracking.frames.as_cloud`) — and takes the
+        warm path after frame 0; or a :class:`~ds_registration.scan.meshing.ScanMesh` with the raw
+        ``scan_points``, which takes the meshed warm start."""
+        if isinstance(frame, ScanMesh):
+            if scan_points is None:
+                raise ValueError("a ScanMesh frame needs its raw scan_points")
+            return self._track_mesh(frame, np.asarray(scan_points, dtype=np.float64), self._next_index(index))
+        return self._track_points(as_cloud(frame, normals, camera_locations), self._next_index(index))
+
+    def track_frames(self, frames: Iterable[Any], start: int = 0) -> Iterator[TrackedFrame]:
+        """Track a stream of frames (a list, a generator, a live source), numbered from ``start``;
+        yields each :class:`TrackedFrame` as soon as it is done."""
+        for i, frame in enumerate(frames, start):
+            yield self.track(frame, index=i)
+
+    def _track_mesh(self, scan_mesh: ScanMesh, scan_points: np.ndarray, index: int) -> TrackedFrame:
         tc = self.config.tracking
-        index = (0 if self.previous_index is None else self.previous_index + 1) if index is None else int(index)
         warm = tc.warm_start and self.previous is not None
         periodic = warm and tc.reinit_every > 0 and index % tc.reinit_every == 0
         attempts = []
@@ -184,10 +276,93 @@ class DeformableTracker:
         if not ok:
             logger.warning("frame %d: quality below the gates after %d attempt(s) (%s)", index, len(attempts), _gate_summary(attempts[-1]))
         self.previous, self.previous_index = result.deformed_template_vertices, index
-        return TrackedFrame(index, result, mode, ok, float(sum(a["seconds"] for a in attempts)), attempts)
+        self.state = self.state_before = None
+        return TrackedFrame(index, result, mode, ok, float(sum(a["seconds"] for a in attempts)), attempts,
+                            result.deformed_template_vertices, result.template_to_scan_point, result.residuals,
+                            {k: v for k, v in result.quality.items()}, dict(result.timings))
+
+    # -- bare point clouds: the warm path ---------------------------------------------------------------
+    def _scratch(self, cloud, frame: PreparedFrame) -> tuple[dict, ScanRegistrationResult]:
+        """Full registration of a point-cloud frame: Poisson meshing, rigid pre-alignment, Deep Shells."""
+        cfg = self.config
+        t = time.perf_counter()
+        mesh = mesh_point_cloud(cloud.points, cloud.normals, depth=cfg.scan.poisson_depth, density_quantile=cfg.scan.density_quantile,
+                                camera_locations=cloud.camera_locations, target_vertices=cfg.remesh.target_vertices, seed=cfg.seed)
+        meshing = time.perf_counter() - t
+        result = register_scan_mesh(mesh, cloud.points, self.template, known_pose=self.known_pose, config=cfg, weights=self.weights)
+        deformed = result.deformed_template_vertices
+        state = state_from_vertices(self.basis, deformed)
+        residuals, nearest = frame.tree.query(deformed)
+        figures = fit_figures(self.basis, frame, state, deformed, residuals, self.params)
+        figures["verdict_ok"] = bool(result.quality.get("verdict_ok", True))
+        figures["deep_shells"] = {k: v for k, v in result.quality.items() if k != "warnings"}
+        timings = {"meshing": meshing, **result.timings}
+        return {"state": state, "vertices": deformed, "nearest": nearest.astype(np.int64), "residuals": residuals,
+                "figures": figures, "timings": timings}, result
+
+    def _warm(self, frame: PreparedFrame, prediction: WarmState) -> dict:
+        fit = warm_fit(self.basis, frame, prediction, self.params)
+        return {"state": fit.state, "vertices": fit.vertices, "nearest": fit.template_to_point, "residuals": fit.residuals,
+                "figures": fit.figures, "timings": dict(fit.timings)}
+
+    def _track_points(self, cloud, index: int) -> TrackedFrame:
+        tc = self.config.tracking
+        t0 = time.perf_counter()
+        if self.state is None and self.previous is not None:  # resumed from stored vertices
+            self.state = state_from_vertices(self.basis, self.previous)
+        warm = tc.warm_start and self.state is not None
+        periodic = warm and tc.reinit_every > 0 and index % tc.reinit_every == 0
+        prediction = extrapolate(self.basis, self.state, self.state_before, tc.velocity_gain) if warm else None
+        reference = self.basis.deform(prediction) if prediction is not None else None
+        frame = prepare_frame(self.basis, cloud.points, None if tc.normals == "estimate" else cloud.normals, self.params,
+                              reference=reference, camera_locations=cloud.camera_locations)
+        attempts, result, kept = [], None, None
+
+        def record(mode: str, attempt: dict, seconds: float) -> dict:
+            figures = {k: v for k, v in attempt["figures"].items()}
+            return {"mode": mode, "seconds": seconds, "passes": passes_warm_gates(figures, self.config), **figures}
+
+        if warm and not periodic:
+            t = time.perf_counter()
+            kept = self._warm(frame, prediction)
+            attempts.append(record("warm", kept, time.perf_counter() - t + frame.seconds))
+            mode = "warm"
+            if not attempts[-1]["passes"]:
+                logger.warning("frame %d: the warm fit failed the quality gates (%s); registering from scratch",
+                               index, _warm_summary(attempts[-1]))
+                t = time.perf_counter()
+                again, again_result = self._scratch(cloud, frame)
+                attempts.append(record("reinit", again, time.perf_counter() - t))
+                if _warm_badness(again["figures"], self.config) < _warm_badness(kept["figures"], self.config):
+                    kept, result, mode = again, again_result, "reinit"
+        else:
+            mode = "periodic" if periodic else "scratch"
+            t = time.perf_counter()
+            kept, result = self._scratch(cloud, frame)
+            attempts.append(record(mode, kept, time.perf_counter() - t + frame.seconds))
+        ok = passes_warm_gates(kept["figures"], self.config)
+        if ok:
+            # Only a good frame becomes the next start; the geometry is always the rest template deformed anew.
+            self.state_before = self.state if mode == "warm" else None
+            self.state, self.previous = kept["state"], kept["vertices"]
+        else:
+            logger.warning("frame %d: quality below the gates after %d attempt(s) (%s); the next frame starts from the last good one",
+                           index, len(attempts), _warm_summary(attempts[-1]))
+        self.previous_index = index  # the last frame seen; the state is that of the last good one
+        seconds = time.perf_counter() - t0
+        quality = {**kept["figures"], "ok": ok}
+        timings = {**kept["timings"], "tracking": seconds}
+        return TrackedFrame(index, result, mode, ok, seconds, attempts, kept["vertices"], cloud.kept[kept["nearest"]],
+                            kept["residuals"], quality, timings)
 
 
 def _gate_summary(record: dict) -> str:
     verdict = "" if record.get("verdict_ok", True) else "verdict not ok, "
     return (f"{verdict}fitness {record['fitness']:.2f}, residual {record['residual_median_over_sqrt_area']:.4f}, "
             f"cycle {record['cycle_error_mean_over_sqrt_area']:.4f}, stretched edges {record['stretched_edge_fraction']:.3f}")
+
+
+def _warm_summary(record: dict) -> str:
+    verdict = "" if record.get("verdict_ok", True) else "verdict not ok, "
+    return (f"{verdict}explained {record['explained_fraction']:.2f}, point residual {record['point_residual_median_over_sqrt_area']:.4f}, "
+            f"stretched edges {record['stretched_edge_fraction']:.3f}, folded faces {record['folded_face_fraction']:.3f}")
