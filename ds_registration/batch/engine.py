@@ -195,6 +195,7 @@ def run_batch(
                     record = future.result()
                 except Exception as exc:  # KilledWorker: the task outlived Dask's retries
                     record = _lost_record(job, exc)
+                future.release()  # a result held by a worker lost later is then not recomputed
                 records[job.stem] = record
                 if record["status"] != "ok":
                     logger.warning("%s: %s: %s", job.stem, record["status"], record.get("reason"))
