@@ -215,3 +215,19 @@ def test_scheduler_and_two_worker_processes_survive_a_killed_worker(local_run, c
                     proc.wait(timeout=20)
                 except subprocess.TimeoutExpired:
                     proc.kill()
+
+
+def test_evaluate_runs_its_pairs_on_the_dask_executor(tmp_path, capsys):
+    """`evaluate --workers 2`: the pairs go to a local cluster; the same records as one by one."""
+    from test_datasets import _fake_faust
+
+    _fake_faust(tmp_path / "data", ids=(80, 84, 90, 94))
+    common = ["-q", "evaluate", "--dataset", "faust_r", "--pairs", "2", "--method", "xyz_nn", "--weights", "none",
+              "--data-root", str(tmp_path / "data"), "--allow-code-change"]
+    assert main([*common, "--out", str(tmp_path / "serial")]) == 0
+    assert main([*common, "--out", str(tmp_path / "dask"), "--workers", "2"]) == 0
+    serial, dask = (json.loads((tmp_path / name / "results.json").read_text()) for name in ("serial", "dask"))
+    assert sorted(dask["pairs"]) == sorted(serial["pairs"]) == ["080-084", "090-094"]
+    for key, record in serial["pairs"].items():
+        assert dask["pairs"][key]["mean_error_x100"] == record["mean_error_x100"]
+    assert "--workers 2" in dask["command"] and not dask["failed"]

@@ -84,9 +84,12 @@ def main(argv: list[str] | None = None) -> int:
                             progress=False)
         seconds = time.perf_counter() - t
         runs[name] = {"seconds": seconds, "template_seconds": summary["template_seconds"], "counts": summary["counts"],
-                      "per_scan_seconds": {k: r.get("seconds") for k, r in summary["scans"].items()}, "loadavg_after": os.getloadavg()}
+                      "per_scan_seconds": {k: r.get("seconds") for k, r in summary["scans"].items()},
+                      "per_scan_cpu_seconds": {k: r.get("cpu_seconds") for k, r in summary["scans"].items()},
+                      "loadavg_after": os.getloadavg()}
         print(f"{name}: {seconds:.1f} s ({summary['counts']}), per scan "
-              + ", ".join(f"{v:.1f}" for v in runs[name]["per_scan_seconds"].values()), flush=True)
+              + ", ".join(f"{v:.1f}" for v in runs[name]["per_scan_seconds"].values()) + " (CPU "
+              + ", ".join(f"{v:.1f}" for v in runs[name]["per_scan_cpu_seconds"].values()) + f"); load {os.getloadavg()}", flush=True)
     stems = sorted(runs["1x1"]["per_scan_seconds"])
     result = {
         "command": " ".join(["python", "tools/batch_bench.py", *(argv if argv is not None else sys.argv[1:])]),

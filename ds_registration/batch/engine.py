@@ -76,6 +76,9 @@ def dask_client(settings: ExecutorSettings) -> Iterator[Any]:
             raise OSError(f"cannot reach the Dask scheduler at {settings.scheduler}: {exc}") from exc
         workers = client.scheduler_info().get("workers", {})
         logger.info("connected to %s: %d workers", settings.scheduler, len(workers))
+        if not workers:
+            logger.warning("the scheduler at %s has no workers yet: the tasks wait for one (dask worker %s)",
+                           settings.scheduler, settings.scheduler)
         with client:
             yield client
         return

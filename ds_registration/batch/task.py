@@ -141,12 +141,13 @@ def register_job(job: ScanJob, template: BatchTemplate, out: "str | os.PathLike"
 
     The record: ``status`` ``"ok"`` (written, verdict ok), ``"not_ok"`` (written, the verdict failed:
     ``reason`` says why) or ``"failed"`` (nothing written: ``reason`` is the error); ``timings`` (seconds
-    per stage, plus ``read`` and ``write``), ``quality`` (the verdict's headline), ``worker``, ``seconds``.
+    per stage, plus ``read`` and ``write``), ``quality`` (the verdict's headline), ``worker``, ``seconds`` and
+    ``cpu_seconds`` (the worker process's CPU time meanwhile: how much of a core the scan really had).
     """
     from ds_registration.scan.pipeline import register_scan_to_template
 
     out = Path(out)
-    t0 = time.perf_counter()
+    t0, cpu0 = time.perf_counter(), time.process_time()
     worker = _worker_name()
     if is_finished(out, job.stem):  # a retry after the worker that wrote it was lost
         return finished_record(job, out, worker=worker, seconds=0.0, note="written by an earlier attempt")
@@ -171,7 +172,8 @@ def register_job(job: ScanJob, template: BatchTemplate, out: "str | os.PathLike"
     quality = result.quality
     return {"scan": job.path, "output": str(out / job.stem), "status": "ok" if quality["ok"] else "not_ok",
             "reason": None if quality["ok"] else "; ".join(quality["warnings"]), "timings": timings,
-            "quality": quality_summary(quality), "write_id": write_id, "worker": worker, "seconds": time.perf_counter() - t0}
+            "quality": quality_summary(quality), "write_id": write_id, "worker": worker, "seconds": time.perf_counter() - t0,
+            "cpu_seconds": time.process_time() - cpu0}  # of the worker process: below seconds x threads when cores are short
 
 
 def _worker_name() -> str:
