@@ -2,7 +2,7 @@
 # its .vts ground truth is read for the validation figures only). The shipped `animals.pt` came from this file:
 #   OMP_NUM_THREADS=1 ds-registration train --config configs/train_smal_r.yaml -o runs/animals   (resumes)
 train:
-  steps: 600               # optimiser steps (sized to the CPU time of one session on a shared 2-core CPU)
+  steps: 330               # optimiser steps (sized to the CPU time of one session on a shared, overloaded 2-core CPU: ~12 s a step)
   pairs_per_step: 8        # gradients summed over this many pairs (reference: 53)
   samples: 1000            # vertices drawn per shape per pair (reference: 2000; 1000 gives 3x the pairs in the same time)
   learning_rate: 0.0002    # Adam (as the shipped FAUST_r weights)
@@ -11,7 +11,7 @@ train:
   init: lowpass            # start as the untrained matcher (principal directions of low-passed SHOT)
   augment_rotation_deg: 0.0  # SMAL_r poses are aligned; the matcher's pose search handles pose at test time
   augment_anisotropic: 0.0   # off for this run (its budget); see docs/training.md
-  validate_every: 300      # Euclidean-proxy errors on the labelled pairs below (and at the last step)
+  validate_every: 0        # Euclidean-proxy errors on the labelled pairs below at the last step (geodesic: evaluate --dataset folder)
   snapshot_every: 50       # snapshots/weights_step_N.pt, for `evaluate --dataset folder --weights RUN`
 data:
   folder: ../shared/data/SMAL_r_train/off_gz   # relative to the repository

@@ -144,10 +144,48 @@ def _cmd_train(args) -> int:
     return 0
 
 
+def _run_checkpoints(run_dir: Path) -> list[Path]:
+    """The weights of a training run folder, in step order: ``snapshots/weights_step_N.pt``, then ``weights.pt``."""
+    found = sorted((run_dir / "snapshots").glob("weights_step_*.pt")) + ([run_dir / "weights.pt"] if (run_dir / "weights.pt").is_file() else [])
+    if not found:
+        raise ValueError(f"{run_dir}: a folder without weights (no snapshots/weights_step_*.pt or weights.pt in it)")
+    return found
+
+
+def _cmd_evaluate_checkpoints(args) -> int:
+    """``evaluate --weights RUN_DIR``: every checkpoint of a training run, one summary line per checkpoint."""
+    import copy
+
+    run_dir = Path(args.weights)
+    base_out = Path(args.out or f"results/eval/{args.dataset}-{run_dir.name}")
+    rows, code = [], 0
+    for weights in _run_checkpoints(run_dir):
+        one = copy.copy(args)
+        one.weights, one.out = str(weights), str(base_out / weights.stem)
+        code = max(code, _cmd_evaluate(one))
+        results = json.loads((Path(one.out) / "results.json").read_text(encoding="utf-8"))
+        rows.append({"weights": str(weights), **results["summary"]})
+    lines = ["| checkpoint | pairs | mean ×100 | median pair ×100 | above 10 | by kind |", "|---|---:|---:|---:|---:|---|"]
+    for r in rows:
+        if r.get("pairs_done"):
+            kinds = ", ".join(f"{k} {v:.2f}" for k, v in r["mean_error_x100_by_kind"].items())
+            lines.append(f"| {Path(r['weights']).stem} | {r['pairs_done']} | {r['mean_error_x100']:.2f} | "
+                         f"{r['median_pair_error_x100']:.2f} | {r['pairs_above_10']} | {kinds} |")
+    base_out.mkdir(parents=True, exist_ok=True)
+    (base_out / "checkpoints.json").write_text(json.dumps(rows, indent=1), encoding="utf-8")
+    (base_out / "checkpoints.md").write_text("\n".join(lines) + "\n", encoding="utf-8")
+    print("\n".join(lines))
+    _stage(f"wrote {base_out}/checkpoints.md, checkpoints.json")
+    return code
+
+
 def _cmd_evaluate(args) -> int:
     import shlex
 
     from ds_registration.evaluation import benchmark as bench
+
+    if args.weights and Path(args.weights).is_dir():
+        return _cmd_evaluate_checkpoints(args)
 
     argv = ["ds-registration", "evaluate", "--dataset", args.dataset]
     for flag, value in (("--pairs", args.pairs), ("--weights", args.weights), ("--config", args.config),
@@ -277,7 +315,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("template", help="template mesh")
     p.add_argument("-o", "--output", required=True, help="output folder")
     p.add_argument("--config")
-    p.add_argument("--weights", default="auto", help="feature weights: a file, 'auto'/'shipped' (the package's trained weights; default) or 'none' (untrained features)")
+    p.add_argument("--weights", default="auto", help="feature weights: a file, 'auto'/'shipped' (the package's trained human weights; default), 'animals' (trained on SMAL_r animals) or 'none' (untrained features)")
     p.add_argument("--overwrite", action="store_true")
     p.set_defaults(func=_cmd_register)
 

@@ -571,6 +571,7 @@ def _score_pair(ds: EvaluationDataset, a: int, b: int, run: dict, geodesics: "ev
         np.save(out / folder / f"{key}.nn_xyz.npy", values[1].astype(np.float32))
     return {
         "source": a, "target": b, "dataset": ds.name, "kind": ds.pair_kind(a, b),
+        **({"names": [ds.shape_name(a), ds.shape_name(b)]} if hasattr(ds, "shape_name") else {}),
         "source_vertices": int(len(va)), "target_vertices": int(len(vb)),
         "mean_error_x100": float(100 * errors.mean()),
         "median_error_x100": float(100 * np.median(errors)),
@@ -710,6 +711,8 @@ def run_benchmark(settings: BenchSettings, map_unordered=None) -> dict:
 def _pairs_arg(value: str) -> "int | str":
     if value.strip().lower() == "all":
         return "all"
+    if Path(value).expanduser().is_file():  # a pairs file (--dataset folder)
+        return str(Path(value).expanduser())
     try:
         n = int(value)
     except ValueError:
@@ -724,13 +727,15 @@ def add_arguments(p: argparse.ArgumentParser, dataset_required: bool = False) ->
     p.add_argument("--dataset", choices=EVALUATION_DATASETS, required=dataset_required,
                    default=None if dataset_required else "faust_r",
                    help="evaluation dataset" + ("" if dataset_required else " (default faust_r)"))
-    p.add_argument("--pairs", type=_pairs_arg, default=None, metavar="N|all",
-                   help="first N pairs of the dataset's fixed list (default: its 24), or 'all' (380)")
+    p.add_argument("--pairs", type=_pairs_arg, default=None, metavar="N|all|FILE",
+                   help="first N pairs of the dataset's fixed list (default: its 24), 'all' (380), or for --dataset folder "
+                        "a file of 'SOURCE TARGET [KIND]' shape names")
     p.add_argument("--weights", metavar="PATH|shipped|none", help="trained feature weights: a file, 'shipped' (the package's), or 'none' (default: untrained features)")
     p.add_argument("--config", metavar="YAML", help="YAML configuration (default: the package defaults)")
     p.add_argument("--adapt-steps", type=int, metavar="K", help="set adaptation.steps = K (test-time adaptation)")
     p.add_argument("--data-root", metavar="DIR", help="folder holding FAUST_r/ and SCAPE_original/ "
-                                       "(default: $DS_REGISTRATION_DATA or ../shared/data)")
+                                       "(default: $DS_REGISTRATION_DATA or ../shared/data); for --dataset folder: the "
+                                       "folder of shapes (.vts ground truth in corres/ inside or beside it)")
     p.add_argument("--out", metavar="DIR", help="output folder (default: results/eval/<dataset>[-<weights stem>])")
     p.add_argument("--method", choices=METHODS, default="deep_shells",
                    help="deep_shells, or xyz_nn: the stand-in baseline map (checks the harness quickly)")

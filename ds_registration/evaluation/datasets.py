@@ -61,6 +61,8 @@ __all__ = [
     "ScapeEvaluation",
     "EVALUATION_DATASETS",
     "evaluation_dataset",
+    "FolderCollection",
+    "FolderEvaluation",
 ]
 
 DATA_ENV = "DS_REGISTRATION_DATA"
@@ -517,12 +519,78 @@ class ScapeEvaluation(EvaluationDataset):
         return scape_test_pairs()
 
 
+class FolderCollection:
+    """Any folder of shapes with ``.vts`` ground truth (:mod:`ds_registration.learning.folder`): shape ``i`` is the
+    ``i``-th file by name; its ground truth ``<gt>/<name>.vts`` (default: ``corres/`` in or beside the folder)."""
+
+    def __init__(self, root: "str | os.PathLike | None", gt: "str | os.PathLike | None" = None):
+        from ds_registration.learning.folder import find_gt_folder, find_shapes, shape_name
+
+        if root is None:
+            raise ValueError("--dataset folder needs the folder of shapes: pass it as --data-root DIR")
+        self.root = Path(root).expanduser().resolve()
+        self.files = find_shapes(self.root)
+        self.names = [shape_name(f) for f in self.files]
+        self.gt_folder = find_gt_folder(self.root, gt)
+
+    @functools.lru_cache(maxsize=64)
+    def shape(self, i: int) -> tuple[np.ndarray, np.ndarray]:
+        v, f = read_mesh(self.files[int(i)])
+        v.setflags(write=False)
+        f.setflags(write=False)
+        return v, f
+
+    def gt(self, i: int) -> np.ndarray:
+        from ds_registration.learning.folder import read_vts
+
+        return read_vts(self.gt_folder / f"{self.names[int(i)]}.vts", len(self.shape(i)[0]))
+
+    def index(self, name: str) -> int:
+        if name not in self.names:
+            raise ValueError(f"{self.root}: no shape {name!r} (shapes: {', '.join(self.names[:8])}{' …' if len(self.names) > 8 else ''})")
+        return self.names.index(name)
+
+
+class FolderEvaluation(EvaluationDataset):
+    """``--dataset folder``: the shapes of a folder (``--data-root DIR``) with ``.vts`` ground truth. Pairs: a text file
+    (``--pairs FILE``: ``SOURCE TARGET [KIND]`` names per line, the optional kind, e.g. ``within``/``across``, splits the
+    summary), else every ordered pair of distinct shapes (``--pairs N``: the first N of them)."""
+
+    base_name = "folder"
+
+    def _open(self):
+        return FolderCollection(self._root)
+
+    @property
+    def test_ids(self) -> tuple[int, ...]:
+        return tuple(range(len(self.base.names)))
+
+    def shape_name(self, i: int) -> str:
+        return self.base.names[int(i)]
+
+    def fixed_pairs(self):
+        return self.all_pairs()
+
+    def test_pairs(self, n: "int | str | None" = None) -> list[tuple[int, int]]:
+        if isinstance(n, str) and n.strip().lower() != "all":
+            from ds_registration.learning.folder import read_val_pairs
+
+            pairs = read_val_pairs(n, self.base.names)
+            self._kinds = {(self.base.index(p.source), self.base.index(p.target)): p.kind for p in pairs}
+            return list(self._kinds)
+        return super().test_pairs(n)
+
+    def pair_kind(self, source, target):
+        return getattr(self, "_kinds", {}).get((int(source), int(target)))
+
+
 # Seeds of the uniformly random rotation (synthetic.random_rotation) applied to source shape i of a *_rotated variant.
 ROTATION_SEED = 7000
 
 EVALUATION_DATASETS: tuple[str, ...] = (
     "faust_r", "scape", "faust_r_anisotropic", "scape_anisotropic",
     "faust_r_rotated", "scape_rotated", "faust_r_anisotropic_rotated", "scape_anisotropic_rotated",
+    "folder",
 )
 
 
@@ -530,6 +598,8 @@ def evaluation_dataset(name: str, root: "str | os.PathLike | None" = None) -> Ev
     """The evaluation dataset called ``name`` (one of :data:`EVALUATION_DATASETS`); reads no data yet."""
     if name not in EVALUATION_DATASETS:
         raise ValueError(f"unknown dataset {name!r}; known: {', '.join(EVALUATION_DATASETS)}")
+    if name == "folder":
+        return FolderEvaluation(root)
     rotated = name.endswith("_rotated")
     plain = name.removesuffix("_rotated")
     base = plain.removesuffix("_anisotropic")

@@ -141,10 +141,11 @@ def random_rotations(rng: np.random.Generator, count: int, max_angle_deg: float)
 class ValidationPair:
     source: str
     target: str
+    kind: "str | None" = None  # optional third column, e.g. "within" / "across" (species)
 
 
 def read_val_pairs(path: "str | os.PathLike", names: "list[str] | None" = None) -> list[ValidationPair]:
-    """Pairs of shape names from a text file (``SOURCE TARGET`` per line, ``#`` comments); names that are not
+    """Pairs of shape names from a text file (``SOURCE TARGET [KIND]`` per line, ``#`` comments); names that are not
     among ``names`` (when given) are an error that names them."""
     path = Path(path).expanduser()
     if not path.is_file():
@@ -154,12 +155,13 @@ def read_val_pairs(path: "str | os.PathLike", names: "list[str] | None" = None) 
         line = line.split("#", 1)[0].strip()
         if not line:
             continue
-        parts = [shape_name(p) for p in line.replace(",", " ").split()]
-        if len(parts) != 2:
-            raise ValueError(f"{path}:{number}: expected 'SOURCE TARGET', got {line!r}")
-        for name in parts:
+        parts = line.replace(",", " ").split()
+        if len(parts) not in (2, 3):
+            raise ValueError(f"{path}:{number}: expected 'SOURCE TARGET [KIND]', got {line!r}")
+        parts[:2] = [shape_name(p) for p in parts[:2]]
+        for name in parts[:2]:
             if names is not None and name not in names:
-                raise ValueError(f"{path}:{number}: no shape {name!r} in the training folder")
+                raise ValueError(f"{path}:{number}: no shape {name!r} in the folder")
         pairs.append(ValidationPair(*parts))
     if not pairs:
         raise ValueError(f"{path}: no pairs in it")

@@ -171,7 +171,7 @@ def solve_deformation(
     normal = (s_xw.T @ s_x).double()
     b = (s_xw.T @ rhs).double()
     k = normal.shape[0]
-    normal = normal + (ridge * normal.diagonal().mean()) * torch.eye(k, dtype=normal.dtype)
+    normal = normal + (ridge * normal.diagonal().mean()) * torch.eye(k, dtype=normal.dtype, device=normal.device)
     sol = torch.linalg.solve(normal, b).to(phi_x.dtype)
     return sol[:, :k], sol[:, k:]
 

@@ -13,7 +13,7 @@ import torch
 
 from ds_registration.matching.features import SpectralConvFeatures
 
-__all__ = ["WeightsError", "WEIGHTS_FORMAT", "SHIPPED_WEIGHTS", "save_weights", "load_weights", "shipped_weights",
+__all__ = ["WeightsError", "WEIGHTS_FORMAT", "SHIPPED_WEIGHTS", "SHIPPED", "save_weights", "load_weights", "shipped_weights",
            "resolve_weights", "DEFAULT_WEIGHTS"]
 
 WEIGHTS_FORMAT = 1
@@ -81,11 +81,25 @@ def _load_failure(exc: Exception) -> str:
     return f"damaged or not a torch file: {reason.split('. ')[0]}"
 
 
-def shipped_weights() -> Path:
-    """Path of the weights shipped with the package (trained on FAUST_r train; see its model card)."""
-    if not SHIPPED_WEIGHTS.is_file():
-        raise WeightsError(f"{SHIPPED_WEIGHTS}: the shipped weights are missing from this installation")
-    return SHIPPED_WEIGHTS
+#: The weights shipped with the package, by name (each with its model card beside it). ``human`` is the default.
+SHIPPED = {
+    "human": SHIPPED_WEIGHTS,  # FAUST_r train (MODEL_CARD.md)
+    "animals": SHIPPED_WEIGHTS.with_name("animals.pt"),  # SMAL_r train (MODEL_CARD_animals.md)
+}
+_ALIASES = {"faust_r": "human", "humans": "human", "animal": "animals", "smal_r": "animals"}
+
+
+def shipped_weights(name: str | None = None) -> Path:
+    """Path of a weights file shipped with the package: ``None``/``"human"`` the set trained on FAUST_r
+    (human bodies), ``"animals"`` the set trained on SMAL_r animals (see the model cards beside them).
+    An unknown name is a :class:`WeightsError` that lists the known ones."""
+    key = "human" if name is None else _ALIASES.get(str(name).strip().lower(), str(name).strip().lower())
+    if key not in SHIPPED:
+        raise WeightsError(f"no shipped weights called {name!r}; shipped: {', '.join(SHIPPED)}")
+    path = SHIPPED[key]
+    if not path.is_file():
+        raise WeightsError(f"{path}: the shipped weights {key!r} are missing from this installation")
+    return path
 
 
 DEFAULT_WEIGHTS = "auto"
@@ -93,7 +107,8 @@ DEFAULT_WEIGHTS = "auto"
 
 def resolve_weights(value: "str | os.PathLike | None", base: "str | os.PathLike | None" = None) -> "Path | None":
     """A weights option as users write it: ``"auto"`` (the default) and ``"shipped"`` = the package's trained
-    weights, ``None``/``"none"`` = the untrained features, anything else a file (relative to ``base`` if given).
+    (human) weights, the name of another shipped set (``"animals"``, see :data:`SHIPPED`), ``None``/``"none"`` = the
+    untrained features, anything else a file (relative to ``base`` if given).
     A missing file is a :class:`WeightsError`.
 
     ``auto`` is the best measured choice (docs/benchmarks.md): the shipped weights, trained on human bodies,
@@ -103,6 +118,8 @@ def resolve_weights(value: "str | os.PathLike | None", base: "str | os.PathLike 
         return None
     if str(value).strip().lower() in ("shipped", "auto"):
         return shipped_weights()
+    if str(value).strip().lower() in SHIPPED or str(value).strip().lower() in _ALIASES:
+        return shipped_weights(str(value))
     path = Path(value).expanduser()
     if base is not None and not path.is_absolute():
         path = Path(base) / path
