@@ -59,7 +59,7 @@ refinement:
   local_candidates: 24       # surface neighbours searched per point above exact_search_max_k
 
 quality:                     # the verdict on every result (matching/quality.py)
-  min_chirality: 0.5         # below: the map reverses orientation (mirrored / left-right flipped)
+  min_chirality: 0.75        # below: the map reverses orientation on over 12 % of the surface (mirrored body or limbs)
   max_stretched_edges: 0.1   # above this fraction of source edges stretched > 2x: torn (wrong parts matched)
   max_cycle_error: 0.1       # above this mean source -> target -> source distance / sqrt(area): inconsistent maps
   max_feature_cost: 1.0      # above: weak agreement with the descriptors (off; 0.2 suits humans with the shipped weights, docs/global_matching.md)
@@ -88,3 +88,16 @@ tracking:
   max_residual: 0.02         # re-initialise above this median residual / sqrt(scan area)
   max_cycle_error: 0.05      # re-initialise above this mean template->scan->template error / sqrt(template area)
   max_stretched_edges: 0.03  # re-initialise above this fraction of template edges stretched > 2x (a torn, mismatched limb)
+  # point-cloud frames: the warm path (tracking/warm_fit.py, docs/tracking.md), the template deformed in its own basis
+  k_max: 500                 # finest spectral resolution of the warm fit (template eigenvectors)
+  velocity_gain: 1.0         # constant-velocity prediction of the next state, damped (0: start from the last state)
+  normals: auto              # "auto": the cloud's own normals when it has them, else Open3D's; "estimate": always Open3D's
+  normal_weight: 0.1         # weight of the normals in the matching space, x sqrt(template area)
+  smoothness: 0.05           # damping of the high frequencies of the deformation
+  prior_weight: 0.0          # pull of the predicted coefficients (0: none)
+  max_distance_start: 0.2    # robust cut-off of the first iteration, x sqrt(template area)
+  max_distance_end: 0.02     # robust cut-off of the last iteration, x sqrt(template area)
+  min_explained: 0.85        # re-initialise below this fraction of frame points on the deformed template
+  max_point_residual: 0.005  # re-initialise above this median point-to-template distance / sqrt(area)
+  max_folded_faces: 0.03     # re-initialise above this fraction of template faces folded over
+  max_torn_edges: 0.08       # re-initialise above this fraction of template edges stretched > 2x (another body shape stretches some)

@@ -127,7 +127,7 @@ class MatchingConfig:
 
 @dataclasses.dataclass(frozen=True)
 class QualityConfig:
-    min_chirality: float = 0.5  # below: the map reverses orientation (mirrored / left-right flipped)
+    min_chirality: float = 0.75  # below: the map reverses orientation on over 12 % of the surface (mirrored body or limbs)
     max_stretched_edges: float = 0.1  # above this fraction of source edges stretched > 2x: torn (wrong parts matched)
     max_cycle_error: float = 0.1  # above this mean source -> target -> source distance / sqrt(area): inconsistent maps
     max_feature_cost: float = 1.0  # above: weak agreement with the descriptors (off by default; 0.2 separates human failures with the shipped weights, see docs/global_matching.md)
@@ -207,14 +207,15 @@ class TrackingConfig:
     k_max: int = 500  # finest spectral resolution of the warm fit (template eigenvectors)
     velocity_gain: float = 1.0  # constant-velocity prediction of the next state, damped (0: start from the last state)
     normals: str = "auto"  # "auto": the cloud's own normals when it has them, else Open3D's; "estimate": always Open3D's
-    normal_weight: float = 0.03  # weight of the normals in the matching space, x sqrt(template area)
+    normal_weight: float = 0.1  # weight of the normals in the matching space, x sqrt(template area)
     smoothness: float = 0.05  # damping of the high frequencies of the deformation
     prior_weight: float = 0.0  # pull of the predicted coefficients (0: none)
     max_distance_start: float = 0.2  # robust cut-off of the first iteration, x sqrt(template area)
     max_distance_end: float = 0.02  # robust cut-off of the last iteration, x sqrt(template area)
     min_explained: float = 0.85  # re-initialise below this fraction of frame points on the deformed template
-    max_point_residual: float = 0.012  # re-initialise above this median point-to-template distance / sqrt(area)
+    max_point_residual: float = 0.005  # re-initialise above this median point-to-template distance / sqrt(area)
     max_folded_faces: float = 0.03  # re-initialise above this fraction of template faces folded over
+    max_torn_edges: float = 0.08  # re-initialise above this fraction of template edges stretched > 2x (another body shape stretches some)
 
     def validate(self):
         if self.reinit_every < 0:
@@ -222,7 +223,7 @@ class TrackingConfig:
         if not 0 <= self.min_fitness <= 1:
             raise ConfigError(f"tracking.min_fitness must be in [0, 1], got {self.min_fitness}")
         _positive(self, "max_residual", "max_cycle_error", "max_stretched_edges", "k_max", "normal_weight", "max_distance_start",
-                  "max_distance_end", "max_point_residual", "max_folded_faces")
+                  "max_distance_end", "max_point_residual", "max_folded_faces", "max_torn_edges")
         if self.k_max < 8:
             raise ConfigError(f"tracking.k_max must be >= 8, got {self.k_max}")
         if not 0 <= self.velocity_gain <= 1 or not 0 <= self.min_explained <= 1:

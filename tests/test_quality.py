@@ -97,3 +97,51 @@ def test_faust_maps_composed_with_the_symmetry_are_flagged(shared_data):
         for name, mapping, expect_ok in (("truth", truth, True), ("flipped", flipped, False), ("half flipped", half, False)):
             verdict = assess_map(va, np.asarray(fa), np.ones(len(va)), vb, np.asarray(fb), mapping, truth_back, va, cfg)
             assert verdict.ok == expect_ok, (i, j, name, verdict)
+
+
+def _arm_swap(template):
+    """The identity map with every arm vertex sent to its mirror partner on the other arm (swapped arms)."""
+    v = template.vertices
+    dominant = template.skin_indices[np.arange(len(v)), template.skin_weights.argmax(1)]
+    names = np.array(template.bone_names)[dominant]
+    arm = np.array([any(part in n for part in ("upperarm", "lowerarm", "wrist", "hand", "metacarpal", "finger", "thumb"))
+                    for n in names])
+    partner = scipy.spatial.cKDTree(v).query(v * np.array([-1.0, 1.0, 1.0]))[1]
+    return np.where(arm, partner, np.arange(len(v))), arm
+
+
+def test_swapped_arms_are_flagged_where_orientation_and_tearing_pass():
+    """Two poses of the CC0 body: the registration passes; the true map with the arms swapped onto their mirror
+    partners barely tears, passes the cycle check and keeps orientation on the torso and legs, yet the verdict
+    flags it (orientation reversed on the arms)."""
+    from ds_registration.assets.template import load_human_template, pose_template
+
+    template = load_human_template()
+    source = pose_template(template, seed=3)
+    target = pose_template(template, seed=8) @ synthetic.random_rotation(5).T
+    f = template.faces
+    result = registration_deep_shells((source, f), (target, f))
+    assert result.quality.ok, result.quality
+    assert mean_euclidean_error((target, f), result.source_to_target, np.arange(len(source))) < 0.05
+    swapped, arm = _arm_swap(template)
+    assert 0.15 < arm.mean() < 0.3
+    truth = _assess(source, target, f, np.arange(len(source)))
+    wrong = _assess(source, target, f, swapped)
+    assert truth.ok, truth
+    assert not wrong.ok and any("mirrored limbs" in r for r in wrong.reasons), wrong
+    assert wrong.figures["chirality"] > 0.5  # the whole-body flip's limit would have passed it
+    assert wrong.figures["stretched_edge_fraction"] < CONFIG_DEFAULT.quality.max_stretched_edges
+
+
+CONFIG_DEFAULT = load_config(None)
+
+
+def _assess(source, target, faces, mapping):
+    """:func:`assess_map` of a given map between the normalised shapes."""
+    from ds_registration.matching.inputs import prepared_input
+
+    cfg = CONFIG_DEFAULT
+    px, py = prepared_input((source, faces), cfg), prepared_input((target, faces), cfg)
+    back = scipy.spatial.cKDTree(py.vertices[mapping]).query(py.vertices)[1]
+    return assess_map(px.vertices, px.shape.faces, px.mass, py.vertices, py.shape.faces, mapping, back, py.vertices[mapping],
+                      cfg)

@@ -2,6 +2,8 @@
 
     python tools/global_matching_bench.py --dataset scape --pairs 20 --rotate [--weights shipped|none|PATH]
         [--mirror] [--set matching.finalists=1] [--only '[[59, 66]]'] [--out rows.json]
+    python tools/global_matching_bench.py --dataset folder --data-root ../shared/data/SMAL_r_train/off_gz \
+        --pairs configs/smal_r_val_pairs.txt --rotate
 
 Per pair: the mean Euclidean error x100 of the map at the ground-truth points over sqrt(target area) (a fast
 proxy of the Princeton geodesic error; ``ds-registration evaluate`` gives the geodesic one), the error against
@@ -17,7 +19,8 @@ from ds_registration.evaluation.synthetic import random_rotation
 
 p = argparse.ArgumentParser()
 p.add_argument("--dataset", default="faust_r")
-p.add_argument("--pairs", type=int, default=8)
+p.add_argument("--pairs", default="8", help="how many test pairs, or a pairs file for --dataset folder")
+p.add_argument("--data-root", default=None, help="for --dataset folder: the folder of shapes with .vts ground truth")
 p.add_argument("--rotate", action="store_true")
 p.add_argument("--mirror", action="store_true")
 p.add_argument("--weights", default="auto")
@@ -31,9 +34,10 @@ for s in a.set:
     k, v = s.split("="); sec, key = k.split(".")
     cfg = cfg.replace(**{sec: {key: json.loads(v)}})
 w = None if a.weights == "none" else a.weights
-ds = evaluation_dataset(a.dataset)
+ds = evaluation_dataset(a.dataset, a.data_root)
+pairs_arg = int(a.pairs) if a.pairs.isdigit() else a.pairs
 rows = []
-for (i, j) in (ds.test_pairs(a.pairs) if a.only is None else [tuple(x) for x in json.loads(a.only)]):
+for (i, j) in (ds.test_pairs(pairs_arg) if a.only is None else [tuple(x) for x in json.loads(a.only)]):
     va, fa = ds.source_shape(i); vb, fb = ds.shape(j)
     va = np.array(va); vb = np.array(vb); fb = np.array(fb)
     if a.rotate:

@@ -12,6 +12,9 @@ at the map itself:
   wrong way round has to tear the deformed source; the fraction of edges whose length changes by more
   than 2× jumps (scans, walk recording: about 1 % when right, 3–12 % when wrong);
 * **consistency** (:func:`cycle_error`): source → target → source should come back near where it started;
+* **descriptor agreement** (``feature_cost``, ``feature_cost_ratio``: the map's over the expected one of the best
+  initial transport plan of the global stage) — reported; no threshold separates right maps from arms
+  swapped and twisted so that orientation is kept (docs/global_matching.md);
 * **global ambiguity**: how close the runner-up start of the global stage came (reported, see
   :mod:`ds_registration.matching.global_stage`).
 
@@ -151,6 +154,10 @@ def assess_map(source_vertices: np.ndarray, source_faces: np.ndarray, source_wei
     if features is not None:
         figures["feature_cost"] = map_feature_cost(features[0], features[1], map_xy, source_weights)
     if global_choice is not None:
+        best_plan = min((c.initial_feature_cost for c in global_choice.candidates if np.isfinite(c.initial_feature_cost)),
+                        default=float("nan"))
+        if "feature_cost" in figures and best_plan > 0:
+            figures["feature_cost_ratio"] = figures["feature_cost"] / best_plan
         start = start or global_choice.start
         figures["global_start"] = start.name
         figures["global_candidates"] = [c.summary() for c in global_choice.candidates]
@@ -166,7 +173,7 @@ def assess_figures(figures: dict, config: Config) -> RegistrationQuality:
     if chirality < qc.min_chirality:
         flipped = 100.0 * (1.0 - chirality) / 2.0
         reasons.append(f"the map reverses orientation on about {flipped:.0f} % of the surface (chirality {chirality:+.2f} "
-                       f"< {qc.min_chirality:+.2f}): a mirrored or left-right flipped match")
+                       f"< {qc.min_chirality:+.2f}): a mirrored body, or mirrored limbs on the wrong side")
     if figures["stretched_edge_fraction"] > qc.max_stretched_edges:
         reasons.append(f"the deformed source is torn: {100 * figures['stretched_edge_fraction']:.1f} % of its edges stretched "
                        f"or shrunk more than 2x (limit {100 * qc.max_stretched_edges:.1f} %): parts matched to the wrong parts")

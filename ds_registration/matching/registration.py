@@ -42,6 +42,10 @@ logger = logging.getLogger(__name__)
 
 __all__ = ["DeepShellsResult", "registration_deep_shells"]
 
+# The run-off's finalists are compared at k = runoff_k, where right maps keep orientation on 0.77-0.93 of the
+# surface (rotated SCAPE) and mirrored ones reverse it; the verdict's stricter limit applies to the final map.
+UPRIGHT_CHIRALITY = 0.5
+
 
 def registration_deep_shells(
     source: Any,
@@ -241,7 +245,7 @@ def _run_off(runs: list[_Run], cfg: Config) -> tuple[_Run, dict]:
     """The run whose map agrees best with the features, among those that keep orientation (if any)."""
     if len(runs) == 1:
         return runs[0], {}
-    upright = [r for r in runs if r.figures["chirality"] >= cfg.quality.min_chirality] or runs
+    upright = [r for r in runs if r.figures["chirality"] >= UPRIGHT_CHIRALITY] or runs
     best = min(upright, key=lambda r: r.figures["feature_cost"])
     second = min((r for r in runs if r is not best), key=lambda r: r.figures["feature_cost"])
     cost = best.figures["feature_cost"]
