@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import dataclasses
 import errno
+import json
 import logging
 import os
 import shutil
@@ -99,8 +100,6 @@ def quality_summary(quality: dict) -> dict:
 
 def finished_record(job: ScanJob, out: Path, **extra) -> dict:
     """The record of a scan whose folder is already there, read from its ``result.json``."""
-    import json
-
     summary = json.loads((out / job.stem / "result.json").read_text(encoding="utf-8"))
     quality = summary.get("quality", {})
     return {"scan": job.path, "output": str(out / job.stem), "status": "ok" if quality.get("ok") else "not_ok",
