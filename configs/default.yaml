@@ -99,5 +99,5 @@ tracking:
   max_distance_end: 0.02     # robust cut-off of the last iteration, x sqrt(template area)
   min_explained: 0.85        # re-initialise below this fraction of frame points on the deformed template
   max_point_residual: 0.005  # re-initialise above this median point-to-template distance / sqrt(area)
-  max_folded_faces: 0.03     # re-initialise above this fraction of template faces folded over
+  max_folded_faces: 0.08     # re-initialise above this fraction of template faces folded over
   max_torn_edges: 0.08       # re-initialise above this fraction of template edges stretched > 2x (another body shape stretches some)

@@ -1,7 +1,11 @@
-# Track the embedded template through a recorded sequence (a folder of frames).
+# Track the embedded template through a recorded sequence (a folder of frames): the warm path.
 #   ds-registration pipeline record recordings/walk          # generate the 30-frame walk recording
 #   ds-registration pipeline run configs/pipeline_tracking.yaml
-# Rerunning after an interruption resumes: finished frames are kept, the rest are processed.
+# Frame 0 (and any re-initialisation) is meshed and registered with Deep Shells inside the tracking node;
+# every other frame deforms the template in its own spectral basis straight onto the points (no meshing),
+# so the graph has no meshing node. Reading, fitting and writing run in their own threads and overlap.
+# Rerunning after an interruption resumes: finished frames are kept (each written once), the rest are processed.
+# configs/pipeline_tracking_meshed.yaml is the earlier graph (Poisson meshing of every frame, Deep Shells warm start).
 output: runs/tracking
 queue_size: 2
 nodes:
@@ -9,13 +13,9 @@ nodes:
     type: folder_source
     output: clouds
     params: {path: recordings/walk/frames, ground_truth: recordings/walk/ground_truth}
-  - name: mesh
-    type: meshing                 # Poisson + cleanup + remesh to remesh.target_vertices
-    input: clouds
-    output: meshes
   - name: track
-    type: tracking                # frame 0 from scratch, then warm starts; re-initialises on bad quality
-    input: meshes
+    type: tracking                # point clouds in: frame 0 from scratch, then the warm path; re-initialises on bad quality
+    input: clouds
     output: results
     params: {template: embedded, weights: none}
   - name: save

@@ -1,6 +1,7 @@
 # Track the embedded template through a recorded sequence (a ROS 2 MCAP bag; a ROS 1 .bag works the same).
 #   ds-registration pipeline record recordings/walk          # generate the 30-frame walk recording
 #   ds-registration pipeline run configs/pipeline_tracking_bag.yaml
+# No meshing node: the tracking node takes the clouds (see configs/pipeline_tracking.yaml).
 # Rerunning after an interruption resumes: finished frames are kept, the rest are processed.
 output: runs/tracking_bag
 queue_size: 2
@@ -9,13 +10,9 @@ nodes:
     type: bag_source
     output: clouds
     params: {path: recordings/walk/walk_mcap, topic: /points, ground_truth: recordings/walk/ground_truth}
-  - name: mesh
-    type: meshing                 # Poisson + cleanup + remesh to remesh.target_vertices
-    input: clouds
-    output: meshes
   - name: track
-    type: tracking                # frame 0 from scratch, then warm starts; re-initialises on bad quality
-    input: meshes
+    type: tracking                # point clouds in: frame 0 from scratch, then the warm path; re-initialises on bad quality
+    input: clouds
     output: results
     params: {template: embedded, weights: none}
   - name: save

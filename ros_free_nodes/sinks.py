@@ -93,6 +93,11 @@ class SummarySink(Sink):
             "mean_registration_seconds_scratch": mean("registration_seconds", "scratch"),
             "mean_correspondence_error": mean("error_correspondence_mean"),
             "mean_deformed_template_error": mean("error_deformed_template_mean"),
+            "mean_error_over_sqrt_area_x100": mean("error_deformed_template_over_sqrt_area_x100"),
+            "max_error_over_sqrt_area_x100": max((r["error_deformed_template_over_sqrt_area_x100"] for r in rows
+                                                  if r.get("error_deformed_template_over_sqrt_area_x100") is not None), default=None),
+            "mean_registration_seconds_after_frame_0": (float(np.mean([r["registration_seconds"] for r in rows[1:]]))
+                                                        if len(rows) > 1 and all(r.get("registration_seconds") is not None for r in rows[1:]) else None),
             "per_frame": rows,
         }
         tmp = self.context.output_dir / ".summary.json.tmp"

@@ -119,3 +119,34 @@ class BagSource(_RecordingSource):
                 continue
             yield PointCloudMsg(Header(i, cloud.stamp_ns, f"{self.path}#{i}"), cloud.points, cloud.normals,
                                 self.camera_locations, _ground_truth(self.truth, i, f"frame_{i:06d}"))
+
+
+@register("iterable_source")
+class IterableSource(Source):
+    """Frames from a Python iterable — a list, a generator, a live sensor loop — given in ``params``
+    (``{"frames": iterable}``, graphs built with :func:`ros_free_nodes.graph.graph_from_dict`). Each item
+    is an (n, 3) / (n, 6) array, an ``open3d.geometry.PointCloud``, or an object with ``points`` and
+    optionally ``normals``, ``camera_locations``, ``truth`` / ``ground_truth`` and ``stamp_ns``
+    (e.g. :class:`ds_registration.evaluation.sequence.RecordedFrame`). Frame ``i`` is the ``i``-th item;
+    on a resumed run the finished ones are read past (a live source is consumed, not replayed)."""
+
+    PARAMS = {"frames": None, "limit": 0}
+
+    def setup(self, context):
+        super().setup(context)
+        if self.params["frames"] is None or not hasattr(self.params["frames"], "__iter__"):
+            raise self.error("needs an iterable of frames in params['frames']")
+
+    def messages(self) -> Iterator[PointCloudMsg]:
+        from ds_registration.tracking.frames import as_cloud
+
+        for i, item in enumerate(self.params["frames"]):
+            if self.params["limit"] > 0 and i >= self.params["limit"]:
+                break
+            if i in self.context.completed:
+                continue
+            cloud = as_cloud(item)
+            truth = getattr(item, "truth", getattr(item, "ground_truth", None))
+            stamp = int(getattr(item, "stamp_ns", 0) or 0)
+            yield PointCloudMsg(Header(i, stamp, f"iterable#{i}"), cloud.points, cloud.normals, cloud.camera_locations,
+                                None if truth is None else np.asarray(truth, dtype=np.float64))

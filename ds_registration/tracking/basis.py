@@ -98,7 +98,8 @@ def template_basis(template: PreparedShape, k_max: int = 500) -> TemplateBasis:
     stand_in = follow_nearest_kept(template.input_vertices, template.report.vertex_map)
     vertices = np.asarray(template.input_vertices, dtype=np.float64)
     faces = np.asarray(template.input_faces, dtype=np.int64)
-    evecs = np.ascontiguousarray(template.evecs[stand_in, :k], dtype=np.float64)
+    # Column-major, so that the leading columns Phi_k are one contiguous block at every level.
+    evecs = np.asfortranarray(template.evecs[stand_in, :k], dtype=np.float64)
     # Input vertices sharing a stand-in share its mass, so Phi^T A Phi stays the identity.
     counts = np.bincount(stand_in, minlength=template.mass.shape[0])
     mass = template.mass[stand_in] / counts[stand_in]

@@ -40,10 +40,10 @@ from ds_registration.matching.weights import DEFAULT_WEIGHTS
 from ds_registration.config import Config, load_config
 from ds_registration.geometry.preprocess import PreparedShape, preprocess
 from ds_registration.scan.meshing import ScanMesh, mesh_point_cloud
-from ds_registration.scan.pipeline import ScanRegistrationResult, register_scan_mesh
+from ds_registration.scan.pipeline import ScanError, ScanRegistrationResult, register_scan_mesh
 from ds_registration.tracking.basis import TemplateBasis, WarmState, extrapolate, state_from_vertices, template_basis
 from ds_registration.tracking.frames import as_cloud
-from ds_registration.tracking.warm_fit import PreparedFrame, WarmFitParams, fit_figures, prepare_frame, warm_fit
+from ds_registration.tracking.warm_fit import PreparedFrame, WarmFitParams, prepare_frame, warm_fit
 
 logger = logging.getLogger(__name__)
 
@@ -112,7 +112,7 @@ def passes_gates(quality: dict, config: Config) -> bool:
 def passes_warm_gates(figures: dict, config: Config) -> bool:
     """The gates of a point-cloud frame (:func:`~ds_registration.tracking.warm_fit.fit_figures`):
     ``tracking.min_explained`` of the frame's points lie on the deformed template, the median point
-    residual is at most ``max_point_residual`` × sqrt(area), at most ``max_stretched_edges`` of the
+    residual is at most ``max_point_residual`` × sqrt(area), at most ``max_torn_edges`` of the
     edges are torn and ``max_folded_faces`` of the faces folded, and the matcher's verdict (from-scratch
     frames) is ok."""
     return _warm_badness(figures, config) == 0.0
@@ -125,7 +125,7 @@ def _warm_badness(figures: dict, config: Config) -> float:
         (0.0 if figures.get("verdict_ok", True) else 1.0)
         + max(0.0, tc.min_explained - figures["explained_fraction"]) / max(tc.min_explained, 1e-9)
         + max(0.0, figures["point_residual_median_over_sqrt_area"] / tc.max_point_residual - 1.0)
-        + max(0.0, figures["stretched_edge_fraction"] / tc.max_stretched_edges - 1.0)
+        + max(0.0, figures["stretched_edge_fraction"] / tc.max_torn_edges - 1.0)
         + max(0.0, figures["folded_face_fraction"] / tc.max_folded_faces - 1.0)
     )
 
@@ -290,14 +290,17 @@ class DeformableTracker:
                                 camera_locations=cloud.camera_locations, target_vertices=cfg.remesh.target_vertices, seed=cfg.seed)
         meshing = time.perf_counter() - t
         result = register_scan_mesh(mesh, cloud.points, self.template, known_pose=self.known_pose, config=cfg, weights=self.weights)
-        deformed = result.deformed_template_vertices
-        state = state_from_vertices(self.basis, deformed)
-        residuals, nearest = frame.tree.query(deformed)
-        figures = fit_figures(self.basis, frame, state, deformed, residuals, self.params)
+        # Polish the Deep Shells result on the points themselves: the two finest warm levels, a tight cut-off.
+        start = state_from_vertices(self.basis, result.deformed_template_vertices)
+        polish = dataclasses.replace(self.params, levels=(min(64, self.basis.k_max), self.basis.k_max), iterations=(3, 3),
+                                     max_distance_start=self.params.max_distance_start / 4)
+        fit = warm_fit(self.basis, frame, start, polish)
+        state, deformed, residuals, nearest = fit.state, fit.vertices, fit.residuals, fit.template_to_point
+        figures = dict(fit.figures)
         figures["verdict_ok"] = bool(result.quality.get("verdict_ok", True))
         figures["deep_shells"] = {k: v for k, v in result.quality.items() if k != "warnings"}
-        timings = {"meshing": meshing, **result.timings}
-        return {"state": state, "vertices": deformed, "nearest": nearest.astype(np.int64), "residuals": residuals,
+        timings = {"meshing": meshing, **result.timings, "polish": fit.timings["fit"]}
+        return {"state": state, "vertices": deformed, "nearest": nearest, "residuals": residuals,
                 "figures": figures, "timings": timings}, result
 
     def _warm(self, frame: PreparedFrame, prediction: WarmState) -> dict:
@@ -331,23 +334,35 @@ class DeformableTracker:
                 logger.warning("frame %d: the warm fit failed the quality gates (%s); registering from scratch",
                                index, _warm_summary(attempts[-1]))
                 t = time.perf_counter()
-                again, again_result = self._scratch(cloud, frame)
-                attempts.append(record("reinit", again, time.perf_counter() - t))
-                if _warm_badness(again["figures"], self.config) < _warm_badness(kept["figures"], self.config):
-                    kept, result, mode = again, again_result, "reinit"
+                try:
+                    again, again_result = self._scratch(cloud, frame)
+                except (ScanError, ValueError) as exc:  # nothing to register (another object, clutter): the frame stays flagged
+                    logger.warning("frame %d: the from-scratch registration failed too: %s", index, exc)
+                    attempts.append({"mode": "reinit", "seconds": time.perf_counter() - t, "passes": False, "error": str(exc)})
+                else:
+                    attempts.append(record("reinit", again, time.perf_counter() - t))
+                    if _warm_badness(again["figures"], self.config) < _warm_badness(kept["figures"], self.config):
+                        kept, result, mode = again, again_result, "reinit"
         else:
             mode = "periodic" if periodic else "scratch"
             t = time.perf_counter()
             kept, result = self._scratch(cloud, frame)
             attempts.append(record(mode, kept, time.perf_counter() - t + frame.seconds))
         ok = passes_warm_gates(kept["figures"], self.config)
+        covers = kept["figures"]["explained_fraction"] >= tc.min_explained and kept["figures"].get("verdict_ok", True)
         if ok:
-            # Only a good frame becomes the next start; the geometry is always the rest template deformed anew.
+            # The geometry is always the rest template deformed anew; a good frame's state is the next start.
             self.state_before = self.state if mode == "warm" else None
             self.state, self.previous = kept["state"], kept["vertices"]
+        elif covers:
+            # It covers the frame but fails a shape gate: a better start than an older frame, without its velocity.
+            logger.warning("frame %d: quality below the gates after %d attempt(s) (%s); the next frame starts from it, "
+                           "without velocity", index, len(attempts), _warm_summary(attempts[-1]))
+            self.state, self.state_before, self.previous = kept["state"], None, kept["vertices"]
         else:
             logger.warning("frame %d: quality below the gates after %d attempt(s) (%s); the next frame starts from the last good one",
                            index, len(attempts), _warm_summary(attempts[-1]))
+            self.state_before = None
         self.previous_index = index  # the last frame seen; the state is that of the last good one
         seconds = time.perf_counter() - t0
         quality = {**kept["figures"], "ok": ok}

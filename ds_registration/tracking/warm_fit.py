@@ -65,7 +65,7 @@ from ds_registration.tracking.basis import TemplateBasis, WarmState, edge_stretc
 
 logger = logging.getLogger(__name__)
 
-__all__ = ["WarmFitParams", "WarmFit", "PreparedFrame", "prepare_frame", "warm_fit", "fit_figures"]
+__all__ = ["WarmFitParams", "WarmFit", "PreparedFrame", "prepare_frame", "warm_fit", "fit_figures", "point_to_template"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -77,14 +77,14 @@ class WarmFitParams:
     iterations: tuple = (3, 2, 2, 2, 2, 2, 3)  # ICP iterations per level
     voxel: float = 0.75  # frame downsampling voxel, in template mean edge lengths
     backward_points: int = 6000  # frame points voting for vertices (random subset of the downsampled frame)
-    normal_weight: float = 0.03  # beta: weight of the normals in the product space
+    normal_weight: float = 0.1  # beta: weight of the normals in the product space
     min_normal_cos: float = 0.2  # pairs whose normals are further apart get no weight
-    max_distance_start: float = 0.08  # Tukey cut-off, first iteration
+    max_distance_start: float = 0.2  # Tukey cut-off, first iteration
     max_distance_end: float = 0.02  # Tukey cut-off, last iteration
     confidence_weight: float = 0.3  # w0: a vertex's confidence is W / (W + w0)
-    smoothness: float = 2.0  # mu: high-frequency damping (eigenvalue ratio weighted)
-    prior_weight: float = 0.05  # nu: pull of the predicted coefficients
-    truncate: bool = True  # coarse levels start from the prediction low-passed to k (else keep its details)
+    smoothness: float = 0.05  # mu: high-frequency damping (eigenvalue ratio weighted)
+    prior_weight: float = 0.0  # nu: pull of the predicted coefficients
+    truncate: bool = False  # coarse levels start from the prediction low-passed to k (else keep its details)
     explained_distance: float = 0.015  # a point within this of the template is explained by it
     seed: int = 0
 
@@ -198,6 +198,13 @@ def warm_fit(basis: TemplateBasis, frame: PreparedFrame, start: WarmState, param
 
     ``prior`` (default ``start``) gives the coefficients :math:`\\hat\\tau` of the soft prior.
     """
+    from threadpoolctl import threadpool_limits
+
+    with threadpool_limits(limits=1, user_api="blas"):  # skinny products: one thread is faster, and leaves a core to I/O
+        return _warm_fit(basis, frame, start, params, prior)
+
+
+def _warm_fit(basis: TemplateBasis, frame: PreparedFrame, start: WarmState, params: WarmFitParams, prior: WarmState | None) -> WarmFit:
     timings = {"prepare": frame.seconds}
     t = time.perf_counter()
     levels = [min(int(k), basis.k_max) for k in params.levels]
@@ -215,7 +222,6 @@ def warm_fit(basis: TemplateBasis, frame: PreparedFrame, start: WarmState, param
     backward = rng.choice(n_sample, size=min(params.backward_points, n_sample), replace=False)
     total = sum(params.iterations[: len(levels)])
     schedule = np.geomspace(params.max_distance_start, params.max_distance_end, max(total, 1)) * basis.sqrt_area
-    ratio = basis.evals / max(basis.evals[k_top - 1], 1e-12)
     mass = basis.mass[:, None]
     step, agreement, weight = 0, 0.0, np.zeros(basis.n_vertices)
     for level, k in enumerate(levels):
@@ -224,7 +230,8 @@ def warm_fit(basis: TemplateBasis, frame: PreparedFrame, start: WarmState, param
         phi = basis.evecs[:, :k]
         damp = 1.0 + params.prior_weight + params.smoothness * (basis.evals[:k] / max(basis.evals[k - 1], 1e-12))
         for _ in range(params.iterations[level]):
-            body = basis.vertices + phi @ tau[:k]
+            displacement = phi @ tau[:k]
+            body = basis.vertices + displacement
             x = body @ rotation.T + translation
             nx = basis.normals(x)
             target, weight, agreement = _targets(basis, frame, x, nx, schedule[min(step, total - 1)], params, backward)
@@ -235,9 +242,8 @@ def warm_fit(basis: TemplateBasis, frame: PreparedFrame, start: WarmState, param
             rotation, translation = weighted_kabsch(body[seen], target[seen], weight[seen])
             local = (target - translation) @ rotation - basis.vertices
             c = (weight / (weight + params.confidence_weight))[:, None]
-            filled = c * local + (1.0 - c) * (phi @ tau[:k])
+            filled = c * local + (1.0 - c) * displacement
             tau[:k] = (phi.T @ (mass * filled) + params.prior_weight * prior_tau[:k]) / damp[:, None]
-    del ratio
     state = WarmState(rotation, translation, tau)
     vertices = basis.deform(state)
     timings["fit"] = time.perf_counter() - t
@@ -250,13 +256,30 @@ def warm_fit(basis: TemplateBasis, frame: PreparedFrame, start: WarmState, param
     return WarmFit(vertices, state, nearest.astype(np.int64), residuals, figures, timings)
 
 
+def point_to_template(basis: TemplateBasis, vertices: np.ndarray, points: np.ndarray, cap: float) -> np.ndarray:
+    r"""Approximate distance from each point to the deformed template's surface (capped at ``cap``):
+    with :math:`x` the nearest vertex, :math:`n` its normal, :math:`d_n = |n^\top(p - x)|` and
+    :math:`d_t` the tangential offset, :math:`\sqrt{d_n^2 + \max(0, d_t - h/2)^2}` (:math:`h` the mean
+    rest edge length) — the point-to-plane distance near the vertex, so the figure does not depend on the
+    template's resolution."""
+    d, i = scipy.spatial.cKDTree(vertices).query(points, distance_upper_bound=cap + basis.mean_edge)
+    near = np.isfinite(d)
+    out = np.full(len(points), cap)
+    if near.any():
+        offset = points[near] - vertices[i[near]]
+        dn = np.abs(np.einsum("ij,ij->i", offset, basis.normals(vertices)[i[near]]))
+        dt = np.sqrt(np.maximum(d[near] ** 2 - dn**2, 0.0))
+        out[near] = np.minimum(np.sqrt(dn**2 + np.maximum(dt - 0.5 * basis.mean_edge, 0.0) ** 2), cap)
+    return out
+
+
 def fit_figures(basis: TemplateBasis, frame: PreparedFrame, state: WarmState, vertices: np.ndarray,
                 residuals: np.ndarray, params: WarmFitParams) -> dict:
     """Quality figures of a deformed template against a frame (lengths over the template's sqrt(area)):
 
     * ``explained_fraction``: frame points (downsampled) within ``explained_distance`` of a vertex —
       low when the template does not cover what the cameras saw (a wrong pose, another object);
-    * ``point_residual_median_over_sqrt_area``: median point-to-nearest-vertex distance;
+    * ``point_residual_median_over_sqrt_area``: median point-to-template distance (:func:`point_to_template`);
     * ``fitness``: template vertices with a frame point within ``explained_distance`` (1 for a full
       view, lower where the cameras do not see the body);
     * ``stretched_edge_fraction``: edges stretched or shrunk more than 2× against the rest template;
@@ -264,8 +287,7 @@ def fit_figures(basis: TemplateBasis, frame: PreparedFrame, state: WarmState, ve
       than 90° — a fold or a mirrored part.
     """
     d_ok = params.explained_distance * basis.sqrt_area
-    dist, _ = scipy.spatial.cKDTree(vertices).query(frame.sample_points, distance_upper_bound=4 * d_ok)
-    dist = np.minimum(dist, 4 * d_ok)
+    dist = point_to_template(basis, vertices, frame.sample_points, 4 * d_ok)
     rest_n = face_normals(basis.vertices, basis.faces)
     body_n = face_normals(basis.body(state), basis.faces)
     return {
