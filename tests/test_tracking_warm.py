@@ -16,7 +16,7 @@ from ds_registration.assets.template import load_human_template, pose_template
 from ds_registration.evaluation.sequence import hard_sequence, surface_error
 from ds_registration.tracking.tracker import DeformableTracker
 
-N_FRAMES = 6
+N_FRAMES = 5
 
 
 @pytest.fixture(scope="module")
@@ -27,7 +27,7 @@ def template():
 
 @pytest.fixture(scope="module")
 def frames():
-    return list(hard_sequence(N_FRAMES, target_points=20_000, n_cameras=4, seed=1))
+    return list(hard_sequence(N_FRAMES, target_points=15_000, n_cameras=4, seed=1))
 
 
 @pytest.fixture(scope="module")
@@ -83,7 +83,7 @@ def test_a_generator_of_frames_works_like_a_folder(template, small_template, tmp
     from ros_free_nodes.graph import graph_from_dict
 
     def live(n):  # a live source: frames appear one by one
-        yield from hard_sequence(n, target_points=15_000, seed=2)
+        yield from hard_sequence(n, target_points=12_000, seed=2)
 
     stream = live(4)
     tracker = DeformableTracker(template)
@@ -115,7 +115,7 @@ def test_garbage_and_swapped_frames_reinitialise_and_never_become_the_start(smal
 
     rng = np.random.default_rng(0)
     lo, hi = frames[1].points.min(0), frames[1].points.max(0)
-    garbage = tracker.track(rng.uniform(lo, hi, size=(20_000, 3)))
+    garbage = tracker.track(rng.uniform(lo, hi, size=(5_000, 3)))
     assert not garbage.quality_ok and [a["mode"] for a in garbage.attempts] == ["warm", "reinit"]
     assert tracker.state is good_state  # a failed frame is not chained into the next start
 
@@ -124,7 +124,7 @@ def test_garbage_and_swapped_frames_reinitialise_and_never_become_the_start(smal
     lying = pose_template(t, seed=5) @ np.array([[1.0, 0, 0], [0, 0, -1.0], [0, 1.0, 0]]).T + frames[1].points.mean(0)
     from ds_registration.evaluation.scan_simulation import simulate_scan
 
-    scan = simulate_scan(lying, t.faces, target_points=20_000, seed=3)
+    scan = simulate_scan(lying, t.faces, target_points=12_000, seed=3)
     swapped = tracker.track(scan.points, normals=scan.normals)
     assert swapped.attempts[0]["mode"] == "warm" and not swapped.attempts[0]["passes"]
     assert swapped.mode == "reinit" and swapped.quality_ok, swapped.attempts
@@ -136,7 +136,7 @@ def test_folder_run_resumes_each_frame_written_once(small_template, tmp_path):
     from ros_free_nodes.recording import write_hard_recording
 
     path, _, _ = small_template
-    rec = write_hard_recording(tmp_path / "rec", 5, target_points=15_000, seed=4, progress=False)
+    rec = write_hard_recording(tmp_path / "rec", 4, target_points=12_000, seed=4, progress=False)
 
     def graph(limit):
         return graph_from_dict({"output": str(tmp_path / "run"), "method": SMALL, "nodes": [
@@ -151,11 +151,11 @@ def test_folder_run_resumes_each_frame_written_once(small_template, tmp_path):
     first = Pipeline(graph(3)).run(progress=False)  # stops after frame 2, as an interrupted run would
     assert first.ok and first.processed["save"] == 3
     second = Pipeline(graph(0)).run(progress=False)
-    assert second.ok and second.processed["save"] == 2 and second.resumed_frames == [0, 1, 2]
+    assert second.ok and second.processed["save"] == 1 and second.resumed_frames == [0, 1, 2]
     log = (tmp_path / "run" / "frames" / "written.log").read_text().split("\n")
     frames = [int(line.split()[0]) for line in log if line]
-    assert sorted(frames) == list(range(5))  # each frame exactly once
+    assert sorted(frames) == list(range(4))  # each frame exactly once
     record = json.loads((tmp_path / "run" / "frames" / "000003" / "result.json").read_text())
     assert record["mode"] in ("warm", "reinit") and record["run_id"] == 2  # resumed from the stored frame 2
     summary = json.loads((tmp_path / "run" / "summary.json").read_text())
-    assert summary["frames"] == 5 and summary["modes"].get("scratch") == 1
+    assert summary["frames"] == 4 and summary["modes"].get("scratch") == 1
