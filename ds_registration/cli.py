@@ -243,7 +243,7 @@ def _cmd_batch(args) -> int:
 
     executor = _executor(args)
     where = f"the Dask scheduler at {args.scheduler}" if args.scheduler else \
-        f"a local Dask cluster ({executor.workers} workers, {executor.threads_per_worker} compute threads each)"
+        f"a local Dask cluster ({executor.workers} workers, {executor.threads_per_worker} compute thread{'s' if executor.threads_per_worker > 1 else ''} each)"
     _stage(f"registering template {args.template} onto the scans of {' '.join(args.scans)} on {where}")
     summary = run_batch(args.scans, args.template, args.output, config=args.config, weights=args.weights, executor=executor,
                         progress=not args.quiet, command=_batch_command(args, executor))

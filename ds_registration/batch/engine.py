@@ -155,9 +155,10 @@ def run_batch(
     """Register ``template`` onto every scan of ``scans`` (see :func:`~ds_registration.batch.jobs.find_scans`);
     returns the summary also written to ``OUT/summary.json``.
 
-    Outputs do not depend on how the batch ran (workers, scheduler, order): every task uses the same
-    prepared template, config and seed; they do depend on ``threads_per_worker`` at rounding level (torch's
-    reductions split work by thread), so compare runs with the same setting.
+    The batch adds no variation (workers, scheduler, order): every task uses the same prepared template,
+    config and seed. Outputs depend on ``threads_per_worker`` at rounding level (torch's reductions split work
+    by thread), and on the run-to-run variation of Open3D's rigid pre-alignment that ``register`` has too
+    (docs/batch.md).
     """
     from tqdm.auto import tqdm
 
@@ -165,8 +166,6 @@ def run_batch(
     jobs = find_scans(scans)
     jobs = [ScanJob(j.stem, str(Path(j.path).resolve())) for j in jobs]  # workers may run elsewhere
     out = Path(out).resolve()
-    out.mkdir(parents=True, exist_ok=True)
-    _clean_staging(out)
     todo = [j for j in jobs if not is_finished(out, j.stem)]
     records = {j.stem: finished_record(j, out, resumed=True) for j in jobs if j not in todo}
     summary = {"format": SUMMARY_FORMAT, "command": command, "template": str(template), "out": str(out),
@@ -181,13 +180,15 @@ def run_batch(
 
     logger.info("%d scans, %d already done, %d to register", len(jobs), len(records), len(todo))
     if todo:
-        prepared = prepare_template(template, config, weights)
-        summary.update(weights=prepared.weights, template_seconds=round(prepared.seconds, 3))
-        logger.info("template prepared in %.1f s", prepared.seconds)
-        save()
-        with dask_client(executor) as client:
+        with dask_client(executor) as client:  # first: an unreachable scheduler fails before any work
             from distributed import as_completed
 
+            prepared = prepare_template(template, config, weights)
+            summary.update(weights=prepared.weights, template_seconds=round(prepared.seconds, 3))
+            logger.info("template prepared in %.1f s", prepared.seconds)
+            out.mkdir(parents=True, exist_ok=True)
+            _clean_staging(out)
+            save()
             shared = client.scatter(prepared, broadcast=True, hash=False)  # once per worker, not once per task
             futures = {client.submit(register_job, job, shared, str(out), executor.threads_per_worker,
                                      key=f"register-{job.stem}-{os.urandom(4).hex()}", pure=False): job for job in todo}
