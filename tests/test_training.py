@@ -1,6 +1,7 @@
 """Unsupervised training: the loss is differentiable, and a killed run resumes exactly."""
 
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -345,3 +346,51 @@ def test_anisotropic_copy_is_a_valid_mesh_of_the_same_surface():
     # and the orientation is kept: the signed volume is unchanged
     vol = lambda vv, ff: np.einsum("ij,ij->i", vv[ff[:, 0]], np.cross(vv[ff[:, 1]], vv[ff[:, 2]])).sum() / 6
     np.testing.assert_allclose(vol(v2, f2), vol(v, f), rtol=1e-10)
+
+
+def test_evaluate_folder_dataset_reports_every_checkpoint_of_a_run(shape_folder, tmp_path):
+    """``evaluate --dataset folder`` on any folder with .vts ground truth, over the checkpoints of a training run
+    (the stand-in xyz_nn map keeps it fast; registering with weights is covered by the validation test above)."""
+    from ds_registration.cli import main
+    from ds_registration.learning import train_folder
+
+    run = train_folder(shape_folder, tmp_path / "run", _folder_settings(steps=1, snapshot_every=1, augment_anisotropic=0.0),
+                       FOLDER_CONFIG, progress=False)
+    pairs = tmp_path / "pairs.txt"
+    pairs.write_text("a b within\nc a across\n")
+    cfg = tmp_path / "method.yaml"
+    import yaml
+
+    cfg.write_text(yaml.safe_dump({k: v for k, v in FOLDER_CONFIG.items() if k != "cache"}))
+    out = tmp_path / "eval"
+    assert main(["-q", "evaluate", "--dataset", "folder", "--data-root", str(shape_folder), "--pairs", str(pairs),
+                 "--weights", str(run.out_dir), "--config", str(cfg), "--out", str(out), "--method", "xyz_nn"]) == 0
+    rows = json.loads((out / "checkpoints.json").read_text())
+    assert [Path(r["weights"]).name for r in rows] == ["weights_step_000001.pt", "weights.pt"]
+    for r in rows:
+        assert r["pairs_done"] == 2 and set(r["mean_error_x100_by_kind"]) == {"within", "across"}
+        assert np.isfinite(r["mean_error_x100"])
+    record = json.loads((out / "weights" / "results.json").read_text())["pairs"]
+    assert sorted(tuple(p["names"]) for p in record.values()) == [("a", "b"), ("c", "a")]
+
+
+def test_evaluate_folder_errors_name_the_problem(shape_folder, tmp_path, capsys):
+    from ds_registration.cli import main
+
+    bad = tmp_path / "bad.txt"
+    bad.write_text("a zebra\n")
+    assert main(["-q", "evaluate", "--dataset", "folder", "--data-root", str(shape_folder), "--pairs", str(bad),
+                 "--method", "xyz_nn", "--out", str(tmp_path / "e")]) == 2
+    assert "no shape 'zebra'" in capsys.readouterr().err
+    assert main(["-q", "evaluate", "--dataset", "folder", "--method", "xyz_nn", "--out", str(tmp_path / "e")]) == 2
+    assert "--data-root" in capsys.readouterr().err
+
+
+def test_shipped_weights_by_name():
+    from ds_registration.matching.weights import WeightsError, load_weights, resolve_weights, shipped_weights
+
+    assert shipped_weights() == shipped_weights("human") == resolve_weights("auto") == resolve_weights("shipped")
+    assert shipped_weights("animals").name == "animals.pt" and resolve_weights("animals") == shipped_weights("animals")
+    assert load_weights(shipped_weights("animals"), expected={"in_channels": 352, "out_channels": 120}).out_channels == 120
+    with pytest.raises(WeightsError, match="no shipped weights called 'zebras'; shipped: human, animals"):
+        shipped_weights("zebras")
