@@ -161,8 +161,8 @@ def _wait(condition, timeout: float, what: str):
 
 @pytest.mark.slow
 def test_scheduler_and_two_worker_processes_survive_a_killed_worker(local_run, case, tmp_path):
-    """`dask scheduler` + 2 `dask worker` processes on 127.0.0.1; the worker that just took a scan is killed
-    mid-batch: its scan is retried on the other, every scan is written exactly once, the outputs equal the
+    """`dask scheduler` + 2 `dask worker` processes on 127.0.0.1; mid-batch, a worker holding an unwritten scan
+    is killed: its scan is retried on the other, every scan is written exactly once, the outputs equal the
     local cluster's."""
     from distributed import Client
 
@@ -189,19 +189,25 @@ def test_scheduler_and_two_worker_processes_survive_a_killed_worker(local_run, c
             client.wait_for_workers(2, timeout=90)
             pids = client.run(os.getpid)
             batch = start("batch", "ds_registration.cli", *_batch_argv(case, out, "--scheduler", address))
-            # The worker that finishes first takes the next scan at once: kill it while that scan runs.
-            first = _wait(lambda: next((r for r in _summary(out)["scans"].values() if r.get("worker")), None)
-                          if (out / "summary.json").is_file() else None, 240, "the first scan")
-            victim = first["worker"]
-            running = _wait(lambda: client.processing().get(victim), 60, "the victim's next scan")
+            # Mid-batch (one scan done), kill a worker that holds a scan not yet written.
+            _wait(lambda: (out / "summary.json").is_file() and any(r.get("worker") for r in _summary(out)["scans"].values()),
+                  400, "the first scan")
+
+            def holder():
+                for worker, keys in client.processing().items():
+                    held = [stem for stem in SCANS for key in keys if f"register-{stem}-" in str(key) and not (out / stem).exists()]
+                    if held:
+                        return worker, held
+
+            victim, lost = _wait(holder, 120, "a worker holding an unwritten scan")
             os.kill(pids[victim], signal.SIGKILL)
-            code = batch.wait(timeout=300)
+            code = batch.wait(timeout=600)
         summary = _summary(out)
         assert code == batch_exit_status(summary) and summary["counts"]["failed"] == 0, (logs / "batch.log").read_text()
         assert summary["executor"]["scheduler"] == address
         assert {p.name for p in out.iterdir()} == {*SCANS, "summary.json"}  # staging cleaned
-        retried = next(stem for stem in SCANS if f"register-{stem}-" in str(running[0]))
-        assert summary["scans"][retried]["worker"] != victim  # lost with the worker, done by the other
+        for stem in lost:
+            assert summary["scans"][stem]["worker"] != victim  # lost with the worker, done by the other
         for stem in SCANS:
             record = summary["scans"][stem]
             assert {p.name for p in (out / stem).iterdir()} == REGISTER_FILES
