@@ -86,6 +86,7 @@ class WarmFitParams:
     prior_weight: float = 0.0  # nu: pull of the predicted coefficients
     truncate: bool = False  # coarse levels start from the prediction low-passed to k (else keep its details)
     explained_distance: float = 0.015  # a point within this of the template is explained by it
+    workers: int = 2  # threads of each k-d tree query (the queries are the bulk of an iteration)
     seed: int = 0
 
 
@@ -170,12 +171,12 @@ def _targets(basis: TemplateBasis, frame: PreparedFrame, x: np.ndarray, nx: np.n
              params: WarmFitParams, backward: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
     """Per vertex: the weighted mean of its forward and backward partners (targets) and their total weight."""
     q, nq, beta = frame.sample_points, frame.sample_normals, frame.beta
-    _, j = frame.product_tree.query(np.hstack([x, beta * nx]))
+    _, j = frame.product_tree.query(np.hstack([x, beta * nx]), workers=params.workers)
     d = np.linalg.norm(q[j] - x, axis=1)
     cos = np.einsum("ij,ij->i", nx, nq[j])
     wf = _tukey(d, cutoff) * (cos > params.min_normal_cos)
     qb, nb = q[backward], nq[backward]
-    _, i = scipy.spatial.cKDTree(np.hstack([x, beta * nx])).query(np.hstack([qb, beta * nb]))
+    _, i = scipy.spatial.cKDTree(np.hstack([x, beta * nx])).query(np.hstack([qb, beta * nb]), workers=params.workers)
     db = np.linalg.norm(qb - x[i], axis=1)
     cosb = np.einsum("ij,ij->i", nb, nx[i])
     wb = _tukey(db, cutoff) * (cosb > params.min_normal_cos)
@@ -248,7 +249,7 @@ def _warm_fit(basis: TemplateBasis, frame: PreparedFrame, start: WarmState, para
     vertices = basis.deform(state)
     timings["fit"] = time.perf_counter() - t
     t = time.perf_counter()
-    residuals, nearest = frame.tree.query(vertices)
+    residuals, nearest = frame.tree.query(vertices, workers=params.workers)
     figures = fit_figures(basis, frame, state, vertices, residuals, params)
     figures["normal_agreement"] = agreement
     figures["seen_vertex_fraction"] = float(np.mean(weight > 0))
