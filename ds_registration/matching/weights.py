@@ -111,8 +111,9 @@ def resolve_weights(value: "str | os.PathLike | None", base: "str | os.PathLike 
     untrained features, anything else a file (relative to ``base`` if given).
     A missing file is a :class:`WeightsError`.
 
-    ``auto`` is the best measured choice (docs/benchmarks.md): the shipped weights, trained on human bodies,
-    beat the untrained features on humans (FAUST_r 1.70 vs 2.93) and, measured on SMAL animals, on those too.
+    ``auto`` is the best measured choice on humans (docs/benchmarks.md): the shipped weights, trained on human bodies,
+    beat the untrained features there (FAUST_r 1.70 vs 2.93). On SMAL_r animals, 12 validation pairs (issue 13), the
+    untrained features did best (18.3 mean ×100, animal weights 20.4, human weights 30.6; MODEL_CARD_animals.md).
     """
     if value is None or str(value).strip().lower() in ("", "none"):
         return None
