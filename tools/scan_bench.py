@@ -52,7 +52,9 @@ def main() -> None:
         truth = posed[ds.gt(subject)]
         error = 100 * np.linalg.norm(matched - truth, axis=1).mean() / np.sqrt(dsr.Shape(posed, fs).area)
         row = {"subject": subject, "template": template, "error_x100": round(float(error), 2), "seconds": round(seconds, 1),
-               "ok": bool(result.quality["ok"]), "reasons": result.quality["warnings"]}
+               "ok": bool(result.quality["ok"]), "reasons": result.quality["warnings"],
+               "figures": {k: round(v, 4) for k, v in result.quality.items() if isinstance(v, float)},
+               "global_start": result.quality.get("global_start")}
         rows.append(row)
         print(json.dumps(row), flush=True)
     errors = np.array([r["error_x100"] for r in rows])

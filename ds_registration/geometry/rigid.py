@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["weighted_kabsch", "check_rigid_transform"]
+__all__ = ["weighted_kabsch", "check_rigid_transform", "rotation_angle_deg"]
 
 
 def weighted_kabsch(source: np.ndarray, target: np.ndarray, weights: np.ndarray, allow_reflection: bool = False) -> tuple[np.ndarray, np.ndarray]:
@@ -32,3 +32,8 @@ def check_rigid_transform(pose, what: str = "init", error: type[Exception] = Val
     if not np.allclose(r.T @ r, np.eye(3), atol=1e-5) or np.linalg.det(r) < 0 or not np.allclose(m[3], [0, 0, 0, 1]):
         raise error(f"{what} must be a rigid transform (a rotation without scaling or reflection, last row 0 0 0 1)")
     return m
+
+
+def rotation_angle_deg(rotation: np.ndarray) -> float:
+    """The angle of a rotation matrix, in degrees (0 for the identity, 180 for a half turn)."""
+    return float(np.degrees(np.arccos(np.clip((np.trace(rotation) - 1.0) / 2.0, -1.0, 1.0))))

@@ -29,7 +29,7 @@ import numpy as np
 import torch
 
 from ds_registration.config import Config
-from ds_registration.geometry.rigid import weighted_kabsch
+from ds_registration.geometry.rigid import rotation_angle_deg, weighted_kabsch
 from ds_registration.display import CompactRepr
 from ds_registration.matching.quality import map_chirality
 from ds_registration.matching.shells import SpectralShape, ot_shells, smooth_source, smooth_target, vertex_normals_torch
@@ -111,18 +111,21 @@ class GlobalChoice(CompactRepr):
     start: Start
     candidates: list
 
-    def finalists(self, count: int, same_basin: float = 0.5) -> list[Start]:
-        """Up to ``count`` evaluated candidates, best first, each different: a candidate whose hard map on the
-        subsample agrees with an earlier finalist's on more than ``same_basin`` of the points is skipped, unless
-        one of the two uses the coarse geometry and the other not (measured: from the same subsample basin the
-        whole pipeline can still end apart, e.g. FAUST_r 082→097: 24.8 from the intrinsic start, 3.0 from the
-        feature-guided pose)."""
+    def finalists(self, count: int, same_basin: float = 0.5, same_pose_deg: float = 30.0) -> list[Start]:
+        """Up to ``count`` evaluated candidates, best first, each different: a candidate is skipped when an
+        earlier finalist has the same kind (both use the coarse geometry, or neither), a pose within
+        ``same_pose_deg`` and a hard map on the subsample that agrees on more than ``same_basin`` of the points.
+        Measured: the subsample maps are the descriptors' more than the pose's, and agreeing starts can still
+        end apart — FAUST_r 082→097: 24.8 from the intrinsic start, 3.0 from the feature-guided pose; a scan
+        of FAUST_r 081 onto 098: 18.0 from the scanner's RANSAC pose, 1.9 from the feature-guided pose 75° away,
+        whose subsample maps agreed on 71 % of the points."""
         ranked = sorted((c for c in self.candidates if c.sample_map is not None),
                         key=lambda c: (c is not self.start, c.feature_cost))
         chosen: list[Start] = []
 
         def same(c: Start, f: Start) -> bool:
-            return (c.xyz_weight > 0) == (f.xyz_weight > 0) and np.mean(c.sample_map == f.sample_map) > same_basin
+            return ((c.xyz_weight > 0) == (f.xyz_weight > 0) and rotation_angle_deg(c.rotation.T @ f.rotation) < same_pose_deg
+                    and np.mean(c.sample_map == f.sample_map) > same_basin)
 
         for c in ranked:
             if not any(same(c, f) for f in chosen):
