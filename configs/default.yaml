@@ -35,7 +35,7 @@ matching:
   selection_points: 1500     # subsample on which the candidates' OT-shells energies are compared
   rigid_alignment: search    # "search": candidate poses (any relative pose; see matching/global_stage.py), "features": one feature-guided pose, "none": poses aligned
   prune_margin: 0.25         # global search: candidates whose initial feature cost exceeds the best by this (relative) are dropped
-  finalists: 3               # global search: the best starts of different basins run to the end; the features decide
+  finalists: 4               # global search: the best starts of different basins run to the end; the features decide
   runoff_points: 2500        # the finalists' initial plan and OT level run on this many farthest points (refinement: all)
   runoff_k: 60               # the finalists race through the refinement up to this k; only the winner goes on to refinement.k_max
   sigma: 0.1                 # log K = -D / (2 sigma^2), D normalised by its mean (reference)

@@ -99,7 +99,7 @@ class MatchingConfig:
     selection_points: int = 1500  # subsample on which the candidates' OT-shells energies are compared
     rigid_alignment: str = "search"  # "search" (candidate poses, any relative pose), "features" (one feature-guided pose) or "none" (poses aligned)
     prune_margin: float = 0.25  # global search: candidates whose initial feature cost exceeds the best by this (relative) are dropped
-    finalists: int = 3  # global search: the best starts of different basins run to the end; the features decide
+    finalists: int = 4  # global search: the best starts of different basins run to the end; the features decide
     runoff_points: int = 2500  # the finalists' initial plan and OT level run on this many farthest points (refinement: all)
     runoff_k: int = 60  # the finalists race through the refinement up to this k; only the winner goes on to refinement.k_max
     sigma: float = 0.1  # reference: log K = -D / (2 sigma^2) with D normalised by its mean
