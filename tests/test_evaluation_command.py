@@ -13,7 +13,9 @@ from test_datasets import _fake_faust
 
 
 def test_evaluation_datasets_pair_lists_without_data(tmp_path):
-    for name in EVALUATION_DATASETS:
+    with pytest.raises(FileNotFoundError, match="missing: no such folder"):
+        evaluation_dataset("folder", tmp_path / "missing").test_pairs()  # a folder's pairs are its files'
+    for name in (n for n in EVALUATION_DATASETS if n != "folder"):
         ds = evaluation_dataset(name, tmp_path / "missing")  # lazy: no data read yet
         assert ds.name == name and ds.anisotropic == ("_anisotropic" in name) and ds.rotated == name.endswith("_rotated")
         pairs = ds.test_pairs()
