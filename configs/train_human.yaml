@@ -1,8 +1,10 @@
 # Retraining the human features for robustness (issue 10): FAUST_r train + SCAPE train (research-only, never shipped),
 # random rotations and anisotropic re-sampling as augmentation, no labels. Resumable:
 #   python tools/human_training_folder.py          # links the shapes into runs/human_shapes (git-ignored)
-#   cp -r training/human_faust_scape runs/human     # continue from the checkpoint kept in the repository
 #   OMP_NUM_THREADS=2 ds-registration train --config configs/train_human.yaml -o runs/human
+# Before a session ends, copy runs/human/checkpoint.pt and metrics.jsonl to training/human_faust_scape/ (a few MB,
+# committed) and copy them back into runs/human/ to continue. Not run yet: preparing the 131 shapes and their
+# anisotropic copies took ~9 s a shape on this CPU (session 4 stopped it for the batch benchmark).
 train:
   steps: 3000              # optimiser steps (the shipped faust_r.pt: 450)
   pairs_per_step: 8        # gradients summed over this many pairs (reference: 53)
