@@ -8,7 +8,7 @@ Public API::
     scan_result = dsr.register_scan_to_template(points, template_mesh)
 
 Layers, each importing only from those before it: ``config`` and ``assets`` → ``geometry`` →
-``matching`` → ``scan`` → ``tracking`` → ``learning`` → ``evaluation`` → ``cli`` / ``demo``.
+``matching`` → ``scan`` → ``tracking`` → ``learning`` → ``evaluation`` → ``batch`` → ``cli`` / ``demo``.
 """
 
 import logging
