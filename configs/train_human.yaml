@@ -14,7 +14,7 @@ train:
   seed: 0
   init: lowpass            # start as the untrained matcher (principal directions of low-passed SHOT)
   augment_rotation_deg: 180.0  # each shape of a pair turned by its own uniformly random rotation
-  augment_anisotropic: 0.3     # probability that a shape of a pair is its anisotropically re-sampled copy
+  augment_anisotropic: 0.0     # anisotropic copies: 0.3 is the plan, off for the first run (their preparation doubles its start-up)
   validate_every: 0
   snapshot_every: 100      # snapshots/weights_step_N.pt for `evaluate --weights runs/human`
 data:
