@@ -2,8 +2,7 @@
 # random rotations and anisotropic re-sampling as augmentation, no labels. Resumable:
 #   python tools/human_training_folder.py          # links the shapes into runs/human_shapes (git-ignored)
 #   OMP_NUM_THREADS=2 ds-registration train --config configs/train_human.yaml -o runs/human
-# Before a session ends, copy runs/human/checkpoint.pt and metrics.jsonl to training/human_faust_scape/ (a few MB,
-# committed) and copy them back into runs/human/ to continue. Not run yet: preparing the 131 shapes and their
+# The checkpoint stays in runs/human/ (git-ignored): weights derived from research-only data are not committed. Not run yet: preparing the 131 shapes and their
 # anisotropic copies took ~9 s a shape on this CPU (session 4 stopped it for the batch benchmark).
 train:
   steps: 3000              # optimiser steps (the shipped faust_r.pt: 450)
