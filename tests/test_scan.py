@@ -151,3 +151,35 @@ def test_rigid_prealign_known_pose(clouds):
         rigid_prealign(source, moved, known_pose=2 * np.eye(4))
     with pytest.raises(ScanError, match="method"):
         rigid_prealign(source, moved, method="icp-only")
+
+
+def test_rigid_prealign_is_reproducible_bit_for_bit(clouds):
+    """Same inputs and seed: the same pose to the last bit (Open3D's threaded RANSAC and ICP were not)."""
+    from threadpoolctl import threadpool_limits
+
+    source, target = clouds
+    moved = target @ random_rotation(7).T + np.array([0.2, -0.1, 0.3])
+    first, info = rigid_prealign(source, moved, seed=3)
+    with threadpool_limits(limits=1):
+        again, _ = rigid_prealign(source, moved, seed=3)
+    assert np.array_equal(first, again)
+    assert info["global_fitness"] > 0.5
+
+
+def test_point_to_plane_icp_recovers_a_small_motion(clouds):
+    from ds_registration.scan.prealign import point_to_plane_icp
+    from ds_registration.scan.meshing import open3d_cloud
+    import open3d as o3d
+
+    _, target = clouds
+    pcd = open3d_cloud(target)
+    pcd.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=0.1, max_nn=30))
+    pose = np.eye(4)
+    angle = np.deg2rad(6.0)
+    pose[:3, :3] = [[np.cos(angle), -np.sin(angle), 0], [np.sin(angle), np.cos(angle), 0], [0, 0, 1]]
+    pose[:3, 3] = [0.02, -0.01, 0.015]
+    source = (target - pose[:3, 3]) @ pose[:3, :3]  # moved by pose it lands on target
+    found, fitness, rmse = point_to_plane_icp(source, target, np.asarray(pcd.normals), np.eye(4), 0.1)
+    assert rotation_error_deg(found[:3, :3], pose[:3, :3]) < 0.2
+    assert np.linalg.norm(found[:3, 3] - pose[:3, 3]) < 1e-3
+    assert fitness > 0.99 and rmse < 1e-3

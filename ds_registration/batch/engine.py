@@ -30,7 +30,7 @@ from pathlib import Path
 from typing import Any, Callable, Iterable, Iterator
 
 from ds_registration.batch.jobs import ScanJob, find_scans, is_finished
-from ds_registration.batch.task import STAGING, finished_record, prepare_template, register_job, set_threads
+from ds_registration.batch.task import STAGING, finished_record, prepare_template, register_job, set_threads, warm_up
 
 logger = logging.getLogger(__name__)
 
@@ -93,8 +93,6 @@ def dask_client(settings: ExecutorSettings) -> Iterator[Any]:
 
 def _with_threads(fn: Callable, args: tuple, threads: int):
     """Run ``fn(*args)`` with ``threads`` compute threads, in this process and in subprocesses it starts."""
-    for name in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS"):
-        os.environ[name] = str(threads)
     set_threads(threads)
     return fn(*args)
 
@@ -183,6 +181,9 @@ def run_batch(
         with dask_client(executor) as client:  # first: an unreachable scheduler fails before any work
             from distributed import as_completed
 
+            # Workers import the libraries while the template is prepared (the futures are kept so that they run).
+            warming = [client.submit(warm_up, executor.threads_per_worker, workers=[w], pure=False, key=f"warm-up-{w}")
+                       for w in client.scheduler_info().get("workers", {})]
             prepared = prepare_template(template, config, weights)
             summary.update(weights=prepared.weights, template_seconds=round(prepared.seconds, 3))
             logger.info("template prepared in %.1f s", prepared.seconds)
@@ -207,6 +208,7 @@ def run_batch(
                 bar.update(1)
                 bar.set_postfix({k: v for k, v in _counts(records).items() if v}, refresh=False)
             bar.close()
+            del warming
     _clean_staging(out)
     save(done=True)
     return summary

@@ -39,7 +39,7 @@ from ds_registration.batch.jobs import ScanJob, is_finished, read_scan
 
 logger = logging.getLogger(__name__)
 
-__all__ = ["BatchTemplate", "prepare_template", "register_job", "STAGING", "quality_summary", "finished_record", "set_threads"]
+__all__ = ["BatchTemplate", "prepare_template", "register_job", "STAGING", "quality_summary", "finished_record", "set_threads", "warm_up"]
 
 #: Hidden folder inside OUT where scans are written before they are renamed into place.
 STAGING = ".batch-staging"
@@ -108,14 +108,34 @@ def finished_record(job: ScanJob, out: Path, **extra) -> dict:
             "write_id": summary.get("batch", {}).get("write_id"), **extra}
 
 
+# Environment variables read by thread pools when their library loads: those loaded later in the task
+# (fast_simplification bundles its own OpenMP, imported lazily by the remesher) start with the same limit.
+THREAD_VARIABLES = ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS")
+
+
 def set_threads(threads: int) -> None:
-    """Compute threads of this task: torch's intra-op pool and the BLAS/OpenMP pools (process-wide)."""
+    """Compute threads of this task: torch's intra-op pool and the BLAS/OpenMP pools (process-wide), those
+    already loaded and those loaded later."""
     import torch
     from threadpoolctl import threadpool_limits
 
+    for name in THREAD_VARIABLES:
+        os.environ[name] = str(threads)
     if torch.get_num_threads() != threads:
         torch.set_num_threads(threads)
     threadpool_limits(limits=threads)
+
+
+def warm_up(threads: int) -> None:
+    """Import the registration's libraries in a worker, with its thread limit, before the first scan arrives
+    (run while the client prepares the template)."""
+    set_threads(threads)
+    import ds_registration.scan.pipeline  # noqa: F401  (torch, open3d, scipy)
+
+    try:
+        import fast_simplification  # noqa: F401  (the remesher's, with its own OpenMP)
+    except ImportError:
+        pass
 
 
 def _write_once(out: Path, job: ScanJob, result, points: np.ndarray, template: BatchTemplate, extra: dict, write_id: str) -> bool:
