@@ -67,6 +67,7 @@ class ExecutorSettings:
 @contextlib.contextmanager
 def dask_client(settings: ExecutorSettings) -> Iterator[Any]:
     """A :class:`distributed.Client` on a local cluster, or connected to ``settings.scheduler``; closed after."""
+    import dask
     from distributed import Client, LocalCluster
 
     if settings.scheduler:
@@ -84,7 +85,9 @@ def dask_client(settings: ExecutorSettings) -> Iterator[Any]:
         return
     dashboard = ":8787" if importlib.util.find_spec("bokeh") else None  # the dashboard needs bokeh
     # One Dask thread per worker: a worker registers one scan at a time, with threads_per_worker compute threads.
-    with LocalCluster(n_workers=settings.workers, threads_per_worker=1, processes=True, memory_limit=settings.memory_limit,
+    # Dask's statistical profiler samples every worker thread's stack every 10 ms: measured, it is most of the
+    # CPU a 1 x 1 batch spends beyond the registrations themselves; the batch does not read its profiles.
+    with dask.config.set({"distributed.worker.profile.enabled": False}), LocalCluster(n_workers=settings.workers, threads_per_worker=1, processes=True, memory_limit=settings.memory_limit,
                       dashboard_address=dashboard, silence_logs=logging.WARNING) as cluster, Client(cluster) as client:
         if dashboard:
             logger.info("Dask dashboard: %s", client.dashboard_link)
