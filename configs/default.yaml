@@ -64,6 +64,8 @@ quality:                     # the verdict on every result (matching/quality.py)
   max_cycle_error: 0.1       # above this mean source -> target -> source distance / sqrt(area): inconsistent maps
   max_feature_cost: 1.0      # above: weak agreement with the descriptors (off; 0.2 suits humans with the shipped weights, docs/global_matching.md)
   min_global_margin: 0.0     # below this relative feature-cost margin of the run-off's winner over the runner-up: ambiguous pose
+  min_partial_margin: 0.08   # partial scans: the chosen rigid start's scan fitness must beat the runner-up's by this fraction
+  min_explained_fraction: 0.7  # partial scans: fraction of the scan's points the deformed template must explain
 
 remesh:
   target_vertices: 5000      # the unified resolution scans and templates meet at
@@ -75,6 +77,7 @@ scan:
   density_quantile: 0.02     # lowest-density Poisson vertices trimmed (open parts of the scan)
   prealign: ransac           # template-to-scan rigid step: "ransac" (FPFH), "fgr", or "none" (poses known)
   min_overlap: 0.5           # fraction of the aligned template that must lie near the scan
+  partial: auto              # auto: a scan seen from one side (scan mesh vector area / area > 0.25) takes the partial path; always, never
 
 adaptation:
   steps: 0                   # test-time adaptation: Adam steps of the unsupervised loss on the pair itself (0 = off; needs weights)
@@ -88,7 +91,7 @@ tracking:
   max_residual: 0.02         # re-initialise above this median residual / sqrt(scan area)
   max_cycle_error: 0.05      # re-initialise above this mean template->scan->template error / sqrt(template area)
   max_stretched_edges: 0.03  # re-initialise above this fraction of template edges stretched > 2x (a torn, mismatched limb)
-  # point-cloud frames: the warm path (tracking/warm_fit.py, docs/tracking.md), the template deformed in its own basis
+  # point-cloud frames: the warm path (matching/basis_icp.py, docs/tracking.md), the template deformed in its own basis
   k_max: 500                 # finest spectral resolution of the warm fit (template eigenvectors)
   velocity_gain: 1.0         # constant-velocity prediction of the next state, damped (0: start from the last state)
   normals: auto              # "auto": the cloud's own normals when it has them, else Open3D's; "estimate": always Open3D's

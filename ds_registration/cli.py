@@ -75,16 +75,23 @@ def _cmd_register(args) -> int:
     from ds_registration.scan.pipeline import register_scan_to_template
     from ds_registration.matching.weights import resolve_weights
 
+    from ds_registration.config import load_config
+
     scan, normals = _read_scan(args.scan)
     template = read_mesh(args.template)
+    config = load_config(args.config)
+    if args.partial != "auto":
+        config = config.replace(scan={"partial": args.partial})
+    cameras = None if args.camera is None else np.asarray(args.camera, dtype=np.float64).reshape(-1, 3)
     with OutputFolder(args.output, overwrite=args.overwrite) as out:
         _stage(f"registering template {args.template} onto scan {args.scan}")
-        result = register_scan_to_template(scan, template, normals=normals, config=args.config, weights=resolve_weights(args.weights), progress=_stage)
+        result = register_scan_to_template(scan, template, normals=normals, camera_locations=cameras, config=config,
+                                           weights=resolve_weights(args.weights), progress=_stage)
         for stage, seconds in result.timings.items():
             if "." not in stage:
                 _stage(f"  {stage:<16s} {seconds:7.2f} s")
         points = scan[0] if isinstance(scan, tuple) else scan
-        write_scan_registration(out, result, np.asarray(points), np.asarray(template[0]), config=args.config,
+        write_scan_registration(out, result, np.asarray(points), np.asarray(template[0]), config=config,
                                 extra={"scan": str(args.scan), "template": str(args.template)})
     flags = "ok" if result.quality["ok"] else "; ".join(result.quality["warnings"])
     _stage(f"fitness {result.quality['fitness']:.3f}, median residual {result.quality['residual_median']:.4g} ({flags}); wrote {args.output}")
@@ -317,6 +324,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--config")
     p.add_argument("--weights", default="auto", help="feature weights: a file, 'auto'/'shipped' (the package's trained human weights; default), 'animals' (trained on SMAL_r animals) or 'none' (untrained features)")
     p.add_argument("--overwrite", action="store_true")
+    p.add_argument("--partial", choices=["auto", "always", "never"], default="auto",
+                   help="partial scans (one or two views): 'auto' detects them (default), 'always' forces the partial path")
+    p.add_argument("--camera", type=float, nargs=3, action="append", metavar=("X", "Y", "Z"),
+                   help="a sensor position (repeatable): orients estimated normals, e.g. --camera 0 0 0 for a depth camera's own frame")
     p.set_defaults(func=_cmd_register)
 
     p = sub.add_parser("train", help="unsupervised training of the features (resumes from OUT/checkpoint.pt)")

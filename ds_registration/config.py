@@ -132,6 +132,10 @@ class QualityConfig:
     max_cycle_error: float = 0.1  # above this mean source -> target -> source distance / sqrt(area): inconsistent maps
     max_feature_cost: float = 1.0  # above: weak agreement with the descriptors (off by default; 0.2 separates human failures with the shipped weights, see docs/global_matching.md)
     min_global_margin: float = 0.0  # below this relative feature-cost margin of the run-off's winner over the runner-up: ambiguous pose
+    # Partial scans (scan/partial.py): the rigid start's scan fitness must beat the runner-up's by this fraction,
+    # and the deformed template must explain this fraction of the scan's points.
+    min_partial_margin: float = 0.08
+    min_explained_fraction: float = 0.7
 
     def validate(self):
         _positive(self, "max_stretched_edges", "max_cycle_error", "max_feature_cost")
@@ -172,6 +176,7 @@ class ScanConfig:
     density_quantile: float = 0.02  # lowest-density Poisson vertices trimmed (open parts of the scan)
     prealign: str = "ransac"  # template-to-scan rigid step: "ransac" (FPFH), "fgr", or "none" (poses known)
     min_overlap: float = 0.5  # fraction of the aligned template that must lie near the scan
+    partial: str = "auto"  # "auto": a scan seen from one side (scan mesh vector area / area > 0.25) takes the partial path; "always", "never"
 
     def validate(self):
         if not 5 <= self.poisson_depth <= 12:
@@ -181,6 +186,7 @@ class ScanConfig:
         if not 0 <= self.min_overlap <= 1:
             raise ConfigError(f"scan.min_overlap must be in [0, 1], got {self.min_overlap}")
         _choice(self, "prealign", ("ransac", "fgr", "none"))
+        _choice(self, "partial", ("auto", "always", "never"))
 
 
 @dataclasses.dataclass(frozen=True)
@@ -203,7 +209,7 @@ class TrackingConfig:
     max_residual: float = 0.02  # above this median residual / sqrt(scan area), re-initialise
     max_cycle_error: float = 0.05  # above this mean template->scan->template error / sqrt(area), re-initialise
     max_stretched_edges: float = 0.03  # above this fraction of template edges stretched > 2x, re-initialise
-    # Point-cloud frames: the warm path (tracking/warm_fit.py), the template deformed in its own basis
+    # Point-cloud frames: the warm path (matching/basis_icp.py), the template deformed in its own basis
     k_max: int = 500  # finest spectral resolution of the warm fit (template eigenvectors)
     velocity_gain: float = 1.0  # constant-velocity prediction of the next state, damped (0: start from the last state)
     normals: str = "auto"  # "auto": the cloud's own normals when it has them, else Open3D's; "estimate": always Open3D's

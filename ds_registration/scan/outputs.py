@@ -7,7 +7,8 @@ Layout of a scan-to-template output folder:
 ``scan_mesh.ply``          the scan, meshed and remeshed to the unified resolution
 ``correspondences.npz``    ``template_to_scan_point`` (index into the original scan points),
                            ``template_to_scan_vertex`` (index into ``scan_mesh.ply``),
-                           ``scan_vertex_to_template``, ``confidence``
+                           ``scan_vertex_to_template``, ``confidence``; partial scans also
+                           ``observed`` (template vertices with a partner on the scan)
 ``residuals.npy``          per template vertex: distance of its deformed position to the scan
 ``result.json``            timings per stage, quality flags, parameters
 ``registration.png``       scan, template and colour-coded correspondences
@@ -133,12 +134,14 @@ def write_scan_registration(out: Path, result, scan_points: np.ndarray, template
 
     write_mesh(out / "deformed_template.ply", result.deformed_template_vertices, result.template_faces)
     write_mesh(out / "scan_mesh.ply", result.scan_mesh.vertices, result.scan_mesh.faces)
+    observed = {} if getattr(result, "observed", None) is None else {"observed": result.observed}
     np.savez(
         out / "correspondences.npz",
         template_to_scan_point=result.template_to_scan_point,
         template_to_scan_vertex=result.template_to_scan_vertex,
         scan_vertex_to_template=result.registration.target_to_source,
         confidence=result.registration.confidence,
+        **observed,
     )
     np.save(out / "residuals.npy", result.residuals)
     summary = {

@@ -26,12 +26,13 @@ from ds_registration.geometry.rigid import weighted_kabsch
 from ds_registration.matching.quality import cycle_error, stretched_edge_fraction
 from ds_registration.matching.registration import DeepShellsResult, registration_deep_shells
 from ds_registration.scan.meshing import ScanError, ScanMesh, mesh_point_cloud
+from ds_registration.scan.partial import PARTIAL_RATIO, fit_partial, vector_area_ratio
 from ds_registration.scan.prealign import rigid_prealign
 from ds_registration.geometry.shape import Shape, as_shape, mesh_arrays
 
 logger = logging.getLogger(__name__)
 
-__all__ = ["ScanRegistrationResult", "register_scan_to_template", "register_scan_mesh", "check_units", "ScanError"]
+__all__ = ["ScanRegistrationResult", "register_scan_to_template", "register_scan_mesh", "register_partial_scan_mesh", "check_units", "ScanError"]
 
 
 @dataclasses.dataclass(repr=False)
@@ -59,6 +60,9 @@ class ScanRegistrationResult(CompactRepr):
         Flags and figures: fitness, rigid-alignment fitness, residual percentiles, warnings.
     timings : dict
         Seconds per stage.
+    observed : (n_template,) bool or None
+        Partial scans only: the template vertices that have a partner on the scan (the correspondences
+        of the others are their nearest scan points, not partners). None for a complete scan.
     """
 
     deformed_template_vertices: np.ndarray
@@ -71,6 +75,7 @@ class ScanRegistrationResult(CompactRepr):
     registration: DeepShellsResult
     quality: dict
     timings: dict
+    observed: np.ndarray | None = None
 
 
 def _is_mesh(scan: Any) -> bool:
@@ -150,7 +155,10 @@ def register_scan_to_template(
     Stages: scan meshing (normals, Poisson, density trimming, repair) and remeshing to
     ``config.remesh.target_vertices``; rigid pre-alignment of the template to the scan (FPFH + RANSAC
     then point-to-plane ICP; ``known_pose`` skips the global step, ``config.scan.prealign = "none"``
-    skips both); Deep Shells from the aligned template to the remeshed scan.
+    skips both); Deep Shells from the aligned template to the remeshed scan. A scan seen from one side
+    (``config.scan.partial``: ``"auto"`` decides by the scan mesh's vector area, :mod:`ds_registration.scan.partial`)
+    takes the partial path instead (:func:`register_partial_scan_mesh`): ``result.observed`` says which
+    template vertices have a partner on the scan.
 
     Parameters
     ----------
@@ -176,7 +184,14 @@ def register_scan_to_template(
     scan_mesh, scan_points = _scan_as_mesh(scan, normals, camera_locations, cfg)
     meshing = time.perf_counter() - t
     say(f"  scan mesh: {scan_mesh.n_vertices} vertices ({meshing:.1f} s)")
-    result = register_scan_mesh(scan_mesh, scan_points, template, known_pose=known_pose, config=cfg, weights=weights, progress=say)
+    ratio = vector_area_ratio(scan_mesh.vertices, scan_mesh.faces)
+    if cfg.scan.partial == "always" or (cfg.scan.partial == "auto" and ratio > PARTIAL_RATIO):
+        say(f"  partial scan (vector area / area {ratio:.2f}): the template is fitted in its own basis")
+        result = register_partial_scan_mesh(scan_mesh, scan_points, template, normals=None if _is_mesh(scan) else normals,
+                                            camera_locations=camera_locations, config=cfg, progress=say)
+    else:
+        result = register_scan_mesh(scan_mesh, scan_points, template, known_pose=known_pose, config=cfg, weights=weights, progress=say)
+    result.quality["view_vector_area_ratio"] = ratio
     result.timings = {"scan_meshing": meshing, **result.timings}
     return result
 
@@ -271,6 +286,88 @@ def register_scan_mesh(
         registration=result,
         quality=quality,
         timings=timings,
+    )
+
+
+def register_partial_scan_mesh(
+    scan_mesh: ScanMesh,
+    scan_points: np.ndarray,
+    template: Any,
+    *,
+    normals: np.ndarray | None = None,
+    camera_locations: np.ndarray | None = None,
+    config: Any = None,
+    progress: Callable[[str], None] | None = None,
+) -> ScanRegistrationResult:
+    """The partial path (:func:`ds_registration.scan.partial.fit_partial`): the complete template deformed in
+    its own spectral basis onto the scan's points, from no pose. The result has the complete path's fields;
+    its ``registration`` holds nearest-vertex maps between the deformed template and ``scan_mesh`` and the
+    partial verdict, and ``observed`` the template vertices seen on the scan."""
+    from ds_registration.matching.inputs import prepared_input
+    from ds_registration.matching.quality import RegistrationQuality
+    from ds_registration.matching.template_basis import template_basis
+
+    cfg = load_config(config)
+    say = progress or (lambda message: logger.info("%s", message))
+    t = time.perf_counter()
+    prepared = template if isinstance(template, PreparedShape) else prepared_input(template, cfg)
+    basis = template_basis(prepared, min(500, prepared.evecs.shape[1]))
+    check_units(scan_mesh.vertices, basis.vertices)
+    timings = {"template": time.perf_counter() - t}
+    say("partial fit (rigid starts scored on the scan, spectral non-rigid ICP)")
+    t = time.perf_counter()
+    points = np.asarray(scan_points, dtype=np.float64)
+    fit = fit_partial(basis, points, normals, camera_locations, seed=cfg.seed)
+    timings["partial_fit"] = time.perf_counter() - t
+    timings.update({f"partial_fit.{k}": v for k, v in fit.timings.items()})
+
+    t = time.perf_counter()
+    deformed = fit.vertices
+    _, to_scan_vertex = scipy.spatial.cKDTree(scan_mesh.vertices).query(deformed)
+    _, to_template = scipy.spatial.cKDTree(deformed).query(scan_mesh.vertices)
+    gap = np.linalg.norm(deformed - scan_mesh.vertices[to_scan_vertex], axis=1)
+    limit = 0.02 * np.sqrt(Shape(scan_mesh.vertices, scan_mesh.faces).area)
+    inlier = gap <= limit
+    qc, figures = cfg.quality, fit.figures
+    reasons = []
+    if figures["explained_fraction"] < qc.min_explained_fraction:
+        reasons.append(f"the deformed template explains only {100 * figures['explained_fraction']:.0f} % of the scan's points "
+                       f"(need {100 * qc.min_explained_fraction:.0f} %): a wrong pose, or another object")
+    if figures["partial_margin"] < qc.min_partial_margin:
+        reasons.append(f"ambiguous pose on a partial scan: another rigid start explains the scan almost as well "
+                       f"({100 * figures['partial_margin']:.1f} % less, need {100 * qc.min_partial_margin:.0f} %)")
+    if figures["stretched_edge_fraction"] > qc.max_stretched_edges:
+        reasons.append(f"the deformed template is torn: {100 * figures['stretched_edge_fraction']:.1f} % of its edges stretched "
+                       f"or shrunk more than 2x (limit {100 * qc.max_stretched_edges:.1f} %)")
+    verdict = RegistrationQuality(ok=not reasons, reasons=reasons, figures={**figures, "partial": True})
+    registration = DeepShellsResult(
+        correspondence_set=np.stack([np.arange(len(deformed)), to_scan_vertex], axis=1),
+        inverse_correspondence_set=np.stack([np.arange(scan_mesh.n_vertices), to_template], axis=1),
+        deformed_source_vertices=deformed, source_faces=basis.faces, fitness=float(inlier.mean()),
+        inlier_rmse=float(np.sqrt(np.mean(gap[inlier] ** 2))) if inlier.any() else 0.0, residuals=gap,
+        confidence=fit.observed.astype(np.float64), timings=dict(timings), max_correspondence_distance=float(limit),
+        quality=verdict,
+    )
+    transform = np.eye(4)
+    transform[:3, :3], transform[:3, 3] = fit.state.rotation, fit.state.translation
+    quality = {
+        "partial": True,
+        "fitness": registration.fitness,
+        "observed_fraction": figures["observed_fraction"],
+        "residual_median": float(np.median(fit.residuals[fit.observed])) if fit.observed.any() else float("nan"),
+        "stretched_edge_fraction": figures["stretched_edge_fraction"],
+        **{k: v for k, v in figures.items() if k not in ("stretched_edge_fraction", "observed_fraction")},
+        "warnings": list(reasons),
+        "verdict_ok": verdict.ok,
+        "ok": verdict.ok,
+    }
+    timings["outputs"] = time.perf_counter() - t
+    if not verdict.ok:
+        logger.warning("partial registration flagged: %s", "; ".join(reasons))
+    return ScanRegistrationResult(
+        deformed_template_vertices=deformed, template_faces=basis.faces, template_to_scan_vertex=to_scan_vertex.astype(np.int64),
+        template_to_scan_point=fit.template_to_point, residuals=fit.residuals, rigid_transform=transform, scan_mesh=scan_mesh,
+        registration=registration, quality=quality, timings=timings, observed=fit.observed,
     )
 
 

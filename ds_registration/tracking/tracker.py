@@ -7,7 +7,7 @@ Two ways to feed it:
   ``tracker.track_frames(frames)`` (a list, a generator, a live source). Frame 0 and every
   re-initialisation run the full chain (Poisson meshing, :func:`~ds_registration.scan.pipeline.register_scan_mesh`:
   rigid pre-alignment, Deep Shells); every other frame takes the **warm path**
-  (:mod:`ds_registration.tracking.warm_fit`): the template deformed in its own spectral basis from the
+  (:mod:`ds_registration.matching.basis_icp`): the template deformed in its own spectral basis from the
   previous frame's state straight onto the points — no mesh of the frame, no eigenpairs of it.
 * **A meshed frame** — ``tracker.track(scan_mesh, points)`` — the earlier warm start: the hard
   refinement of Deep Shells on the scan mesh, started from the previous frame's pairs.
@@ -41,9 +41,9 @@ from ds_registration.config import Config, load_config
 from ds_registration.geometry.preprocess import PreparedShape, preprocess
 from ds_registration.scan.meshing import ScanMesh, mesh_point_cloud
 from ds_registration.scan.pipeline import ScanError, ScanRegistrationResult, register_scan_mesh
-from ds_registration.tracking.basis import TemplateBasis, WarmState, extrapolate, state_from_vertices, template_basis
+from ds_registration.matching.template_basis import TemplateBasis, WarmState, extrapolate, state_from_vertices, template_basis
 from ds_registration.tracking.frames import as_cloud
-from ds_registration.tracking.warm_fit import PreparedFrame, WarmFitParams, prepare_frame, warm_fit
+from ds_registration.matching.basis_icp import PreparedFrame, WarmFitParams, prepare_frame, warm_fit
 
 logger = logging.getLogger(__name__)
 
@@ -110,7 +110,7 @@ def passes_gates(quality: dict, config: Config) -> bool:
 
 
 def passes_warm_gates(figures: dict, config: Config) -> bool:
-    """The gates of a point-cloud frame (:func:`~ds_registration.tracking.warm_fit.fit_figures`):
+    """The gates of a point-cloud frame (:func:`~ds_registration.matching.basis_icp.fit_figures`):
     ``tracking.min_explained`` of the frame's points lie on the deformed template, the median point
     residual is at most ``max_point_residual`` × sqrt(area), at most ``max_torn_edges`` of the
     edges are torn and ``max_folded_faces`` of the faces folded, and the matcher's verdict (from-scratch

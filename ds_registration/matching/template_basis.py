@@ -1,4 +1,5 @@
-r"""The template's deformation space for the warm path: its Laplace–Beltrami basis, and a state in it.
+r"""The template's deformation space for fitting it to bare points (tracking's warm path, partial scans): its
+Laplace–Beltrami basis, and a state in it.
 
 A tracked template is the rest template :math:`X^0` (n×3, input units) deformed in its own spectral
 basis and moved rigidly,

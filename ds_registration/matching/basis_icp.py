@@ -1,7 +1,8 @@
-r"""The warm path: the template deformed from the previous frame's state straight onto a frame's points.
+r"""Spectral non-rigid ICP: the template deformed from a state straight onto bare points — tracking's warm path
+(from the previous frame's state) and partial scans (:mod:`ds_registration.scan.partial`, from rigid starts).
 
 No mesh of the frame and no eigen-decomposition of it: only the template's basis
-(:mod:`ds_registration.tracking.basis`) and a k-d tree of the points. It is hard-assignment smooth
+(:mod:`ds_registration.matching.template_basis`) and a k-d tree of the points. It is hard-assignment smooth
 shells (Eisenberger et al., CVPR 2020, §4; the refinement of Deep Shells) turned into a spectral
 non-rigid ICP (Amberg et al., CVPR 2007) whose deformation graph is the template's own
 Laplace–Beltrami basis, run coarse to fine in :math:`k` up to ``k_max`` (≈ 500).
@@ -61,7 +62,7 @@ import scipy.spatial
 from ds_registration.display import CompactRepr
 from ds_registration.geometry.rigid import weighted_kabsch
 from ds_registration.geometry.shape import face_normals
-from ds_registration.tracking.basis import TemplateBasis, WarmState, edge_stretch
+from ds_registration.matching.template_basis import TemplateBasis, WarmState, edge_stretch
 
 logger = logging.getLogger(__name__)
 

@@ -1,0 +1,190 @@
+r"""Partial scans: a complete template registered onto what one or two depth cameras see.
+
+Deep Shells matches two complete shapes: its features are spectral (the scan's own Laplace–Beltrami
+basis) and its transport is balanced. On a partial view both break — measured on FAUST_r subjects seen
+by one or two adjacent cameras, the shipped learned features' nearest neighbours land 36–48 ×100 from the
+truth on the seen part (15–30 on complete scans of the same subjects), because the eigenfunctions of half
+a body are not those of a body. The partial path therefore uses only what a partial view keeps: its
+geometry, in the **template's** basis.
+
+**Which part of the body?** The scan is (up to noise and clutter) a subset of the deformed template's
+surface, so the direction that is complete is scan → template. Rigid starts: ``rotations`` rotations
+(uniform, seeded) about the centroids, each refined by point-to-plane ICP of the downsampled scan onto
+the rest template (:func:`ds_registration.scan.prealign.point_to_plane_icp`, correspondence distance
+10 % then 3 % of :math:`\sqrt{\mathrm{area}}`), scored by its *scan fitness*
+
+.. math::
+    s = \frac{1}{|P|}\,\#\{p \in P : d(p, X) < 0.03\sqrt{\mathrm{area}(X)}\},
+
+the fraction of scan points the rigid template explains. The poses are ranked by it (``finalists`` at least 30° apart are kept, for the margin).
+
+**The deformation.** From the best start, the template is deformed onto the raw points by the tracking
+warm path's spectral non-rigid ICP (:func:`ds_registration.matching.basis_icp.warm_fit`, coarse to fine up
+to :math:`k = 500`): forward pairs (vertex → nearest point, product space of positions and normals) and
+backward votes (point → nearest vertex), Tukey weights with an annealed cut-off and a normal test, so
+the template vertices the cameras do not see get no weight; their displacement is filled with the
+current one and damped in the basis, i.e. the unseen part follows the seen part smoothly:
+:math:`\min_\tau \sum_i W_i\lVert(\Phi_k\tau)_i - r_i\rVert^2 + \mu\sum_l \tfrac{\lambda_l}{\lambda_k}\lVert\tau_l\rVert^2`
+with :math:`W_i = 0` off the observed part.
+
+**The choice** is the finalist of highest rigid scan fitness (measured on 1- and 2-view scans of five
+FAUST_r subjects: it ranked the right basin first in 9 of 10, where the final figures — explained
+fraction, visible coverage — did not). ``partial_margin`` (how close the runner-up came) is reported and
+gated: a runner-up within ``quality.min_partial_margin`` makes the verdict "ambiguous pose".
+
+**Outputs.** ``observed``: template vertices within ``explained_distance`` of a scan point whose normal
+agrees (cosine > 0.5) — those that have a partner on the scan; correspondences for them; the complete deformed template.
+
+**Detecting a partial scan** (:func:`vector_area_ratio`): the area-weighted normals of a closed surface
+cancel, those of a surface seen from one side do not. On the scan meshes (Poisson, density-trimmed,
+remeshed) of three FAUST_r subjects in random poses the ratio measured 0.02–0.055 at 4 and 8 views and
+0.63–0.87 at 1 and 2 views; above :data:`PARTIAL_RATIO` a scan is taken as partial.
+
+References
+----------
+B. Amberg, S. Romdhani, T. Vetter, "Optimal step nonrigid ICP algorithms for surface registration", CVPR 2007.
+M. Eisenberger, Z. Lähner, D. Cremers, "Smooth Shells: Multi-scale shape registration with functional maps", CVPR 2020.
+Y. Chen, G. Medioni, "Object modelling by registration of multiple range images", IVC 10(3), 1992.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import time
+
+import numpy as np
+import scipy.spatial
+from scipy.spatial.transform import Rotation
+
+from ds_registration.display import CompactRepr
+from ds_registration.geometry.rigid import rotation_angle_deg
+from ds_registration.scan.prealign import point_to_plane_icp
+from ds_registration.matching.template_basis import TemplateBasis, WarmState
+from ds_registration.matching.basis_icp import WarmFitParams, prepare_frame, warm_fit
+
+logger = logging.getLogger(__name__)
+
+__all__ = ["PartialFit", "PartialStart", "vector_area_ratio", "partial_starts", "fit_partial", "PARTIAL_RATIO"]
+
+#: ``vector_area_ratio`` of the scan mesh above this: the scan sees the object from one side.
+PARTIAL_RATIO = 0.25
+
+# A from-scratch fit: more iterations on the coarse levels than a warm frame needs, a wider first cut-off and a
+# tighter last one (measured on 2-view FAUST_r scans, tools/partial_bench.py: the last cut-off 0.02 -> 0.008 cut the
+# stretched-edge fraction from 2-6 % to 0-2 % and the seen-part error by 0.4 on average).
+FROM_SCRATCH = WarmFitParams(iterations=(8, 6, 5, 3, 2, 2, 2), max_distance_start=0.3, max_distance_end=0.008, workers=1)
+
+
+@dataclasses.dataclass(frozen=True, repr=False)
+class PartialStart(CompactRepr):
+    """A rigid pose of the template (template → scan) and its scan fitness after ICP."""
+
+    rotation: np.ndarray
+    translation: np.ndarray
+    scan_fitness: float
+    rmse: float
+
+
+@dataclasses.dataclass(repr=False)
+class PartialFit(CompactRepr):
+    """The template deformed onto a partial scan (:func:`fit_partial`).
+
+    ``vertices`` (n, 3) the complete deformed template; ``observed`` (n,) bool, vertices with a scan point
+    within ``explained_distance``; ``template_to_point`` (n,) nearest scan point of each vertex (meaningful
+    where observed); ``residuals`` (n,) its distance; ``start`` the chosen rigid start; ``candidates`` every
+    finalist's figures; ``figures`` the chosen fit's (with ``scan_fitness``, ``partial_margin``,
+    ``observed_fraction``); ``timings``.
+    """
+
+    vertices: np.ndarray
+    observed: np.ndarray
+    template_to_point: np.ndarray
+    residuals: np.ndarray
+    state: WarmState
+    start: PartialStart
+    candidates: list
+    figures: dict
+    timings: dict
+
+
+def vector_area_ratio(vertices: np.ndarray, faces: np.ndarray) -> float:
+    r""":math:`\lVert\sum_f a_f n_f\rVert / \sum_f a_f`: the mesh's vector area over its area.
+
+    0 for a closed surface (its area-weighted normals cancel), up to 1 for a flat patch seen from one side.
+    """
+    v, f = np.asarray(vertices, dtype=np.float64), np.asarray(faces, dtype=np.int64)
+    doubled = np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])
+    total = np.linalg.norm(doubled, axis=1).sum()
+    return float(np.linalg.norm(doubled.sum(axis=0)) / total) if total > 0 else 0.0
+
+
+def _observed(basis: TemplateBasis, frame, vertices: np.ndarray, distance: float, min_cos: float = 0.5) -> np.ndarray:
+    """Vertices with a scan point within ``distance`` that faces the same way: the back of a thin limb lies
+    near the points on its front, but turned away from them."""
+    d, j = scipy.spatial.cKDTree(frame.sample_points).query(vertices, distance_upper_bound=distance)
+    near = np.isfinite(d)
+    facing = np.zeros(len(vertices), dtype=bool)
+    facing[near] = np.einsum("ij,ij->i", basis.normals(vertices)[near], frame.sample_normals[j[near]]) > min_cos
+    return near & facing
+
+
+def partial_starts(basis: TemplateBasis, points: np.ndarray, *, rotations: int = 64, finalists: int = 4,
+                   sample: int = 1500, seed: int = 0) -> list[PartialStart]:
+    """Rigid starts of the template on a partial scan, best scan fitness first, poses at least 30° apart
+    (see the module docstring). ``points``: the scan (downsampled or not; ``sample`` of them are used)."""
+    rng = np.random.default_rng(seed)
+    pts = np.asarray(points, dtype=np.float64)
+    sub = pts[rng.choice(len(pts), size=min(sample, len(pts)), replace=False)]
+    normals = basis.normals(basis.vertices)
+    centre_scan, centre_template = sub.mean(axis=0), basis.vertices.mean(axis=0)
+    wide, narrow = 0.1 * basis.sqrt_area, 0.03 * basis.sqrt_area
+    scored = []
+    for rotation in Rotation.random(rotations, random_state=seed).as_matrix():
+        # ICP runs scan -> template (the complete direction); poses are kept template -> scan.
+        inverse = np.eye(4)
+        inverse[:3, :3] = rotation.T
+        inverse[:3, 3] = centre_template - rotation.T @ centre_scan
+        pose, _, _ = point_to_plane_icp(sub, basis.vertices, normals, inverse, wide, max_iterations=15)
+        pose, fitness, rmse = point_to_plane_icp(sub, basis.vertices, normals, pose, narrow, max_iterations=15)
+        forward = np.linalg.inv(pose)
+        scored.append(PartialStart(forward[:3, :3], forward[:3, 3], fitness, rmse))
+    scored.sort(key=lambda s: (-s.scan_fitness, s.rmse))
+    chosen: list[PartialStart] = []
+    for start in scored:
+        if all(rotation_angle_deg(start.rotation.T @ c.rotation) > 30.0 for c in chosen):
+            chosen.append(start)
+        if len(chosen) == finalists:
+            break
+    return chosen
+
+
+def fit_partial(basis: TemplateBasis, points: np.ndarray, normals: np.ndarray | None = None,
+                camera_locations: np.ndarray | None = None, *, rotations: int = 64, finalists: int = 3,
+                params: WarmFitParams = FROM_SCRATCH, seed: int = 0) -> PartialFit:
+    """Register the complete template (``basis``) onto a partial scan ``points`` (n, 3), from no pose.
+
+    ``normals`` (n, 3), oriented towards the sensor, are estimated (Open3D) when not given and turned
+    towards the nearest of ``camera_locations`` (c, 3) when known. See the module docstring.
+    """
+    timings = {}
+    t = time.perf_counter()
+    frame = prepare_frame(basis, points, normals, params, camera_locations=camera_locations)
+    timings["prepare"] = time.perf_counter() - t
+    t = time.perf_counter()
+    starts = partial_starts(basis, frame.sample_points, rotations=rotations, finalists=finalists, seed=seed)
+    timings["rigid_starts"] = time.perf_counter() - t
+    t = time.perf_counter()
+    start = starts[0]  # the highest rigid scan fitness: it ranked the right basin first where fitted figures did not
+    chosen = warm_fit(basis, frame, WarmState(start.rotation, start.translation, np.zeros((8, 3))), params)
+    timings["deformation"] = time.perf_counter() - t
+    margin = (start.scan_fitness - starts[1].scan_fitness) / max(start.scan_fitness, 1e-12) if len(starts) > 1 else 1.0
+    observed = _observed(basis, frame, chosen.vertices, params.explained_distance * basis.sqrt_area)
+    figures = {**chosen.figures, "scan_fitness": start.scan_fitness, "partial_margin": float(margin),
+               "observed_fraction": float(observed.mean())}
+    candidates = [{"scan_fitness": s.scan_fitness, "rmse": s.rmse, "angle_to_chosen_deg": rotation_angle_deg(s.rotation.T @ start.rotation)}
+                  for s in starts]
+    logger.info("partial fit: scan fitness %.3f (runner-up %.1f %% lower), %.0f %% of the template observed",
+                start.scan_fitness, 100 * margin, 100 * observed.mean())
+    return PartialFit(chosen.vertices, observed, chosen.template_to_point, chosen.residuals, chosen.state, start,
+                      candidates, figures, timings)

@@ -1,0 +1,72 @@
+"""Partial scans: detection by the scan mesh's vector area, and the complete CC0 template registered onto what
+one or two adjacent depth cameras see of the same body in another pose (known ground truth: vertex i is vertex i)."""
+
+import numpy as np
+import pytest
+import scipy.spatial
+
+from ds_registration.assets.template import load_human_template, pose_template
+from ds_registration.evaluation.scan_simulation import simulate_scan
+from ds_registration.evaluation.synthetic import random_rotation
+from ds_registration.geometry.shape import Shape
+from ds_registration.scan.meshing import mesh_point_cloud
+from ds_registration.scan.partial import PARTIAL_RATIO, vector_area_ratio
+from ds_registration.scan.pipeline import register_scan_to_template
+
+
+def test_vector_area_ratio_is_zero_for_closed_and_large_for_one_sided_surfaces():
+    import trimesh
+
+    sphere = trimesh.creation.icosphere(subdivisions=3)
+    assert vector_area_ratio(sphere.vertices, sphere.faces) < 1e-9
+    front = sphere.faces[sphere.vertices[sphere.faces].mean(axis=1)[:, 2] > 0]
+    assert vector_area_ratio(sphere.vertices, front) == pytest.approx(0.5, abs=0.03)  # a hemisphere: pi r^2 / 2 pi r^2
+    assert vector_area_ratio(sphere.vertices, front[:0]) == 0.0
+
+
+@pytest.fixture(scope="module")
+def ring_scan():
+    template = load_human_template()
+    v, f = np.asarray(template.vertices, dtype=np.float64), np.asarray(template.faces, dtype=np.int64)
+    rotation = random_rotation(21)
+    posed = (pose_template(template, seed=3) - v.mean(0)) @ rotation.T + np.array([0.2, -0.1, 0.4])
+    ring = simulate_scan(posed, f, n_cameras=8, seed=3, up=tuple(rotation[:, 1]), target_points=None,
+                         resolution=(320, 240), outlier_fraction=0.0)
+    return v, f, posed, ring
+
+
+def _views(ring, cameras, count, seed=0):
+    hit = np.flatnonzero(np.isin(ring.camera_index, cameras))
+    keep = np.random.default_rng(seed).choice(hit, size=min(count, hit.size), replace=False)
+    return keep
+
+
+def test_complete_and_partial_scan_meshes_are_told_apart(ring_scan):
+    _, _, _, ring = ring_scan
+    ratios = {}
+    for name, cameras in (("complete", tuple(range(8))), ("two views", (0, 1))):
+        keep = _views(ring, cameras, 30_000)
+        mesh = mesh_point_cloud(ring.points[keep], ring.normals[keep], seed=0)
+        ratios[name] = vector_area_ratio(mesh.vertices, mesh.faces)
+    assert ratios["complete"] < 0.1 < PARTIAL_RATIO < 0.4 < ratios["two views"]
+
+
+@pytest.mark.parametrize("cameras", [(0, 1), (0,)])
+def test_partial_scan_registers_on_the_seen_part(ring_scan, cameras):
+    v, f, posed, ring = ring_scan
+    keep = _views(ring, cameras, 30_000)
+    points = ring.points[keep]
+    clean = ring.surface_points(posed, f)[keep]
+    result = register_scan_to_template(points, (v, f), camera_locations=ring.camera_locations[list(cameras)])
+    assert result.quality["partial"] and result.observed is not None
+    scale = np.sqrt(Shape(posed, f).area)
+    seen = scipy.spatial.cKDTree(clean).query(posed)[0] < 0.01 * scale
+    error = 100 * np.linalg.norm(points[result.template_to_scan_point[seen]] - posed[seen], axis=1) / scale
+    assert error.mean() < 4.0, error.mean()
+    # Observed vertices are mostly really seen, and most seen vertices are observed.
+    assert np.mean(seen[result.observed]) > 0.7 and np.mean(result.observed[seen]) > 0.6
+    # The complete deformed template stays whole where no camera looks.
+    assert result.quality["stretched_edge_fraction"] < 0.03
+    unseen = ~seen
+    assert 100 * np.median(np.linalg.norm(result.deformed_template_vertices[unseen] - posed[unseen], axis=1)) / scale < 8.0
+    assert result.quality["ok"], result.quality["warnings"]
