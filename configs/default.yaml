@@ -64,8 +64,8 @@ quality:                     # the verdict on every result (matching/quality.py)
   max_cycle_error: 0.1       # above this mean source -> target -> source distance / sqrt(area): inconsistent maps
   max_feature_cost: 1.0      # above: weak agreement with the descriptors (off; 0.2 suits humans with the shipped weights, docs/global_matching.md)
   min_global_margin: 0.0     # below this relative feature-cost margin of the run-off's winner over the runner-up: ambiguous pose
-  min_partial_margin: 0.08   # partial scans: the chosen rigid start's scan fitness must beat the runner-up's by this fraction
-  min_explained_fraction: 0.7  # partial scans: fraction of the scan's points the deformed template must explain
+  min_partial_margin: 0.05   # partial scans: the winning fit's score must beat another basin's by this fraction (else: ambiguous pose)
+  min_explained_fraction: 0.84  # partial scans: fraction of the scan's points the deformed template must explain
 
 remesh:
   target_vertices: 5000      # the unified resolution scans and templates meet at

@@ -132,10 +132,10 @@ class QualityConfig:
     max_cycle_error: float = 0.1  # above this mean source -> target -> source distance / sqrt(area): inconsistent maps
     max_feature_cost: float = 1.0  # above: weak agreement with the descriptors (off by default; 0.2 separates human failures with the shipped weights, see docs/global_matching.md)
     min_global_margin: float = 0.0  # below this relative feature-cost margin of the run-off's winner over the runner-up: ambiguous pose
-    # Partial scans (scan/partial.py): the rigid start's scan fitness must beat the runner-up's by this fraction,
-    # and the deformed template must explain this fraction of the scan's points.
-    min_partial_margin: float = 0.08
-    min_explained_fraction: float = 0.7
+    # Partial scans (scan/partial.py): the winning fit's score must beat another basin's by this fraction, and the
+    # deformed template must explain this fraction of the scan's points.
+    min_partial_margin: float = 0.05
+    min_explained_fraction: float = 0.84
 
     def validate(self):
         _positive(self, "max_stretched_edges", "max_cycle_error", "max_feature_cost")

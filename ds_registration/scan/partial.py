@@ -16,9 +16,9 @@ the rest template (:func:`ds_registration.scan.prealign.point_to_plane_icp`, cor
 .. math::
     s = \frac{1}{|P|}\,\#\{p \in P : d(p, X) < 0.03\sqrt{\mathrm{area}(X)}\},
 
-the fraction of scan points the rigid template explains. The poses are ranked by it (``finalists`` at least 30° apart are kept, for the margin).
+the fraction of scan points the rigid template explains. The poses are ranked by it.
 
-**The deformation.** From the best start, the template is deformed onto the raw points by the tracking
+**The deformation.** From each finalist, the template is deformed onto the raw points by the tracking
 warm path's spectral non-rigid ICP (:func:`ds_registration.matching.basis_icp.warm_fit`, coarse to fine up
 to :math:`k = 500`): forward pairs (vertex → nearest point, product space of positions and normals) and
 backward votes (point → nearest vertex), Tukey weights with an annealed cut-off and a normal test, so
@@ -27,10 +27,14 @@ current one and damped in the basis, i.e. the unseen part follows the seen part 
 :math:`\min_\tau \sum_i W_i\lVert(\Phi_k\tau)_i - r_i\rVert^2 + \mu\sum_l \tfrac{\lambda_l}{\lambda_k}\lVert\tau_l\rVert^2`
 with :math:`W_i = 0` off the observed part.
 
-**The choice** is the finalist of highest rigid scan fitness (measured on 1- and 2-view scans of five
-FAUST_r subjects: it ranked the right basin first in 9 of 10, where the final figures — explained
-fraction, visible coverage — did not). ``partial_margin`` (how close the runner-up came) is reported and
-gated: a runner-up within ``quality.min_partial_margin`` makes the verdict "ambiguous pose".
+**The choice.** The best ``finalists`` (3) rigid starts, at least 30° apart, are each deformed; the winner has
+the highest score :math:`s \cdot e`, its rigid scan fitness times its fit's ``explained_fraction`` (scan points
+within 1.5 % of √area of the deformed template). Measured on 1- and 2-view scans of eight FAUST_r subjects (16
+scans, three finalists each, ``tools/partial_bench.py``'s scans): the product picked the best of the three fits in
+14, the rigid fitness alone in 10, the explained fraction alone in 15 but with near ties between right and wrong
+fits. ``partial_margin`` is the relative shortfall of the best finalist that ended in another basin (deformed
+templates more than :data:`SAME_BASIN` × √area apart, median); below ``quality.min_partial_margin`` the verdict
+says "ambiguous pose" — two readings of the scan that its geometry cannot tell apart.
 
 **Outputs.** ``observed``: template vertices within ``explained_distance`` of a scan point whose normal
 agrees (cosine > 0.5) — those that have a partner on the scan; correspondences for them; the complete deformed template.
@@ -70,6 +74,9 @@ __all__ = ["PartialFit", "PartialStart", "vector_area_ratio", "partial_starts", 
 #: ``vector_area_ratio`` of the scan mesh above this: the scan sees the object from one side.
 PARTIAL_RATIO = 0.25
 
+# Two finalists' fits are one basin when their deformed templates lie this close (median vertex distance / sqrt(area)).
+SAME_BASIN = 0.05
+
 # A from-scratch fit: more iterations on the coarse levels than a warm frame needs, a wider first cut-off and a
 # tighter last one (measured on 2-view FAUST_r scans, tools/partial_bench.py: the last cut-off 0.02 -> 0.008 cut the
 # stretched-edge fraction from 2-6 % to 0-2 % and the seen-part error by 0.4 on average).
@@ -91,7 +98,7 @@ class PartialFit(CompactRepr):
     """The template deformed onto a partial scan (:func:`fit_partial`).
 
     ``vertices`` (n, 3) the complete deformed template; ``observed`` (n,) bool, vertices with a scan point
-    within ``explained_distance``; ``template_to_point`` (n,) nearest scan point of each vertex (meaningful
+    within ``explained_distance`` that faces their way; ``template_to_point`` (n,) nearest scan point of each vertex (meaningful
     where observed); ``residuals`` (n,) its distance; ``start`` the chosen rigid start; ``candidates`` every
     finalist's figures; ``figures`` the chosen fit's (with ``scan_fitness``, ``partial_margin``,
     ``observed_fraction``); ``timings``.
@@ -175,16 +182,20 @@ def fit_partial(basis: TemplateBasis, points: np.ndarray, normals: np.ndarray | 
     starts = partial_starts(basis, frame.sample_points, rotations=rotations, finalists=finalists, seed=seed)
     timings["rigid_starts"] = time.perf_counter() - t
     t = time.perf_counter()
-    start = starts[0]  # the highest rigid scan fitness: it ranked the right basin first where fitted figures did not
-    chosen = warm_fit(basis, frame, WarmState(start.rotation, start.translation, np.zeros((8, 3))), params)
+    fits = [warm_fit(basis, frame, WarmState(st.rotation, st.translation, np.zeros((8, 3))), params) for st in starts]
     timings["deformation"] = time.perf_counter() - t
-    margin = (start.scan_fitness - starts[1].scan_fitness) / max(start.scan_fitness, 1e-12) if len(starts) > 1 else 1.0
+    scores = [f.figures["explained_fraction"] * st.scan_fitness for f, st in zip(fits, starts)]
+    best = int(np.argmax(scores))
+    chosen, start = fits[best], starts[best]
+    # The closest rival that ended in another basin (deformed templates apart): its score's shortfall.
+    margin = min((1.0 - score / max(scores[best], 1e-12) for f, score in zip(fits, scores)
+                  if np.median(np.linalg.norm(f.vertices - chosen.vertices, axis=1)) > SAME_BASIN * basis.sqrt_area), default=1.0)
     observed = _observed(basis, frame, chosen.vertices, params.explained_distance * basis.sqrt_area)
-    figures = {**chosen.figures, "scan_fitness": start.scan_fitness, "partial_margin": float(margin),
-               "observed_fraction": float(observed.mean())}
-    candidates = [{"scan_fitness": s.scan_fitness, "rmse": s.rmse, "angle_to_chosen_deg": rotation_angle_deg(s.rotation.T @ start.rotation)}
-                  for s in starts]
-    logger.info("partial fit: scan fitness %.3f (runner-up %.1f %% lower), %.0f %% of the template observed",
-                start.scan_fitness, 100 * margin, 100 * observed.mean())
+    figures = {**chosen.figures, "scan_fitness": start.scan_fitness, "partial_score": float(scores[best]),
+               "partial_margin": float(margin), "observed_fraction": float(observed.mean())}
+    candidates = [{"scan_fitness": st.scan_fitness, "explained_fraction": f.figures["explained_fraction"], "score": score,
+                   "angle_to_chosen_deg": rotation_angle_deg(st.rotation.T @ start.rotation)} for st, f, score in zip(starts, fits, scores)]
+    logger.info("partial fit: explains %.0f %% of the scan (closest other basin's score %.1f %% lower), %.0f %% of the template observed",
+                100 * chosen.figures["explained_fraction"], 100 * margin, 100 * observed.mean())
     return PartialFit(chosen.vertices, observed, chosen.template_to_point, chosen.residuals, chosen.state, start,
                       candidates, figures, timings)

@@ -184,14 +184,8 @@ def register_scan_to_template(
     scan_mesh, scan_points = _scan_as_mesh(scan, normals, camera_locations, cfg)
     meshing = time.perf_counter() - t
     say(f"  scan mesh: {scan_mesh.n_vertices} vertices ({meshing:.1f} s)")
-    ratio = vector_area_ratio(scan_mesh.vertices, scan_mesh.faces)
-    if cfg.scan.partial == "always" or (cfg.scan.partial == "auto" and ratio > PARTIAL_RATIO):
-        say(f"  partial scan (vector area / area {ratio:.2f}): the template is fitted in its own basis")
-        result = register_partial_scan_mesh(scan_mesh, scan_points, template, normals=None if _is_mesh(scan) else normals,
-                                            camera_locations=camera_locations, config=cfg, progress=say)
-    else:
-        result = register_scan_mesh(scan_mesh, scan_points, template, known_pose=known_pose, config=cfg, weights=weights, progress=say)
-    result.quality["view_vector_area_ratio"] = ratio
+    result = register_scan_mesh(scan_mesh, scan_points, template, known_pose=known_pose, config=cfg, weights=weights, progress=say,
+                                normals=None if _is_mesh(scan) else normals, camera_locations=camera_locations)
     result.timings = {"scan_meshing": meshing, **result.timings}
     return result
 
@@ -206,8 +200,12 @@ def register_scan_mesh(
     config: Any = None,
     weights: Any = DEFAULT_WEIGHTS,
     progress: Callable[[str], None] | None = None,
+    normals: np.ndarray | None = None,
+    camera_locations: np.ndarray | None = None,
 ) -> ScanRegistrationResult:
-    """The stages of :func:`register_scan_to_template` after meshing: rigid pre-alignment and Deep Shells.
+    """The stages of :func:`register_scan_to_template` after meshing: rigid pre-alignment and Deep Shells, or the
+    partial path for a scan seen from one side (``config.scan.partial``; ``normals`` and ``camera_locations``
+    of ``scan_points`` serve it; a warm start or a known pose always takes the complete path).
 
     ``template`` may be a :class:`~ds_registration.geometry.preprocess.PreparedShape`: preprocessing is invariant
     to rigid motions, so one prepared template serves every scan (the pose reaches the matcher as
@@ -217,6 +215,14 @@ def register_scan_mesh(
     """
     cfg = load_config(config)
     say = progress or (lambda message: logger.info("%s", message))
+    ratio = vector_area_ratio(scan_mesh.vertices, scan_mesh.faces)
+    if init_correspondence is None and known_pose is None and (
+            cfg.scan.partial == "always" or (cfg.scan.partial == "auto" and ratio > PARTIAL_RATIO)):
+        say(f"partial scan (vector area / area {ratio:.2f}): the template is fitted in its own basis")
+        result = register_partial_scan_mesh(scan_mesh, scan_points, template, normals=normals, camera_locations=camera_locations,
+                                            config=cfg, progress=say)
+        result.quality["view_vector_area_ratio"] = ratio
+        return result
     timings: dict[str, float] = {}
     t = time.perf_counter()
     template_v, template_f = _template_arrays(template)
@@ -269,6 +275,7 @@ def register_scan_mesh(
         quality.update({key: value for key, value in verdict.figures.items() if key not in ("stretched_edge_fraction", "cycle_error")})
         quality["warnings"].extend(verdict.reasons)
     quality["verdict_ok"] = verdict is None or verdict.ok
+    quality["view_vector_area_ratio"] = ratio
     if result.fitness < 0.8:
         quality["warnings"].append(f"low fitness {result.fitness:.2f}: parts of the template did not find the scan")
     if quality["residual_median_over_sqrt_area"] > 0.02:
@@ -317,7 +324,17 @@ def register_partial_scan_mesh(
     say("partial fit (rigid starts scored on the scan, spectral non-rigid ICP)")
     t = time.perf_counter()
     points = np.asarray(scan_points, dtype=np.float64)
-    fit = fit_partial(basis, points, normals, camera_locations, seed=cfg.seed)
+    # Outliers pull the fit's first, wide iterations and count as unexplained points: statistical outlier removal
+    # (Open3D, as the meshing does) first. Measured on tools/partial_bench.py's 16 scans (1 % outliers): without it the
+    # verdict's explained fractions dropped by up to 0.08 and 11 of 16 were flagged, against 6 with it.
+    kept = _inliers(points)
+    if normals is None:  # the scan mesh's normals are consistently oriented (outwards): carry them to the points
+        from ds_registration.geometry.shape import vertex_normals
+
+        _, nearest = scipy.spatial.cKDTree(scan_mesh.vertices).query(points)
+        normals = vertex_normals(scan_mesh.vertices, scan_mesh.faces)[nearest]
+    fit = fit_partial(basis, points[kept], np.asarray(normals)[kept], camera_locations, seed=cfg.seed)
+    fit.template_to_point = kept[fit.template_to_point]
     timings["partial_fit"] = time.perf_counter() - t
     timings.update({f"partial_fit.{k}": v for k, v in fit.timings.items()})
 
@@ -326,16 +343,18 @@ def register_partial_scan_mesh(
     _, to_scan_vertex = scipy.spatial.cKDTree(scan_mesh.vertices).query(deformed)
     _, to_template = scipy.spatial.cKDTree(deformed).query(scan_mesh.vertices)
     gap = np.linalg.norm(deformed - scan_mesh.vertices[to_scan_vertex], axis=1)
-    limit = 0.02 * np.sqrt(Shape(scan_mesh.vertices, scan_mesh.faces).area)
-    inlier = gap <= limit
+    scale = np.sqrt(Shape(scan_mesh.vertices, scan_mesh.faces).area)
+    limit = 0.02 * scale
+    inlier = (gap <= limit) & fit.observed  # fitness: of the vertices with a partner on the scan
     qc, figures = cfg.quality, fit.figures
     reasons = []
     if figures["explained_fraction"] < qc.min_explained_fraction:
         reasons.append(f"the deformed template explains only {100 * figures['explained_fraction']:.0f} % of the scan's points "
                        f"(need {100 * qc.min_explained_fraction:.0f} %): a wrong pose, or another object")
     if figures["partial_margin"] < qc.min_partial_margin:
-        reasons.append(f"ambiguous pose on a partial scan: another rigid start explains the scan almost as well "
-                       f"({100 * figures['partial_margin']:.1f} % less, need {100 * qc.min_partial_margin:.0f} %)")
+        reasons.append(f"ambiguous pose on a partial scan: a fit from another pose explains the scan almost as well (score "
+                       f"{100 * figures['partial_margin']:.1f} % lower, need {100 * qc.min_partial_margin:.0f} %): this view "
+                       "cannot tell the two apart")
     if figures["stretched_edge_fraction"] > qc.max_stretched_edges:
         reasons.append(f"the deformed template is torn: {100 * figures['stretched_edge_fraction']:.1f} % of its edges stretched "
                        f"or shrunk more than 2x (limit {100 * qc.max_stretched_edges:.1f} %)")
@@ -343,7 +362,7 @@ def register_partial_scan_mesh(
     registration = DeepShellsResult(
         correspondence_set=np.stack([np.arange(len(deformed)), to_scan_vertex], axis=1),
         inverse_correspondence_set=np.stack([np.arange(scan_mesh.n_vertices), to_template], axis=1),
-        deformed_source_vertices=deformed, source_faces=basis.faces, fitness=float(inlier.mean()),
+        deformed_source_vertices=deformed, source_faces=basis.faces, fitness=float(inlier.sum() / max(fit.observed.sum(), 1)),
         inlier_rmse=float(np.sqrt(np.mean(gap[inlier] ** 2))) if inlier.any() else 0.0, residuals=gap,
         confidence=fit.observed.astype(np.float64), timings=dict(timings), max_correspondence_distance=float(limit),
         quality=verdict,
@@ -355,6 +374,8 @@ def register_partial_scan_mesh(
         "fitness": registration.fitness,
         "observed_fraction": figures["observed_fraction"],
         "residual_median": float(np.median(fit.residuals[fit.observed])) if fit.observed.any() else float("nan"),
+        "residual_median_over_sqrt_area": float(np.median(fit.residuals[fit.observed]) / scale) if fit.observed.any() else float("nan"),
+        "cycle_error_mean_over_sqrt_area": _observed_cycle_error(basis.vertices, to_scan_vertex, to_template, fit.observed, basis.sqrt_area),
         "stretched_edge_fraction": figures["stretched_edge_fraction"],
         **{k: v for k, v in figures.items() if k not in ("stretched_edge_fraction", "observed_fraction")},
         "warnings": list(reasons),
@@ -369,6 +390,24 @@ def register_partial_scan_mesh(
         template_to_scan_point=fit.template_to_point, residuals=fit.residuals, rigid_transform=transform, scan_mesh=scan_mesh,
         registration=registration, quality=quality, timings=timings, observed=fit.observed,
     )
+
+
+def _inliers(points: np.ndarray, neighbours: int = 20, std_ratio: float = 2.0) -> np.ndarray:
+    """Indices of the points Open3D's statistical outlier removal keeps (mean distance to the ``neighbours`` nearest
+    within ``std_ratio`` standard deviations of the cloud's)."""
+    import open3d as o3d
+
+    cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points))
+    _, kept = cloud.remove_statistical_outlier(nb_neighbors=neighbours, std_ratio=std_ratio)
+    return np.asarray(kept, dtype=np.int64)
+
+
+def _observed_cycle_error(template_vertices, to_scan, to_template, observed, sqrt_area) -> float:
+    """Template -> scan mesh -> template on the observed vertices: mean distance over sqrt(area)."""
+    if not observed.any():
+        return float("nan")
+    back = to_template[to_scan[observed]]
+    return float(np.linalg.norm(template_vertices[back] - template_vertices[observed], axis=1).mean() / sqrt_area)
 
 
 def _template_arrays(template: Any) -> tuple[np.ndarray, np.ndarray]:
