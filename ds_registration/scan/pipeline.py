@@ -23,12 +23,14 @@ from ds_registration.matching.weights import DEFAULT_WEIGHTS
 from ds_registration.config import Config, load_config
 from ds_registration.geometry.preprocess import PreparedShape
 from ds_registration.geometry.rigid import weighted_kabsch
-from ds_registration.matching.quality import cycle_error, stretched_edge_fraction
+from ds_registration.matching.inputs import prepared_input
+from ds_registration.matching.quality import RegistrationQuality, cycle_error, stretched_edge_fraction
+from ds_registration.matching.template_basis import template_basis
 from ds_registration.matching.registration import DeepShellsResult, registration_deep_shells
 from ds_registration.scan.meshing import ScanError, ScanMesh, mesh_point_cloud
 from ds_registration.scan.partial import PARTIAL_RATIO, fit_partial, vector_area_ratio
 from ds_registration.scan.prealign import rigid_prealign
-from ds_registration.geometry.shape import Shape, as_shape, mesh_arrays
+from ds_registration.geometry.shape import Shape, as_shape, mesh_arrays, vertex_normals
 
 logger = logging.getLogger(__name__)
 
@@ -310,10 +312,6 @@ def register_partial_scan_mesh(
     its own spectral basis onto the scan's points, from no pose. The result has the complete path's fields;
     its ``registration`` holds nearest-vertex maps between the deformed template and ``scan_mesh`` and the
     partial verdict, and ``observed`` the template vertices seen on the scan."""
-    from ds_registration.matching.inputs import prepared_input
-    from ds_registration.matching.quality import RegistrationQuality
-    from ds_registration.matching.template_basis import template_basis
-
     cfg = load_config(config)
     say = progress or (lambda message: logger.info("%s", message))
     t = time.perf_counter()
@@ -329,8 +327,6 @@ def register_partial_scan_mesh(
     # verdict's explained fractions dropped by up to 0.08 and 11 of 16 were flagged, against 6 with it.
     kept = _inliers(points)
     if normals is None:  # the scan mesh's normals are consistently oriented (outwards): carry them to the points
-        from ds_registration.geometry.shape import vertex_normals
-
         _, nearest = scipy.spatial.cKDTree(scan_mesh.vertices).query(points)
         normals = vertex_normals(scan_mesh.vertices, scan_mesh.faces)[nearest]
     fit = fit_partial(basis, points[kept], np.asarray(normals)[kept], camera_locations, seed=cfg.seed)
