@@ -77,7 +77,7 @@ scan:
   density_quantile: 0.02     # lowest-density Poisson vertices trimmed (open parts of the scan)
   prealign: ransac           # template-to-scan rigid step: "ransac" (FPFH), "fgr", or "none" (poses known)
   min_overlap: 0.5           # fraction of the aligned template that must lie near the scan
-  partial: auto              # auto: a scan seen from one side (scan mesh vector area / area > 0.25) takes the partial path; always, never
+  partial: auto              # auto: a scan seen from one side (scan mesh vector area / area > 0.15) takes the partial path; always, never
 
 adaptation:
   steps: 0                   # test-time adaptation: Adam steps of the unsupervised loss on the pair itself (0 = off; needs weights)

@@ -176,7 +176,7 @@ class ScanConfig:
     density_quantile: float = 0.02  # lowest-density Poisson vertices trimmed (open parts of the scan)
     prealign: str = "ransac"  # template-to-scan rigid step: "ransac" (FPFH), "fgr", or "none" (poses known)
     min_overlap: float = 0.5  # fraction of the aligned template that must lie near the scan
-    partial: str = "auto"  # "auto": a scan seen from one side (scan mesh vector area / area > 0.25) takes the partial path; "always", "never"
+    partial: str = "auto"  # "auto": a scan seen from one side (scan mesh vector area / area > 0.15) takes the partial path; "always", "never"
 
     def validate(self):
         if not 5 <= self.poisson_depth <= 12:

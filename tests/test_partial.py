@@ -74,3 +74,21 @@ def test_partial_scan_is_right_on_the_seen_part_or_flagged(ring_scan, cameras):
     if result.quality["ok"]:
         unseen = ~seen
         assert 100 * np.median(np.linalg.norm(result.deformed_template_vertices[unseen] - posed[unseen], axis=1)) / scale < 8.0
+
+
+def test_a_body_cut_in_half_by_a_plane_takes_the_partial_path_and_is_right_on_its_half():
+    template = load_human_template()
+    v, f = np.asarray(template.vertices, dtype=np.float64), np.asarray(template.faces, dtype=np.int64)
+    rotation = random_rotation(31)
+    posed = (pose_template(template, seed=5) - v.mean(0)) @ rotation.T
+    side = posed @ rotation[:, 0]  # the body's left-right axis, turned with it
+    kept_faces = f[(side > np.median(side))[f].all(axis=1)]
+    used = np.unique(kept_faces)
+    index = np.full(len(posed), -1)
+    index[used] = np.arange(len(used))
+    result = register_scan_to_template((posed[used], index[kept_faces]), (v, f))
+    assert result.quality["partial"] and result.quality["view_vector_area_ratio"] > PARTIAL_RATIO
+    scale = np.sqrt(Shape(posed, f).area)
+    error = 100 * np.linalg.norm(result.scan_mesh.vertices[result.template_to_scan_vertex[used]] - posed[used], axis=1) / scale
+    assert result.quality["ok"] and error.mean() < 4.0, (error.mean(), result.quality["warnings"])
+    assert result.quality["stretched_edge_fraction"] < 0.03

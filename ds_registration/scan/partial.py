@@ -41,8 +41,9 @@ agrees (cosine > 0.5) — those that have a partner on the scan; correspondences
 
 **Detecting a partial scan** (:func:`vector_area_ratio`): the area-weighted normals of a closed surface
 cancel, those of a surface seen from one side do not. On the scan meshes (Poisson, density-trimmed,
-remeshed) of three FAUST_r subjects in random poses the ratio measured 0.02–0.055 at 4 and 8 views and
-0.63–0.87 at 1 and 2 views; above :data:`PARTIAL_RATIO` a scan is taken as partial.
+remeshed) of FAUST_r subjects in random poses the ratio measured 0.02–0.061 at 4 and 8 views and 0.56–0.87 at
+1 and 2 views; FAUST_r meshes cut in half by a plane 0.18–0.25 (two-sided, so lower); above :data:`PARTIAL_RATIO`
+a scan is taken as partial.
 
 References
 ----------
@@ -72,7 +73,7 @@ logger = logging.getLogger(__name__)
 __all__ = ["PartialFit", "PartialStart", "vector_area_ratio", "partial_starts", "fit_partial", "PARTIAL_RATIO"]
 
 #: ``vector_area_ratio`` of the scan mesh above this: the scan sees the object from one side.
-PARTIAL_RATIO = 0.25
+PARTIAL_RATIO = 0.15
 
 # Two finalists' fits are one basin when their deformed templates lie this close (median vertex distance / sqrt(area)).
 SAME_BASIN = 0.05

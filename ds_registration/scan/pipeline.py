@@ -224,6 +224,7 @@ def register_scan_mesh(
         result = register_partial_scan_mesh(scan_mesh, scan_points, template, normals=normals, camera_locations=camera_locations,
                                             config=cfg, progress=say)
         result.quality["view_vector_area_ratio"] = ratio
+        result.quality["partial_reason"] = "one-sided scan" if cfg.scan.partial == "auto" else "scan.partial: always"
         return result
     timings: dict[str, float] = {}
     t = time.perf_counter()
