@@ -22,12 +22,9 @@ import numpy as np
 import scipy.spatial
 
 import ds_registration as dsr
-from ds_registration.evaluation.datasets import evaluation_dataset
+from ds_registration.evaluation.datasets import evaluation_dataset, posed_scan_pairs
 from ds_registration.evaluation.scan_simulation import simulate_scan
-from ds_registration.evaluation.synthetic import random_rotation
 
-# (subject, template) pairs, as in tools/scan_bench.py.
-PAIRS = [(80, 84), (81, 98), (90, 96), (82, 97), (93, 86), (85, 91), (88, 95), (99, 83)]
 RING = {1: (0,), 2: (0, 1), 4: (0, 2, 4, 6), 8: tuple(range(8))}
 
 
@@ -36,17 +33,13 @@ def main() -> None:
     p.add_argument("--scans", type=int, default=5)
     p.add_argument("--first", type=int, default=0)
     p.add_argument("--views", type=int, nargs="+", default=[1, 2], choices=sorted(RING))
-    p.add_argument("--points", type=int, default=40_000, help="points per scan (hits of the chosen cameras, plus 1 % outliers)")
+    p.add_argument("--points", type=int, default=40_000, help="points per scan (hits of the chosen cameras, plus 1 %% outliers)")
     p.add_argument("--out", default=None)
     args = p.parse_args()
     logging.basicConfig(level=logging.ERROR)
     ds = evaluation_dataset("faust_r")
     rows = []
-    for n, (subject, template) in enumerate(PAIRS[args.first: args.first + args.scans], start=args.first):
-        vs, fs = (np.asarray(a) for a in ds.shape(subject))
-        vt, ft = (np.asarray(a) for a in ds.shape(template))
-        rotation = random_rotation(9000 + n)
-        posed = vs @ rotation.T + np.array([0.3, -0.2, 0.5])
+    for n, subject, template, posed, fs, (vt, ft), rotation in posed_scan_pairs(args.first, args.scans):
         ring = simulate_scan(posed, fs, n_cameras=8, seed=n, up=tuple(rotation[:, 1]), target_points=None, outlier_fraction=0.0,
                              resolution=(480, 360))
         scale = np.sqrt(dsr.Shape(posed, fs).area)

@@ -20,12 +20,9 @@ import time
 import numpy as np
 
 import ds_registration as dsr
-from ds_registration.evaluation.datasets import evaluation_dataset
+from ds_registration.evaluation.datasets import evaluation_dataset, posed_scan_pairs
 from ds_registration.evaluation.scan_simulation import simulate_scan
-from ds_registration.evaluation.synthetic import random_rotation
 
-# (subject, template) pairs: inter- and intra-subject, as in the FAUST_r test split.
-PAIRS = [(80, 84), (81, 98), (90, 96), (82, 97), (93, 86), (85, 91), (88, 95), (99, 83)]
 
 
 def main() -> None:
@@ -39,11 +36,7 @@ def main() -> None:
     logging.basicConfig(level=logging.ERROR)
     ds = evaluation_dataset("faust_r")
     rows = []
-    for n, (subject, template) in enumerate(PAIRS[args.first: args.first + args.scans], start=args.first):
-        vs, fs = (np.asarray(a) for a in ds.shape(subject))
-        vt, ft = (np.asarray(a) for a in ds.shape(template))
-        rotation = random_rotation(9000 + n)
-        posed = vs @ rotation.T + np.array([0.3, -0.2, 0.5])
+    for n, subject, template, posed, fs, (vt, ft), rotation in posed_scan_pairs(args.first, args.scans):
         scan = simulate_scan(posed, fs, n_cameras=args.views, seed=n, up=tuple(rotation[:, 1]))
         t = time.perf_counter()
         result = dsr.register_scan_to_template(scan.points, (vt, ft), weights=None if args.weights == "none" else args.weights)

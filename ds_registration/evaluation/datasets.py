@@ -42,6 +42,8 @@ from ds_registration.geometry.io import read_mesh
 logger = logging.getLogger(__name__)
 
 __all__ = [
+    "SCAN_PAIRS",
+    "posed_scan_pairs",
     "DATA_ENV",
     "data_root",
     "faust_r_available",
@@ -605,3 +607,21 @@ def evaluation_dataset(name: str, root: "str | os.PathLike | None" = None) -> Ev
     base = plain.removesuffix("_anisotropic")
     kind = {"faust_r": FaustREvaluation, "scape": ScapeEvaluation}[base]
     return kind(root, anisotropic=base != plain, rotated=rotated)
+
+
+#: (subject, template) FAUST_r pairs of the scan benchmarks (``tools/scan_bench.py``, ``tools/partial_bench.py``):
+#: inter- and intra-subject, as in the FAUST_r test split.
+SCAN_PAIRS = [(80, 84), (81, 98), (90, 96), (82, 97), (93, 86), (85, 91), (88, 95), (99, 83)]
+
+
+def posed_scan_pairs(first: int = 0, count: int = len(SCAN_PAIRS), root: "str | os.PathLike | None" = None):
+    """Yield ``(n, subject, template, posed, subject_faces, template_mesh, rotation)`` for ``SCAN_PAIRS[first:first+count]``:
+    the subject turned by ``random_rotation(9000 + n)`` and moved by (0.3, -0.2, 0.5) — the scan benchmarks' poses."""
+    from ds_registration.evaluation.synthetic import random_rotation
+
+    ds = evaluation_dataset("faust_r", root)
+    for n, (subject, template) in enumerate(SCAN_PAIRS[first: first + count], start=first):
+        vs, fs = (np.asarray(a) for a in ds.shape(subject))
+        vt, ft = (np.asarray(a) for a in ds.shape(template))
+        rotation = random_rotation(9000 + n)
+        yield n, subject, template, vs @ rotation.T + np.array([0.3, -0.2, 0.5]), fs, (vt, ft), rotation
