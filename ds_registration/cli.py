@@ -72,10 +72,9 @@ EXIT_NOT_OK = 3  # outputs written, but the quality verdict says the result is n
 def _cmd_register(args) -> int:
     from ds_registration.geometry.io import read_mesh
     from ds_registration.scan.outputs import OutputFolder, write_scan_registration
+    from ds_registration.config import load_config
     from ds_registration.scan.pipeline import register_scan_to_template
     from ds_registration.matching.weights import resolve_weights
-
-    from ds_registration.config import load_config
 
     scan, normals = _read_scan(args.scan)
     template = read_mesh(args.template)

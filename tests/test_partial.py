@@ -92,3 +92,29 @@ def test_a_body_cut_in_half_by_a_plane_takes_the_partial_path_and_is_right_on_it
     error = 100 * np.linalg.norm(result.scan_mesh.vertices[result.template_to_scan_vertex[used]] - posed[used], axis=1) / scale
     assert result.quality["ok"] and error.mean() < 4.0, (error.mean(), result.quality["warnings"])
     assert result.quality["stretched_edge_fraction"] < 0.03
+
+
+def test_register_command_writes_the_observed_vertices_of_a_partial_scan(ring_scan, tmp_path):
+    import json
+
+    from ds_registration.cli import main
+    from ds_registration.geometry.io import write_mesh
+
+    v, f, _, ring = ring_scan
+    keep = _views(ring, (0, 1), 20_000)
+    np.save(tmp_path / "scan.npy", ring.points[keep])
+    write_mesh(tmp_path / "template.ply", v, f)
+    cameras = [str(x) for c in ring.camera_locations[[0, 1]] for x in ("--camera", *map(str, c))]
+    code = main(["-q", "register", str(tmp_path / "scan.npy"), str(tmp_path / "template.ply"), "-o", str(tmp_path / "out"), *cameras])
+    result = json.loads((tmp_path / "out" / "result.json").read_text())
+    observed = np.load(tmp_path / "out" / "correspondences.npz")["observed"]
+    assert result["quality"]["partial"] and observed.shape == (len(v),) and 0.2 < observed.mean() < 0.7
+    assert code == (0 if result["quality"]["ok"] else 3)
+    # --partial never: the complete path (written, or refused for too little overlap), no observed set
+    code = main(["-q", "register", str(tmp_path / "scan.npy"), str(tmp_path / "template.ply"), "-o", str(tmp_path / "full"),
+                 "--partial", "never", *cameras])
+    if (tmp_path / "full").exists():
+        assert "observed" not in np.load(tmp_path / "full" / "correspondences.npz")
+        assert not json.loads((tmp_path / "full" / "result.json").read_text())["quality"].get("partial", False)
+    else:
+        assert code == 2
