@@ -96,6 +96,17 @@ class TrackedFrame(CompactRepr):
     timings: dict = dataclasses.field(default_factory=dict)
 
 
+def _release_freed_memory() -> None:
+    """Hand the heap's free pages back to the system (glibc ``malloc_trim``) after a from-scratch frame, whose
+    transient arrays (~1 GB) otherwise stay in the process's resident set, fragmented, over a long run."""
+    try:
+        import ctypes
+
+        ctypes.CDLL("libc.so.6").malloc_trim(0)
+    except (OSError, AttributeError):  # not glibc: nothing to do
+        pass
+
+
 def passes_gates(quality: dict, config: Config) -> bool:
     """Whether a registration's quality figures pass the tracking gates of ``config.tracking`` and the
     matcher's own verdict (``verdict_ok``: no mirrored, torn or inconsistent map)."""
@@ -284,6 +295,12 @@ class DeformableTracker:
     # -- bare point clouds: the warm path ---------------------------------------------------------------
     def _scratch(self, cloud, frame: PreparedFrame) -> tuple[dict, ScanRegistrationResult]:
         """Full registration of a point-cloud frame: Poisson meshing, rigid pre-alignment, Deep Shells."""
+        try:
+            return self._scratch_registration(cloud, frame)
+        finally:
+            _release_freed_memory()
+
+    def _scratch_registration(self, cloud, frame: PreparedFrame) -> tuple[dict, ScanRegistrationResult]:
         cfg = self.config
         t = time.perf_counter()
         mesh = mesh_point_cloud(cloud.points, cloud.normals, depth=cfg.scan.poisson_depth, density_quantile=cfg.scan.density_quantile,
