@@ -327,8 +327,9 @@ def register_partial_scan_mesh(
     # (Open3D, as the meshing does) first. Measured on tools/partial_bench.py's 16 scans (1 % outliers): without it the
     # verdict's explained fractions dropped by up to 0.08 and 11 of 16 were flagged, against 6 with it.
     kept = _inliers(points)
+    scan_tree = scipy.spatial.cKDTree(scan_mesh.vertices)
     if normals is None:  # the scan mesh's normals are consistently oriented (outwards): carry them to the points
-        _, nearest = scipy.spatial.cKDTree(scan_mesh.vertices).query(points)
+        _, nearest = scan_tree.query(points)
         normals = vertex_normals(scan_mesh.vertices, scan_mesh.faces)[nearest]
     fit = fit_partial(basis, points[kept], np.asarray(normals)[kept], camera_locations, seed=cfg.seed)
     fit.template_to_point = kept[fit.template_to_point]
@@ -337,7 +338,7 @@ def register_partial_scan_mesh(
 
     t = time.perf_counter()
     deformed = fit.vertices
-    _, to_scan_vertex = scipy.spatial.cKDTree(scan_mesh.vertices).query(deformed)
+    _, to_scan_vertex = scan_tree.query(deformed)
     _, to_template = scipy.spatial.cKDTree(deformed).query(scan_mesh.vertices)
     gap = np.linalg.norm(deformed - scan_mesh.vertices[to_scan_vertex], axis=1)
     scale = np.sqrt(Shape(scan_mesh.vertices, scan_mesh.faces).area)
