@@ -254,6 +254,22 @@ def test_sliced_is_deterministic_and_sign_normalised(sphere):
     assert np.array_equal(e1[1], e2[1])
 
 
+def test_default_window_threads_follow_the_thread_budget(monkeypatch, sphere):
+    """A batch worker with one compute thread (OMP_NUM_THREADS=1) runs the windows in one thread, not one per
+    core; a budget above the cores is capped by them; the result is the same."""
+    monkeypatch.setattr(spectral.os, "sched_getaffinity", lambda pid: {0, 1, 2, 3}, raising=False)
+    monkeypatch.setenv("OMP_NUM_THREADS", "1")
+    assert spectral._cpu_count() == 1
+    _, _, W, a = sphere
+    one = laplacian_eigenpairs(W, a, 40, window_size=12)
+    monkeypatch.setenv("OMP_NUM_THREADS", "16")
+    assert spectral._cpu_count() == 4
+    monkeypatch.delenv("OMP_NUM_THREADS")
+    assert spectral._cpu_count() == 4
+    for x, y in zip(one, laplacian_eigenpairs(W, a, 40, window_size=12)):
+        assert np.array_equal(x, y)
+
+
 def test_inertia_check_repairs_a_missed_eigenvalue(monkeypatch):
     V, F = _icosphere(3)
     rng = np.random.default_rng(1)  # break the symmetry: simple spectrum

@@ -7,7 +7,9 @@ The scans are the demo's: the shipped CC0 human template (5k vertices) in a new 
 moved, captured by four virtual depth cameras with noise and outliers. Default configuration and weights,
 as ``ds-registration batch`` runs them. Each configuration starts from an empty preprocessing cache (so
 neither profits from the other's cached scan meshes) and is timed end to end as a user sees it: cluster
-start, template preparation, scatter, every scan, shut-down. Writes ``results.json`` with the machine.
+start, template preparation, scatter, every scan, shut-down. Before and after, the machine's own ceiling: two
+single-threaded kernels that share nothing, side by side, over one alone (:func:`parallel_ceiling`) — a
+batch of independent scans cannot beat it. Writes ``results.json`` with the machine.
 """
 
 from __future__ import annotations
@@ -39,6 +41,37 @@ def make_scans(folder: Path, n: int, points: int) -> Path:
             np.save(path, np.hstack([demo.points, demo.normals]))
     write_mesh(folder / "template.ply", demo.template_vertices, demo.template_faces)
     return folder / "template.ply"
+
+
+# Two fixed single-threaded kernels (interpreter loop; small cache-resident matrix products) that need no memory
+# bandwidth: what two processes side by side get out of this machine's two cores when nothing is shared.
+CEILING_KERNEL = """
+import time, numpy as np
+t = time.perf_counter(); x = 0
+for i in range(6_000_000): x += i * i % 7
+a = np.random.default_rng(0).random((160, 160))
+for _ in range(1500): a = np.tanh(a @ a.T * 1e-2)
+print(time.perf_counter() - t)
+"""
+
+
+def parallel_ceiling(rounds: int = 2) -> dict:
+    """The speed-up of two copies of :data:`CEILING_KERNEL` side by side over one alone (2.0 on two free
+    cores; less where the two vCPUs share a physical core or the host is busy), best of ``rounds``."""
+    import subprocess
+
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
+
+    def run(copies: int) -> float:
+        t = time.perf_counter()
+        procs = [subprocess.Popen([sys.executable, "-c", CEILING_KERNEL], env=env, stdout=subprocess.PIPE) for _ in range(copies)]
+        for proc in procs:
+            proc.communicate()
+        return time.perf_counter() - t
+
+    alone = min(run(1) for _ in range(rounds))
+    pair = min(run(2) for _ in range(rounds))
+    return {"one_alone_seconds": alone, "two_side_by_side_seconds": pair, "speedup": 2.0 * alone / pair}
 
 
 def same_outputs(a: Path, b: Path, stems: list[str]) -> dict:
@@ -73,28 +106,37 @@ def main(argv: list[str] | None = None) -> int:
     print(f"{args.scans} scans of {args.points} points generated in {time.perf_counter() - t:.1f} s", flush=True)
     runs = {}
     load_before = os.getloadavg()
+    ceiling = [parallel_ceiling()]
+    print(f"machine ceiling (two single-threaded kernels side by side over one): {ceiling[0]['speedup']:.2f}x", flush=True)
     for workers in (1, 2):
         name = f"{workers}x1"
         out = root / name
         shutil.rmtree(out, ignore_errors=True)
         shutil.rmtree(root / f"cache-{name}", ignore_errors=True)
         os.environ["DS_REGISTRATION_CACHE"] = str(root / f"cache-{name}")  # a cold cache for each (workers inherit it)
-        t = time.perf_counter()
+        t, t_unix = time.perf_counter(), time.time()
         summary = run_batch(root / "input" / "scans", template, out, executor=ExecutorSettings(workers=workers, threads_per_worker=1),
                             progress=False)
         seconds = time.perf_counter() - t
         runs[name] = {"seconds": seconds, "template_seconds": summary["template_seconds"], "counts": summary["counts"],
                       "per_scan_seconds": {k: r.get("seconds") for k, r in summary["scans"].items()},
                       "per_scan_cpu_seconds": {k: r.get("cpu_seconds") for k, r in summary["scans"].items()},
-                      "loadavg_after": os.getloadavg()}
+                      "loadavg_after": os.getloadavg(),
+                      # seconds after the run began: scan meshed from, registered from, written at
+                      "timeline": {k: [round(r["timeline"][s] - t_unix, 2) for s in ("meshing_started", "registration_started", "finished")]
+                                   for k, r in summary["scans"].items() if "timeline" in r}}
         print(f"{name}: {seconds:.1f} s ({summary['counts']}), per scan "
               + ", ".join(f"{v:.1f}" for v in runs[name]["per_scan_seconds"].values()) + " (CPU "
               + ", ".join(f"{v:.1f}" for v in runs[name]["per_scan_cpu_seconds"].values()) + f"); load {os.getloadavg()}", flush=True)
+        print(f"  timeline (meshing from, registration from, done; s): {runs[name]['timeline']}", flush=True)
+    ceiling.append(parallel_ceiling())
+    print(f"machine ceiling after: {ceiling[1]['speedup']:.2f}x", flush=True)
     stems = sorted(runs["1x1"]["per_scan_seconds"])
     result = {
         "command": " ".join(["python", "tools/batch_bench.py", *(argv if argv is not None else sys.argv[1:])]),
         "scans": args.scans, "points": args.points, "runs": runs,
         "speedup_2x1_over_1x1": runs["1x1"]["seconds"] / runs["2x1"]["seconds"],
+        "machine_parallel_ceiling": ceiling,
         "identical": same_outputs(root / "1x1", root / "2x1", stems),
         "machine": machine_info(), "loadavg_before": load_before,
     }

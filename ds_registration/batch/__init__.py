@@ -6,7 +6,7 @@ Builds on :mod:`ds_registration.scan` (the scan-to-template chain and its output
 
 from ds_registration.batch.engine import ExecutorSettings, batch_exit_status, dask_client, map_unordered, run_batch
 from ds_registration.batch.jobs import BatchInputError, ScanJob, find_scans, is_finished, read_scan
-from ds_registration.batch.task import BatchTemplate, prepare_template, register_job
+from ds_registration.batch.task import BatchTemplate, MeshedScan, mesh_job, prepare_template, register_job
 
 __all__ = ["ExecutorSettings", "batch_exit_status", "dask_client", "map_unordered", "run_batch", "BatchInputError", "ScanJob",
-           "find_scans", "is_finished", "read_scan", "BatchTemplate", "prepare_template", "register_job"]
+           "find_scans", "is_finished", "read_scan", "BatchTemplate", "MeshedScan", "mesh_job", "prepare_template", "register_job"]

@@ -6,8 +6,10 @@ same code runs on one machine (:class:`distributed.LocalCluster`) or on many (``
 ``dask worker`` started by the user, ``scheduler="tcp://host:8786"``).
 
 :func:`run_batch` registers one template onto every scan of a folder: the template is prepared once
-(:func:`~ds_registration.batch.task.prepare_template`) and scattered to every worker once; one task per scan
-(:func:`~ds_registration.batch.task.register_job`) writes ``OUT/<stem>/`` atomically with the same files as
+(:func:`~ds_registration.batch.task.prepare_template`) and scattered to every worker once; two tasks per scan —
+its meshing (:func:`~ds_registration.batch.task.mesh_job`, which needs no template, so the workers mesh the
+first scans while the client prepares the template) and its registration
+(:func:`~ds_registration.batch.task.register_job`, preferred over meshing the next scan as soon as it can run) — write ``OUT/<stem>/`` atomically with the same files as
 ``ds-registration register``; scans already there are skipped (resume); a failing scan is recorded and the
 batch goes on. ``OUT/summary.json`` holds, per scan, its status, reason, timings and quality verdict; it is
 rewritten (atomically) after every scan, so it can be watched while the batch runs.
@@ -30,7 +32,8 @@ from pathlib import Path
 from typing import Any, Callable, Iterable, Iterator
 
 from ds_registration.batch.jobs import ScanJob, find_scans, is_finished
-from ds_registration.batch.task import STAGING, finished_record, prepare_template, register_job, set_threads, warm_up
+from ds_registration.config import load_config
+from ds_registration.batch.task import STAGING, finished_record, mesh_job, prepare_template, register_job, set_threads
 
 logger = logging.getLogger(__name__)
 
@@ -158,8 +161,7 @@ def run_batch(
 
     The batch adds no variation (workers, scheduler, order): every task uses the same prepared template,
     config and seed. Outputs depend on ``threads_per_worker`` at rounding level (torch's reductions split work
-    by thread), and on the run-to-run variation of Open3D's rigid pre-alignment that ``register`` has too
-    (docs/batch.md).
+    by thread), not on how many workers run them or where (docs/batch.md).
     """
     from tqdm.auto import tqdm
 
@@ -181,21 +183,25 @@ def run_batch(
 
     logger.info("%d scans, %d already done, %d to register", len(jobs), len(records), len(todo))
     if todo:
+        cfg = load_config(config)
         with dask_client(executor) as client:  # first: an unreachable scheduler fails before any work
             from distributed import as_completed
 
-            # Workers import the libraries while the template is prepared (the futures are kept so that they run).
-            warming = [client.submit(warm_up, executor.threads_per_worker, workers=[w], pure=False, key=f"warm-up-{w}")
-                       for w in client.scheduler_info().get("workers", {})]
-            prepared = prepare_template(template, config, weights)
+            threads = executor.threads_per_worker
+            tag = os.urandom(4).hex()  # keys unique to this run: a shared scheduler may hold an earlier batch's
+            # The workers mesh the first scans (no template needed) while the template is prepared here; a
+            # registration that can run is preferred over meshing the next scan (priority).
+            meshed = {job.stem: client.submit(mesh_job, job, cfg, threads, key=f"mesh-{job.stem}-{tag}", pure=False)
+                      for job in todo}
+            prepared = prepare_template(template, cfg, weights)
             summary.update(weights=prepared.weights, template_seconds=round(prepared.seconds, 3))
             logger.info("template prepared in %.1f s", prepared.seconds)
+            shared = client.scatter(prepared, broadcast=True, hash=False)  # once per worker, not once per task
+            futures = {client.submit(register_job, meshed[job.stem], shared, str(out), threads,
+                                     key=f"register-{job.stem}-{tag}", pure=False, priority=10): job for job in todo}
             out.mkdir(parents=True, exist_ok=True)
             _clean_staging(out)
             save()
-            shared = client.scatter(prepared, broadcast=True, hash=False)  # once per worker, not once per task
-            futures = {client.submit(register_job, job, shared, str(out), executor.threads_per_worker,
-                                     key=f"register-{job.stem}-{os.urandom(4).hex()}", pure=False): job for job in todo}
             bar = tqdm(total=len(jobs), initial=len(jobs) - len(todo), desc="scans", unit="scan", disable=not progress)
             for future in as_completed(futures):
                 job = futures[future]
@@ -204,6 +210,7 @@ def run_batch(
                 except Exception as exc:  # KilledWorker: the task outlived Dask's retries
                     record = _lost_record(job, exc)
                 future.release()  # a result held by a worker lost later is then not recomputed
+                meshed.pop(job.stem).release()
                 records[job.stem] = record
                 if record["status"] != "ok":
                     logger.warning("%s: %s: %s", job.stem, record["status"], record.get("reason"))
@@ -211,7 +218,6 @@ def run_batch(
                 bar.update(1)
                 bar.set_postfix({k: v for k, v in _counts(records).items() if v}, refresh=False)
             bar.close()
-            del warming
     _clean_staging(out)
     save(done=True)
     return summary

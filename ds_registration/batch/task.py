@@ -4,9 +4,11 @@ Why a prepared template: preprocessing (eigenpairs, SHOT) is invariant to rigid 
 :class:`~ds_registration.geometry.preprocess.PreparedShape` serves every scan; with the feature network
 loaded once as well, the workers receive everything once (Dask scatters it) and no task repeats it.
 
-:func:`register_job` is what runs on a worker: it reads the scan, runs
-:func:`~ds_registration.scan.pipeline.register_scan_to_template` with ``threads`` compute threads (torch and
-BLAS), and writes the same files as ``ds-registration register``
+:func:`mesh_job` and :func:`register_job` are what runs on a worker, ``threads`` compute threads (torch and
+BLAS) each. :func:`mesh_job` reads the scan and meshes it (:func:`~ds_registration.scan.pipeline.mesh_scan`),
+the stage that needs no template, so that the first scans are meshed while the template is prepared;
+:func:`register_job` runs the rest of :func:`~ds_registration.scan.pipeline.register_scan_to_template`
+(:func:`~ds_registration.scan.pipeline.register_scan_mesh`) and writes the same files as ``ds-registration register``
 (:func:`~ds_registration.scan.outputs.write_scan_registration`) — exactly once: into a staging folder, then
 renamed onto ``OUT/<stem>/`` with a rename that fails if another attempt got there first (a retry after a
 lost worker, say). Errors of the scan are returned as a record, not raised, so the batch goes on.
@@ -39,7 +41,7 @@ from ds_registration.batch.jobs import ScanJob, is_finished, read_scan
 
 logger = logging.getLogger(__name__)
 
-__all__ = ["BatchTemplate", "prepare_template", "register_job", "STAGING", "quality_summary", "finished_record", "set_threads", "warm_up"]
+__all__ = ["BatchTemplate", "MeshedScan", "prepare_template", "mesh_job", "register_job", "STAGING", "quality_summary", "finished_record", "set_threads"]
 
 #: Hidden folder inside OUT where scans are written before they are renamed into place.
 STAGING = ".batch-staging"
@@ -126,18 +128,6 @@ def set_threads(threads: int) -> None:
     threadpool_limits(limits=threads)
 
 
-def warm_up(threads: int) -> None:
-    """Import the registration's libraries in a worker, with its thread limit, before the first scan arrives
-    (run while the client prepares the template)."""
-    set_threads(threads)
-    import ds_registration.scan.pipeline  # noqa: F401  (torch, open3d, scipy)
-
-    try:
-        import fast_simplification  # noqa: F401  (the remesher's, with its own OpenMP)
-    except ImportError:
-        pass
-
-
 def _write_once(out: Path, job: ScanJob, result, points: np.ndarray, template: BatchTemplate, extra: dict, write_id: str) -> bool:
     """Write the scan's folder exactly once; False when another attempt already wrote it."""
     from ds_registration.scan.outputs import OutputFolder, write_scan_registration
@@ -155,44 +145,95 @@ def _write_once(out: Path, job: ScanJob, result, points: np.ndarray, template: B
     return True
 
 
-def register_job(job: ScanJob, template: BatchTemplate, out: "str | os.PathLike", threads: int = 1) -> dict:
-    """Register ``template`` onto one scan and write ``OUT/<stem>/``; returns the scan's record.
+@dataclasses.dataclass(frozen=True, eq=False, repr=False)
+class MeshedScan(CompactRepr):
+    """A scan read and meshed on a worker (:func:`mesh_job`), waiting for its registration.
+
+    Attributes
+    ----------
+    job : the scan.
+    mesh : the :class:`~ds_registration.scan.meshing.ScanMesh` the template is registered onto.
+    points : the scan's points (a mesh scan: its vertices as given), the residuals are measured against them.
+    normals : the points' normals when the file had them (the partial path uses them), else None.
+    timings : ``read`` and ``scan_meshing`` seconds.
+    seconds, cpu_seconds : wall and worker-process CPU time of the stage.
+    started : when the stage began (Unix time), for the batch's timeline.
+    """
+
+    job: ScanJob
+    mesh: Any
+    points: np.ndarray
+    normals: "np.ndarray | None"
+    timings: dict
+    seconds: float
+    cpu_seconds: float
+    started: float
+
+
+def _failed_record(job: ScanJob, exc: BaseException, seconds: float) -> dict:
+    logger.warning("scan %s failed: %s", job.path, exc)
+    return {"scan": job.path, "output": None, "status": "failed", "reason": f"{type(exc).__name__}: {exc}",
+            "traceback": traceback.format_exc(limit=6), "worker": _worker_name(), "seconds": seconds}
+
+
+def mesh_job(job: ScanJob, config: Config, threads: int = 1) -> "MeshedScan | dict":
+    """Read one scan and mesh it (no template needed); a scan that cannot be read or meshed gives its
+    ``"failed"`` record instead, which :func:`register_job` passes on."""
+    from ds_registration.scan.pipeline import mesh_scan
+
+    t0, cpu0, started = time.perf_counter(), time.process_time(), time.time()
+    set_threads(threads)
+    try:
+        scan, normals = read_scan(job.path)
+        read_seconds = time.perf_counter() - t0
+        t = time.perf_counter()
+        mesh, points = mesh_scan(scan, normals=normals, config=config)
+        timings = {"read": read_seconds, "scan_meshing": time.perf_counter() - t}
+    except Exception as exc:  # this scan's record; the batch goes on
+        return _failed_record(job, exc, time.perf_counter() - t0)
+    return MeshedScan(job, mesh, points, normals, timings, time.perf_counter() - t0, time.process_time() - cpu0, started)
+
+
+def register_job(meshed: "MeshedScan | dict", template: BatchTemplate, out: "str | os.PathLike", threads: int = 1) -> dict:
+    """Register ``template`` onto one meshed scan and write ``OUT/<stem>/``; returns the scan's record.
 
     The record: ``status`` ``"ok"`` (written, verdict ok), ``"not_ok"`` (written, the verdict failed:
     ``reason`` says why) or ``"failed"`` (nothing written: ``reason`` is the error); ``timings`` (seconds
-    per stage, plus ``read`` and ``write``), ``quality`` (the verdict's headline), ``worker``, ``seconds`` and
-    ``cpu_seconds`` (the worker process's CPU time meanwhile: how much of a core the scan really had).
+    per stage, with ``read`` and ``scan_meshing`` from :func:`mesh_job` and ``write``), ``quality`` (the
+    verdict's headline), ``worker``, ``seconds`` and ``cpu_seconds`` (both stages; CPU of the worker process
+    meanwhile: how much of a core the scan really had), ``timeline`` (Unix times the stages began and ended).
     """
-    from ds_registration.scan.pipeline import register_scan_to_template
+    from ds_registration.scan.pipeline import register_scan_mesh
 
+    if isinstance(meshed, dict):  # reading or meshing failed: its record
+        return meshed
+    job = meshed.job
     out = Path(out)
-    t0, cpu0 = time.perf_counter(), time.process_time()
+    t0, cpu0, registration_started = time.perf_counter(), time.process_time(), time.time()
     worker = _worker_name()
     if is_finished(out, job.stem):  # a retry after the worker that wrote it was lost
         return finished_record(job, out, worker=worker, seconds=0.0, note="written by an earlier attempt")
     set_threads(threads)
     write_id = uuid.uuid4().hex[:12]
     try:
+        result = register_scan_mesh(meshed.mesh, meshed.points, template.matched, normals=meshed.normals,
+                                    config=template.config, weights=template.model)
         t = time.perf_counter()
-        scan, normals = read_scan(job.path)
-        read_seconds = time.perf_counter() - t
-        result = register_scan_to_template(scan, template.matched, normals=normals, config=template.config, weights=template.model)
-        t = time.perf_counter()
-        points = np.asarray(scan[0] if isinstance(scan, tuple) else scan)  # a mesh scan: its vertices
         extra = {"scan": job.path, "template": template.path, "batch": {"write_id": write_id, "worker": worker, "threads": threads}}
-        written = _write_once(out, job, result, points, template, extra, write_id)
-        timings = {"read": read_seconds, **result.timings, "write": time.perf_counter() - t}
+        result.timings = {**meshed.timings, **result.timings}
+        written = _write_once(out, job, result, meshed.points, template, extra, write_id)
+        timings = {**result.timings, "write": time.perf_counter() - t}
     except Exception as exc:  # any failure of this scan is its record; the batch goes on
-        logger.warning("scan %s failed: %s", job.path, exc)
-        return {"scan": job.path, "output": None, "status": "failed", "reason": f"{type(exc).__name__}: {exc}",
-                "traceback": traceback.format_exc(limit=6), "worker": worker, "seconds": time.perf_counter() - t0}
+        return _failed_record(job, exc, meshed.seconds + time.perf_counter() - t0)
+    seconds = meshed.seconds + time.perf_counter() - t0
     if not written:
-        return finished_record(job, out, worker=worker, seconds=time.perf_counter() - t0, note="written by another attempt")
+        return finished_record(job, out, worker=worker, seconds=seconds, note="written by another attempt")
     quality = result.quality
     return {"scan": job.path, "output": str(out / job.stem), "status": "ok" if quality["ok"] else "not_ok",
             "reason": None if quality["ok"] else "; ".join(quality["warnings"]), "timings": timings,
-            "quality": quality_summary(quality), "write_id": write_id, "worker": worker, "seconds": time.perf_counter() - t0,
-            "cpu_seconds": time.process_time() - cpu0}  # of the worker process: below seconds x threads when cores are short
+            "quality": quality_summary(quality), "write_id": write_id, "worker": worker, "seconds": seconds,
+            "cpu_seconds": meshed.cpu_seconds + time.process_time() - cpu0,  # below seconds x threads when cores are short
+            "timeline": {"meshing_started": meshed.started, "registration_started": registration_started, "finished": time.time()}}
 
 
 def _worker_name() -> str:

@@ -492,10 +492,17 @@ def _solve_dense(W, a, k):
 
 
 def _cpu_count():
+    """Threads for the windows: the usable cores, capped by ``OMP_NUM_THREADS`` where it is set (the
+    thread budget a batch worker or a user gives this process; the result does not depend on it)."""
     try:
-        return max(1, len(os.sched_getaffinity(0)))
+        cores = max(1, len(os.sched_getaffinity(0)))
     except AttributeError:  # pragma: no cover - non-Linux
-        return max(1, os.cpu_count() or 1)
+        cores = max(1, os.cpu_count() or 1)
+    try:
+        return max(1, min(cores, int(os.environ.get("OMP_NUM_THREADS", cores))))
+    except ValueError:  # e.g. "4,2" (nested levels): its first level
+        first = os.environ["OMP_NUM_THREADS"].split(",")[0]
+        return max(1, min(cores, int(first))) if first.isdigit() else cores
 
 
 class _SlicingError(RuntimeError):
@@ -837,7 +844,8 @@ def laplacian_eigenpairs(stiffness, mass, k, *, method="sliced", tol=1e-10,
         Relative overlap of adjacent windows (``"sliced"``), default 0.05.
     workers : int, optional
         Threads running windows in parallel (``"sliced"``), default: the
-        number of usable CPU cores.  Results do not depend on it.
+        number of usable CPU cores, at most ``OMP_NUM_THREADS`` where that
+        is set.  Results do not depend on it.
     log : bool
         If True also return a dict of diagnostics (timings, windows,
         residuals).

@@ -34,7 +34,7 @@ from ds_registration.geometry.shape import Shape, as_shape, mesh_arrays, vertex_
 
 logger = logging.getLogger(__name__)
 
-__all__ = ["ScanRegistrationResult", "register_scan_to_template", "register_scan_mesh", "register_partial_scan_mesh", "check_units", "ScanError"]
+__all__ = ["ScanRegistrationResult", "register_scan_to_template", "mesh_scan", "register_scan_mesh", "register_partial_scan_mesh", "check_units", "ScanError"]
 
 
 @dataclasses.dataclass(repr=False)
@@ -119,9 +119,14 @@ def check_units(scan_points: Any, template_vertices: Any, max_ratio: float = UNI
     )
 
 
-def _scan_as_mesh(scan: Any, normals, camera_locations, config: Config) -> tuple[ScanMesh, np.ndarray]:
-    """A point cloud goes through Poisson meshing; a mesh is cleaned and remeshed. Returns (mesh, points)."""
-    sc, rm = config.scan, config.remesh
+def mesh_scan(scan: Any, *, normals: np.ndarray | None = None, camera_locations: np.ndarray | None = None,
+              config: Any = None) -> tuple[ScanMesh, np.ndarray]:
+    """The first stage of :func:`register_scan_to_template`, which needs no template: a point cloud goes
+    through Poisson meshing (:func:`~ds_registration.scan.meshing.mesh_point_cloud`), a mesh is cleaned and
+    remeshed to ``config.remesh.target_vertices``. Returns ``(scan mesh, the scan's points)`` — the points
+    the residuals are measured against (a mesh scan: its vertices as given)."""
+    cfg = load_config(config)
+    sc, rm = cfg.scan, cfg.remesh
     if _is_mesh(scan):
         from ds_registration.geometry.remesh import remesh
 
@@ -130,13 +135,13 @@ def _scan_as_mesh(scan: Any, normals, camera_locations, config: Config) -> tuple
         shape, _ = as_shape((vertices, faces), on_components="largest")
         v, f = shape.vertices, shape.faces
         if abs(shape.n_vertices - rm.target_vertices) > 0.1 * rm.target_vertices:
-            v, f = remesh(v, f, rm.target_vertices, seed=config.seed)
+            v, f = remesh(v, f, rm.target_vertices, seed=cfg.seed)
         mesh = ScanMesh(v, f, np.ones(len(v)), {"seconds": {"remesh": time.perf_counter() - t}, "input": "mesh"})
         return mesh, np.asarray(vertices, dtype=np.float64)
     points = np.asarray(scan.points if hasattr(scan, "points") else scan, dtype=np.float64)
     mesh = mesh_point_cloud(
         scan, normals, depth=sc.poisson_depth, density_quantile=sc.density_quantile,
-        camera_locations=camera_locations, target_vertices=rm.target_vertices, seed=config.seed,
+        camera_locations=camera_locations, target_vertices=rm.target_vertices, seed=cfg.seed,
     )
     return mesh, points
 
@@ -183,7 +188,7 @@ def register_scan_to_template(
     check_units(mesh_arrays(scan)[0] if _is_mesh(scan) else getattr(scan, "points", scan), _template_arrays(template)[0])
     t = time.perf_counter()
     say("meshing the scan")
-    scan_mesh, scan_points = _scan_as_mesh(scan, normals, camera_locations, cfg)
+    scan_mesh, scan_points = mesh_scan(scan, normals=normals, camera_locations=camera_locations, config=cfg)
     meshing = time.perf_counter() - t
     say(f"  scan mesh: {scan_mesh.n_vertices} vertices ({meshing:.1f} s)")
     result = register_scan_mesh(scan_mesh, scan_points, template, known_pose=known_pose, config=cfg, weights=weights, progress=say,
