@@ -2,8 +2,8 @@
 # random rotations and anisotropic re-sampling as augmentation, no labels. Resumable:
 #   python tools/human_training_folder.py          # links the shapes into runs/human_shapes (git-ignored)
 #   OMP_NUM_THREADS=2 ds-registration train --config configs/train_human.yaml -o runs/human
-# The checkpoint stays in runs/human/ (git-ignored): weights derived from research-only data are not committed. Not run yet: preparing the 131 shapes and their
-# anisotropic copies took ~9 s a shape on this CPU (session 4 stopped it for the batch benchmark).
+# The latest checkpoint is kept in checkpoints/human/ (see checkpoints/README.md: copy it to runs/human to continue;
+# derived from research-only data like the shipped weights; not in the package). Session 6: steps 500-1540.
 train:
   steps: 3000              # optimiser steps (the shipped faust_r.pt: 450)
   pairs_per_step: 8        # gradients summed over this many pairs (reference: 53)
