@@ -100,6 +100,8 @@ tracking:
   prior_weight: 0.0          # pull of the predicted coefficients (0: none)
   max_distance_start: 0.2    # robust cut-off of the first iteration, x sqrt(template area)
   max_distance_end: 0.02     # robust cut-off of the last iteration, x sqrt(template area)
+  backward_points: 4000      # frame points voting for template vertices per iteration (more: slower, a little more accurate)
+  query_eps: 0.5             # nearest neighbours within (1 + eps) of the nearest (0: exact; measured 17 % faster, error +0.03 x100)
   min_explained: 0.85        # re-initialise below this fraction of frame points on the deformed template
   max_point_residual: 0.005  # re-initialise above this median point-to-template distance / sqrt(area)
   max_folded_faces: 0.08     # re-initialise above this fraction of template faces folded over

@@ -27,6 +27,7 @@ import os
 import queue
 import threading
 import time
+import sys
 import traceback
 from pathlib import Path
 from typing import Any
@@ -40,6 +41,11 @@ logger = logging.getLogger(__name__)
 __all__ = ["GraphError", "PipelineError", "NodeSpec", "GraphSpec", "Pipeline", "RunReport", "load_graph"]
 
 _POLL = 0.1  # seconds between checks of the stop flag while waiting on a queue
+# While a graph runs, threads hand the interpreter lock over after this many seconds (Python's default: 5 ms).
+# The tracking node's k-d tree queries start and join threads a few hundred times a frame, each waiting for the
+# lock while a source or sink thread holds it; measured on the hard 4-camera recording, interleaved runs:
+# 1.45-1.70 frames/s end to end with 0.5 ms against 1.30-1.59 with 5 ms (docs/tracking.md).
+_SWITCH_INTERVAL = 0.0005
 
 
 class GraphError(ValueError):
@@ -313,6 +319,8 @@ class Pipeline:
                     logger.error("node %r failed to close: %s", node.name, exc)
 
         t0 = time.perf_counter()
+        switch_interval = sys.getswitchinterval()
+        sys.setswitchinterval(min(switch_interval, _SWITCH_INTERVAL))  # restored below
         threads = [threading.Thread(target=worker, args=(n,), name=f"node-{n.name}", daemon=True) for n in self.nodes]
         for t in threads:
             t.start()
@@ -332,6 +340,7 @@ class Pipeline:
             raise
         finally:
             bar.close()
+            sys.setswitchinterval(switch_interval)
         report = RunReport(out, run_id, sorted(context.completed), dict(processed), skipped, dict(failure) or None,
                            time.perf_counter() - t0)
         if failure:

@@ -88,6 +88,7 @@ class WarmFitParams:
     truncate: bool = False  # coarse levels start from the prediction low-passed to k (else keep its details)
     explained_distance: float = 0.015  # a point within this of the template is explained by it
     workers: int = 2  # threads of each k-d tree query (the queries are the bulk of an iteration)
+    query_eps: float = 0.0  # approximate nearest neighbours within (1 + eps) of the nearest (0: exact)
     seed: int = 0
 
 
@@ -172,12 +173,13 @@ def _targets(basis: TemplateBasis, frame: PreparedFrame, x: np.ndarray, nx: np.n
              params: WarmFitParams, backward: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
     """Per vertex: the weighted mean of its forward and backward partners (targets) and their total weight."""
     q, nq, beta = frame.sample_points, frame.sample_normals, frame.beta
-    _, j = frame.product_tree.query(np.hstack([x, beta * nx]), workers=params.workers)
+    ex = np.hstack([x, beta * nx])
+    _, j = frame.product_tree.query(ex, eps=params.query_eps, workers=params.workers)
     d = np.linalg.norm(q[j] - x, axis=1)
     cos = np.einsum("ij,ij->i", nx, nq[j])
     wf = _tukey(d, cutoff) * (cos > params.min_normal_cos)
     qb, nb = q[backward], nq[backward]
-    _, i = scipy.spatial.cKDTree(np.hstack([x, beta * nx])).query(np.hstack([qb, beta * nb]), workers=params.workers)
+    _, i = scipy.spatial.cKDTree(ex).query(np.hstack([qb, beta * nb]), eps=params.query_eps, workers=params.workers)
     db = np.linalg.norm(qb - x[i], axis=1)
     cosb = np.einsum("ij,ij->i", nb, nx[i])
     wb = _tukey(db, cutoff) * (cosb > params.min_normal_cos)

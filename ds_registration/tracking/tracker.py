@@ -162,7 +162,7 @@ def warm_fit_params(config: Config) -> WarmFitParams:
     return dataclasses.replace(
         base, levels=levels, iterations=iterations, normal_weight=tc.normal_weight, smoothness=tc.smoothness,
         prior_weight=tc.prior_weight, max_distance_start=tc.max_distance_start, max_distance_end=tc.max_distance_end,
-        seed=config.seed,
+        backward_points=tc.backward_points, query_eps=tc.query_eps, seed=config.seed,
     )
 
 
