@@ -187,13 +187,20 @@ def run_batch(
         with dask_client(executor) as client:  # first: an unreachable scheduler fails before any work
             from distributed import as_completed
 
+            from concurrent.futures import ThreadPoolExecutor
+
+            from ds_registration.batch.worker_setup import BatchWorkerSetup
+
             threads = executor.threads_per_worker
             tag = os.urandom(4).hex()  # keys unique to this run: a shared scheduler may hold an earlier batch's
-            # The workers mesh the first scans (no template needed) while the template is prepared here; a
-            # registration that can run is preferred over meshing the next scan (priority).
-            meshed = {job.stem: client.submit(mesh_job, job, cfg, threads, key=f"mesh-{job.stem}-{tag}", pure=False)
-                      for job in todo}
-            prepared = prepare_template(template, cfg, weights)
+            # The template is prepared here while the workers import their libraries and then mesh the first
+            # scans (no template needed); a registration that can run is preferred over meshing the next scan.
+            with ThreadPoolExecutor(1) as pool:
+                preparing = pool.submit(prepare_template, template, cfg, weights)
+                client.register_plugin(BatchWorkerSetup(threads))  # every worker imports before its first task
+                meshed = {job.stem: client.submit(mesh_job, job, cfg, threads, key=f"mesh-{job.stem}-{tag}", pure=False)
+                          for job in todo}
+                prepared = preparing.result()
             summary.update(weights=prepared.weights, template_seconds=round(prepared.seconds, 3))
             logger.info("template prepared in %.1f s", prepared.seconds)
             shared = client.scatter(prepared, broadcast=True, hash=False)  # once per worker, not once per task

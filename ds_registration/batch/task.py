@@ -41,7 +41,7 @@ from ds_registration.batch.jobs import ScanJob, is_finished, read_scan
 
 logger = logging.getLogger(__name__)
 
-__all__ = ["BatchTemplate", "MeshedScan", "prepare_template", "mesh_job", "register_job", "STAGING", "quality_summary", "finished_record", "set_threads"]
+__all__ = ["BatchTemplate", "MeshedScan", "prepare_template", "mesh_job", "register_job", "STAGING", "quality_summary", "finished_record", "set_threads", "warm_up"]
 
 #: Hidden folder inside OUT where scans are written before they are renamed into place.
 STAGING = ".batch-staging"
@@ -126,6 +126,19 @@ def set_threads(threads: int) -> None:
     if torch.get_num_threads() != threads:
         torch.set_num_threads(threads)
     threadpool_limits(limits=threads)
+
+
+def warm_up(threads: int) -> None:
+    """Import the registration's libraries in a worker, with its thread limit, before its first task
+    (:class:`~ds_registration.batch.worker_setup.BatchWorkerSetup`)."""
+    set_threads(threads)
+    import ds_registration.scan.pipeline  # noqa: F401  (torch, open3d, scipy, the matching modules)
+    import ds_registration.scan.outputs  # noqa: F401  (the writers)
+
+    try:
+        import fast_simplification  # noqa: F401  (the remesher's, with its own OpenMP)
+    except ImportError:
+        pass
 
 
 def _write_once(out: Path, job: ScanJob, result, points: np.ndarray, template: BatchTemplate, extra: dict, write_id: str) -> bool:
