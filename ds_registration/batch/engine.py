@@ -32,8 +32,8 @@ from pathlib import Path
 from typing import Any, Callable, Iterable, Iterator
 
 from ds_registration.batch.jobs import ScanJob, find_scans, is_finished
-from ds_registration.config import load_config
 from ds_registration.batch.task import STAGING, finished_record, mesh_job, prepare_template, register_job, set_threads
+from ds_registration.config import load_config
 
 logger = logging.getLogger(__name__)
 
@@ -203,12 +203,12 @@ def run_batch(
                 prepared = preparing.result()
             summary.update(weights=prepared.weights, template_seconds=round(prepared.seconds, 3))
             logger.info("template prepared in %.1f s", prepared.seconds)
+            out.mkdir(parents=True, exist_ok=True)
+            _clean_staging(out)  # before any registration can stage its folder there
+            save()
             shared = client.scatter(prepared, broadcast=True, hash=False)  # once per worker, not once per task
             futures = {client.submit(register_job, meshed[job.stem], shared, str(out), threads,
                                      key=f"register-{job.stem}-{tag}", pure=False, priority=10): job for job in todo}
-            out.mkdir(parents=True, exist_ok=True)
-            _clean_staging(out)
-            save()
             bar = tqdm(total=len(jobs), initial=len(jobs) - len(todo), desc="scans", unit="scan", disable=not progress)
             for future in as_completed(futures):
                 job = futures[future]
