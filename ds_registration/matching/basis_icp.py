@@ -52,7 +52,10 @@ stretched-edge fraction and the folded-face fraction of the deformation.
 
 from __future__ import annotations
 
+import concurrent.futures
+import contextlib
 import dataclasses
+import functools
 import logging
 import time
 
@@ -87,7 +90,7 @@ class WarmFitParams:
     prior_weight: float = 0.0  # nu: pull of the predicted coefficients
     truncate: bool = False  # coarse levels start from the prediction low-passed to k (else keep its details)
     explained_distance: float = 0.015  # a point within this of the template is explained by it
-    workers: int = 2  # threads of each k-d tree query (the queries are the bulk of an iteration)
+    workers: int = 2  # threads for the k-d tree queries (the bulk of an iteration): 2 runs the two directions side by side
     query_eps: float = 0.0  # approximate nearest neighbours within (1 + eps) of the nearest (0: exact)
     seed: int = 0
 
@@ -170,16 +173,25 @@ def _tukey(distance: np.ndarray, cutoff: float) -> np.ndarray:
 
 
 def _targets(basis: TemplateBasis, frame: PreparedFrame, x: np.ndarray, nx: np.ndarray, cutoff: float,
-             params: WarmFitParams, backward: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
-    """Per vertex: the weighted mean of its forward and backward partners (targets) and their total weight."""
+             params: WarmFitParams, backward: np.ndarray, pool=None) -> tuple[np.ndarray, np.ndarray, float]:
+    """Per vertex: the weighted mean of its forward and backward partners (targets) and their total weight.
+
+    With a ``pool`` (one worker thread) the backward query runs there while this thread runs the forward
+    one: two queries side by side instead of each split over threads started per call."""
     q, nq, beta = frame.sample_points, frame.sample_normals, frame.beta
     ex = np.hstack([x, beta * nx])
-    _, j = frame.product_tree.query(ex, eps=params.query_eps, workers=params.workers)
+    qb, nb = q[backward], nq[backward]
+    backward_query = functools.partial(scipy.spatial.cKDTree(ex).query, np.hstack([qb, beta * nb]), eps=params.query_eps)
+    if pool is not None:
+        pending = pool.submit(backward_query)
+        _, j = frame.product_tree.query(ex, eps=params.query_eps)
+        _, i = pending.result()
+    else:
+        _, j = frame.product_tree.query(ex, eps=params.query_eps, workers=params.workers)
+        _, i = backward_query(workers=params.workers)
     d = np.linalg.norm(q[j] - x, axis=1)
     cos = np.einsum("ij,ij->i", nx, nq[j])
     wf = _tukey(d, cutoff) * (cos > params.min_normal_cos)
-    qb, nb = q[backward], nq[backward]
-    _, i = scipy.spatial.cKDTree(ex).query(np.hstack([qb, beta * nb]), eps=params.query_eps, workers=params.workers)
     db = np.linalg.norm(qb - x[i], axis=1)
     cosb = np.einsum("ij,ij->i", nb, nx[i])
     wb = _tukey(db, cutoff) * (cosb > params.min_normal_cos)
@@ -204,11 +216,14 @@ def warm_fit(basis: TemplateBasis, frame: PreparedFrame, start: WarmState, param
     """
     from threadpoolctl import threadpool_limits
 
-    with threadpool_limits(limits=1, user_api="blas"):  # skinny products: one thread is faster, and leaves a core to I/O
-        return _warm_fit(basis, frame, start, params, prior)
+    with contextlib.ExitStack() as stack:
+        stack.enter_context(threadpool_limits(limits=1, user_api="blas"))  # skinny products: one thread is faster, and leaves a core to I/O
+        pool = stack.enter_context(concurrent.futures.ThreadPoolExecutor(1)) if params.workers >= 2 else None
+        return _warm_fit(basis, frame, start, params, prior, pool)
 
 
-def _warm_fit(basis: TemplateBasis, frame: PreparedFrame, start: WarmState, params: WarmFitParams, prior: WarmState | None) -> WarmFit:
+def _warm_fit(basis: TemplateBasis, frame: PreparedFrame, start: WarmState, params: WarmFitParams, prior: WarmState | None,
+              pool) -> WarmFit:
     timings = {"prepare": frame.seconds}
     t = time.perf_counter()
     levels = [min(int(k), basis.k_max) for k in params.levels]
@@ -238,7 +253,7 @@ def _warm_fit(basis: TemplateBasis, frame: PreparedFrame, start: WarmState, para
             body = basis.vertices + displacement
             x = body @ rotation.T + translation
             nx = basis.normals(x)
-            target, weight, agreement = _targets(basis, frame, x, nx, schedule[min(step, total - 1)], params, backward)
+            target, weight, agreement = _targets(basis, frame, x, nx, schedule[min(step, total - 1)], params, backward, pool)
             step += 1
             seen = weight > 0
             if seen.sum() < 10:
