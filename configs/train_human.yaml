@@ -3,7 +3,7 @@
 #   python tools/human_training_folder.py          # links the shapes into runs/human_shapes (git-ignored)
 #   OMP_NUM_THREADS=2 ds-registration train --config configs/train_human.yaml -o runs/human
 # The latest checkpoint is kept in checkpoints/human/ (see checkpoints/README.md: copy it to runs/human to continue;
-# derived from research-only data like the shipped weights; not in the package). Session 6: steps 500-2120.
+# derived from research-only data like the shipped weights; not in the package). Session 6: steps 500-2120; session 7: 2120-3000 (complete).
 train:
   steps: 3000              # optimiser steps (the shipped faust_r.pt: 450)
   pairs_per_step: 8        # gradients summed over this many pairs (reference: 53)
