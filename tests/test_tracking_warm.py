@@ -7,6 +7,7 @@ short where a test needs them.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 
 import numpy as np
@@ -159,3 +160,40 @@ def test_folder_run_resumes_each_frame_written_once(small_template, tmp_path):
     assert record["mode"] in ("warm", "reinit") and record["run_id"] == 2  # resumed from the stored frame 2
     summary = json.loads((tmp_path / "run" / "summary.json").read_text())
     assert summary["frames"] == 4 and summary["modes"].get("scratch") == 1
+
+
+@pytest.fixture(scope="module")
+def one_camera_frames():
+    return list(hard_sequence(4, target_points=15_000, n_cameras=1, seed=1))
+
+
+def test_one_sided_views_are_detected_and_back_facing_vertices_get_no_pairs(template, frames, one_camera_frames):
+    from ds_registration.matching.basis_icp import WarmFitParams, facing_weights, prepare_frame
+
+    tracker = DeformableTracker(template)
+    basis, params = tracker.basis, WarmFitParams()
+    one = one_camera_frames[0]
+    seen_from_one = prepare_frame(basis, one.points, one.normals, params)
+    assert seen_from_one.view_direction is not None  # normals towards one sensor: a one-sided view
+    assert prepare_frame(basis, frames[0].points, frames[0].normals, params).view_direction is None  # four cameras
+    truth = one.truth
+    normals = basis.normals(truth)
+    facing = facing_weights(seen_from_one, truth, normals, params)
+    towards = normals @ seen_from_one.view_direction
+    assert np.all(facing[towards < 0.0] == 0.0) and np.all(facing[towards > 0.2] == 1.0)
+    # Known sensor centres take precedence: a vertex facing any of them keeps its pairs.
+    with_cameras = prepare_frame(basis, one.points, one.normals, params, camera_locations=one.camera_locations)
+    assert with_cameras.cameras is not None
+    assert facing_weights(with_cameras, truth, normals, dataclasses.replace(params, visibility=False)) is None
+
+
+def test_one_camera_warm_frames_are_better_with_visibility(template, one_camera_frames):
+    errors = {}
+    for visibility in (True, False):
+        tracker = DeformableTracker(template)
+        tracker.params = dataclasses.replace(tracker.params, visibility=visibility)
+        tracker.restore(0, one_camera_frames[0].truth)
+        errors[visibility] = [surface_error(tracker.track(f.points, normals=f.normals).deformed_template_vertices, f.truth, template[1])
+                              for f in one_camera_frames[1:]]
+    assert np.mean(errors[True]) < 0.85 * np.mean(errors[False]), errors
+    assert np.mean(errors[True]) < 3.5, errors

@@ -69,7 +69,8 @@ from ds_registration.matching.template_basis import TemplateBasis, WarmState, ed
 
 logger = logging.getLogger(__name__)
 
-__all__ = ["WarmFitParams", "WarmFit", "PreparedFrame", "prepare_frame", "warm_fit", "fit_figures", "point_to_template"]
+__all__ = ["WarmFitParams", "WarmFit", "PreparedFrame", "prepare_frame", "warm_fit", "facing_weights", "fit_figures",
+           "point_to_template"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -92,6 +93,9 @@ class WarmFitParams:
     explained_distance: float = 0.015  # a point within this of the template is explained by it
     workers: int = 2  # threads for the k-d tree queries (the bulk of an iteration): 2 runs the two directions side by side
     query_eps: float = 0.0  # approximate nearest neighbours within (1 + eps) of the nearest (0: exact)
+    visibility: bool = True  # vertices facing away from the sensor get no pairs (when it is known or the view one-sided)
+    facing_ramp: tuple = (0.0, 0.2)  # a vertex's pairs weigh 0 below the first cosine to the sensor, fully above the second
+    one_sided: float = 0.3  # without camera locations: |mean point normal| above this is one view (its direction the sensor's)
     seed: int = 0
 
 
@@ -108,6 +112,8 @@ class PreparedFrame(CompactRepr):
     beta: float
     normals_estimated: bool
     seconds: float
+    cameras: np.ndarray | None = None  # (c, 3) sensor centres, when known
+    view_direction: np.ndarray | None = None  # (3,) towards the sensor of a one-sided view without camera locations
 
 
 @dataclasses.dataclass(repr=False)
@@ -160,11 +166,35 @@ def prepare_frame(basis: TemplateBasis, points: np.ndarray, normals: np.ndarray 
             flip = np.einsum("ij,ij->i", n, q - q.mean(axis=0)) < 0  # outwards from the centroid
         n[flip] *= -1.0
     beta = params.normal_weight * basis.sqrt_area
+    cameras = None if camera_locations is None or not len(camera_locations) else np.asarray(camera_locations, dtype=np.float64)
+    view = None
+    if cameras is None and len(n):
+        mean_normal = n.mean(axis=0)  # normals point to the sensors: one camera gives ~0.75, a ring of them ~0.03
+        if np.linalg.norm(mean_normal) > params.one_sided:
+            view = mean_normal / np.linalg.norm(mean_normal)
     return PreparedFrame(
         points=p, sample_points=q, sample_normals=n, tree=scipy.spatial.cKDTree(p),
         product_tree=scipy.spatial.cKDTree(np.hstack([q, beta * n])), beta=beta, normals_estimated=estimated,
-        seconds=time.perf_counter() - t,
+        seconds=time.perf_counter() - t, cameras=cameras, view_direction=view,
     )
+
+
+def facing_weights(frame: PreparedFrame, x: np.ndarray, nx: np.ndarray, params: WarmFitParams) -> np.ndarray | None:
+    r"""Per vertex, how far it faces a sensor: the cosine :math:`\max_c n_x^\top (c - x) / \lVert c - x\rVert`
+    (to the view direction for a one-sided view without camera locations), ramped from 0 at
+    ``facing_ramp[0]`` to 1 at ``facing_ramp[1]``. ``None`` when nothing is known of the sensors (every vertex
+    may be seen). A vertex facing away from every sensor cannot have been seen: its pairs would be with the
+    silhouette or the other side, and they pull the template round the body."""
+    if not params.visibility or (frame.cameras is None and frame.view_direction is None):
+        return None
+    if frame.cameras is not None:
+        to_camera = frame.cameras[:, None, :] - x[None]
+        to_camera /= np.maximum(np.linalg.norm(to_camera, axis=2, keepdims=True), 1e-12)
+        cosine = np.einsum("nj,cnj->cn", nx, to_camera).max(axis=0)
+    else:
+        cosine = nx @ frame.view_direction
+    lo, hi = params.facing_ramp
+    return np.clip((cosine - lo) / max(hi - lo, 1e-12), 0.0, 1.0)
 
 
 def _tukey(distance: np.ndarray, cutoff: float) -> np.ndarray:
@@ -195,6 +225,10 @@ def _targets(basis: TemplateBasis, frame: PreparedFrame, x: np.ndarray, nx: np.n
     db = np.linalg.norm(qb - x[i], axis=1)
     cosb = np.einsum("ij,ij->i", nb, nx[i])
     wb = _tukey(db, cutoff) * (cosb > params.min_normal_cos)
+    facing = facing_weights(frame, x, nx, params)
+    if facing is not None:
+        wf = wf * facing
+        wb = wb * facing[i]
     # Balance the two directions: as many backward votes in total as forward pairs.
     scale = wf.sum() / max(wb.sum(), 1e-12)
     wb = wb * scale

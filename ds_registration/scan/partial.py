@@ -81,7 +81,10 @@ SAME_BASIN = 0.05
 # A from-scratch fit: more iterations on the coarse levels than a warm frame needs, a wider first cut-off and a
 # tighter last one (measured on 2-view FAUST_r scans, tools/partial_bench.py: the last cut-off 0.02 -> 0.008 cut the
 # stretched-edge fraction from 2-6 % to 0-2 % and the seen-part error by 0.4 on average).
-FROM_SCRATCH = WarmFitParams(iterations=(8, 6, 5, 3, 2, 2, 2), max_distance_start=0.3, max_distance_end=0.008, workers=1)
+# Visibility off: on the partial benchmark's 16 scans it changed which fits won without a gain (mean where the verdict
+# passes 5.0 -> 5.1 at two views; docs/partial.md); the tracker's warm frames keep it.
+FROM_SCRATCH = WarmFitParams(iterations=(8, 6, 5, 3, 2, 2, 2), max_distance_start=0.3, max_distance_end=0.008, workers=1,
+                             visibility=False)
 
 
 @dataclasses.dataclass(frozen=True, repr=False)
