@@ -1,9 +1,9 @@
 """Seconds per training pair (loss + backward) against an earlier commit, in one command; and the same numbers.
 
-    OMP_NUM_THREADS=1 python tools/compare_training_speed.py [--baseline fa73829] [--samples 2000] [--repeats 5]
+    OMP_NUM_THREADS=1 python tools/compare_training_speed.py [--baseline fa73829] [--samples 2000] [--repeats 5] [--threads 1]
 
 The baseline commit is checked out into a temporary git worktree. Each measurement runs in a fresh Python
-process (one thread), alternating baseline and this tree, on the same FAUST_r pairs (cached preprocessing),
+process (``--threads``, default one), alternating baseline and this tree, on the same FAUST_r pairs (cached preprocessing),
 the same shipped weights and the same seeds; the first pair of each process is a warm-up and not timed (it
 fills per-process caches). Every process also writes the loss and the weight gradients of one fixed pair and
 seed, and the script prints how far this tree's are from the baseline's (relative norm), so the speed-up is
@@ -25,8 +25,8 @@ REPO = Path(__file__).resolve().parents[1]
 WORKER = r"""
 import json, sys, time
 import numpy as np, torch
-torch.set_num_threads(1)
 spec = json.loads(sys.argv[1])
+torch.set_num_threads(spec.get("threads", 1))
 import ds_registration as dsr
 from ds_registration.evaluation.datasets import FaustR
 from ds_registration.learning.training import pair_loss
@@ -54,7 +54,8 @@ print(json.dumps({"seconds": times}))
 
 
 def run(repo: Path, spec: dict) -> list[float]:
-    env = dict(os.environ, PYTHONPATH=str(repo), OMP_NUM_THREADS="1", MKL_NUM_THREADS="1")
+    threads = str(spec.get("threads", 1))
+    env = dict(os.environ, PYTHONPATH=str(repo), OMP_NUM_THREADS=threads, MKL_NUM_THREADS=threads)
     out = subprocess.run([sys.executable, "-c", WORKER, json.dumps(spec)], env=env, cwd=repo, capture_output=True, text=True)
     if out.returncode:
         raise RuntimeError(f"worker failed in {repo}:\n{out.stderr[-3000:]}")
@@ -69,12 +70,13 @@ def main() -> None:
     p.add_argument("--samples", type=int, default=2000)
     p.add_argument("--pairs", type=int, default=3, help="timed pairs per process")
     p.add_argument("--repeats", type=int, default=3, help="processes per side")
+    p.add_argument("--threads", type=int, default=1, help="torch / BLAS threads per process")
     args = p.parse_args()
     from ds_registration.evaluation.datasets import data_root
     from ds_registration.matching.weights import shipped_weights
 
     spec = {"root": str(data_root()), "ids": [0, 11, 25, 37], "weights": str(shipped_weights()), "samples": args.samples,
-            "pairs": args.pairs}
+            "pairs": args.pairs, "threads": args.threads}
     with tempfile.TemporaryDirectory() as tmp:
         base = Path(tmp) / "baseline"
         subprocess.run(["git", "-C", str(REPO), "worktree", "add", "--detach", str(base), args.baseline], check=True,
@@ -91,7 +93,7 @@ def main() -> None:
             subprocess.run(["git", "-C", str(REPO), "worktree", "remove", "--force", str(base)], capture_output=True)
     med = {k: statistics.median(v) for k, v in times.items()}
     rel = {k: float(np.linalg.norm(new[k] - old[k]) / np.linalg.norm(old[k])) for k in ("weight", "bias")}
-    print(f"samples {args.samples}: median seconds per training pair: baseline {med['baseline']:.3f}, this tree "
+    print(f"samples {args.samples}, {args.threads} thread(s): median seconds per training pair: baseline {med['baseline']:.3f}, this tree "
           f"{med['this tree']:.3f}, speed-up {med['baseline'] / med['this tree']:.2f}x")
     print(f"same pair and seed: loss {float(old['loss']):.7g} vs {float(new['loss']):.7g} "
           f"(relative {abs(float(new['loss']) - float(old['loss'])) / abs(float(old['loss'])):.1e}); "
