@@ -38,6 +38,9 @@ matching:
   finalists: 4               # global search: the best starts of different basins run to the end; the features decide
   runoff_points: 2500        # the finalists' initial plan and OT level run on this many farthest points (refinement: all)
   runoff_k: 60               # the finalists race through the refinement up to this k; only the winner goes on to refinement.k_max
+  half_fusion: true          # try the winner with half of the body from a disagreeing runner-up (matching/fusion.py)
+  fusion_agreement: 0.8      # runners-up whose map agrees with the winner's on more of the area are not tried
+  fusion_margin: 0.1         # a fused map replaces the winner when its feature cost is lower by this (relative)
   sigma: 0.1                 # log K = -D / (2 sigma^2), D normalised by its mean (reference)
   sinkhorn_iterations: 3     # row/column projections per OT level (reference; paper: 10)
   feature_sinkhorn_iterations: 10  # projections for the initial feature matching

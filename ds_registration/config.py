@@ -102,6 +102,9 @@ class MatchingConfig:
     finalists: int = 4  # global search: the best starts of different basins run to the end; the features decide
     runoff_points: int = 2500  # the finalists' initial plan and OT level run on this many farthest points (refinement: all)
     runoff_k: int = 60  # the finalists race through the refinement up to this k; only the winner goes on to refinement.k_max
+    half_fusion: bool = True  # try the winner with half of the body from a disagreeing runner-up (matching/fusion.py)
+    fusion_agreement: float = 0.8  # runners-up whose map agrees with the winner's on more of the area are not tried
+    fusion_margin: float = 0.1  # a fused map replaces the winner when its feature cost is lower by this (relative)
     sigma: float = 0.1  # reference: log K = -D / (2 sigma^2) with D normalised by its mean
     sinkhorn_iterations: int = 3  # reference: 3 row/column projections (paper: 10)
     feature_sinkhorn_iterations: int = 10  # initial feature matching
@@ -117,6 +120,9 @@ class MatchingConfig:
         _choice(self, "marginals", ("uniform", "area"))
         _choice(self, "rigid_alignment", ("search", "features", "none"))
         _positive(self, "prune_margin", "finalists", "runoff_k", "runoff_points")
+        if not 0.0 <= self.fusion_agreement <= 1.0 or not 0.0 <= self.fusion_margin < 1.0:
+            raise ConfigError(f"matching.fusion_agreement must lie in [0, 1] and matching.fusion_margin in [0, 1), "
+                              f"got {self.fusion_agreement} and {self.fusion_margin}")
         for name in ("schedule", "test_schedule"):
             ks = list(getattr(self, name))
             if not ks or any(k < 2 for k in ks) or ks != sorted(ks):

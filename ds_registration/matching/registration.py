@@ -33,6 +33,7 @@ from ds_registration.matching.remeshed_inputs import carry_back, regularise_inpu
 from ds_registration.geometry.shape import vertex_normals
 from ds_registration.matching.quality import assess_figures, assess_map, map_chirality, map_feature_cost
 from ds_registration.matching.result import DeepShellsResult, assemble_result
+from ds_registration.matching.fusion import fuse_halves
 from ds_registration.matching.shells import SpectralShape, hard_maps_from_ot, ot_shells, refine_hard, refinement_schedule
 from ds_registration.matching.sinkhorn import flush_denormals, sinkhorn
 from ds_registration.matching.warm import warm_start_plan
@@ -199,6 +200,9 @@ def _register(source: Any, target: Any, max_correspondence_distance: float | Non
     normals = (vertex_normals(px.vertices, px.shape.faces), vertex_normals(py.vertices, py.shape.faces))
     runs = [_race(px, py, posed_shape(x, start), y, start, cfg, fx, fy, normals, low, timings) for start in finalists]
     winner, figures = _run_off(runs, cfg)
+    if len(runs) > 1 and mc.half_fusion:
+        winner, fusion_figures = _fuse(px, py, runs, winner, cfg, fx, fy, normals, low)
+        figures.update(fusion_figures)
     return _finish(px, py, winner, schedule[len(low):], cfg, winner.start.rotation @ rotation, winner.start.translation,
                    max_correspondence_distance, choice, (fx, fy), figures)
 
@@ -254,6 +258,28 @@ def _run_off(runs: list[_Run], cfg: Config) -> tuple[_Run, dict]:
     return best, {"runoff_margin": float((second.figures["feature_cost"] - cost) / max(cost, 1e-30)),
                   "runoff_runner_up": second.start.name if second.start is not None else None,
                   "runoff_candidates": [{"start": r.start.name, **r.figures} for r in runs if r.start is not None]}
+
+
+def _fuse(px, py, runs: list[_Run], winner: _Run, cfg: Config, fx, fy, normals, schedule: list[int]) -> tuple[_Run, dict]:
+    """The winner, or a map with half of it from a runner-up that agrees better with the features (:mod:`.fusion`)."""
+    t = time.perf_counter()
+    mc = cfg.matching
+
+    def refine(map_xy, map_yx):
+        return _refine_from_plan(winner.x, winner.y, None, cfg, schedule, {}, (map_xy, map_yx))
+
+    def score(map_xy):
+        return (map_feature_cost(fx, fy, map_xy, px.mass),
+                map_chirality(px.vertices, normals[0], py.vertices[map_xy], normals[1][map_xy], px.mass))
+
+    fusion = fuse_halves(winner, runs, (fx, fy), refine, score, mc.fusion_agreement, mc.fusion_margin, UPRIGHT_CHIRALITY)
+    winner.timings["half_fusion"] = time.perf_counter() - t
+    figures = {"half_fusion_tried": fusion.tried, "half_fusion": fusion.partner}
+    if fusion.refined is None:
+        return winner, figures
+    fused = _Run(winner.start, winner.x, winner.y, fusion.refined, winner.timings,
+                 {"feature_cost": fusion.feature_cost, "chirality": fusion.chirality})
+    return fused, figures
 
 
 def _refine_from_plan(x: SpectralShape, y: SpectralShape, plan, cfg: Config, schedule: list[int], timings: dict, maps=None):

@@ -1,0 +1,113 @@
+r"""Half fusion of the run-off's maps: one part of the body from the winner, the other from a runner-up.
+
+The run-off (:mod:`.registration`) races whole-body starts; on strongly bent pose pairs every start can end
+half right: the legs right and the upper body matched turned by 180° about the spine, or the other way round
+(measured on rotated SCAPE 59→66 and 70→57: the winner's lower half within 4–6 ×100 of the truth and its upper
+half at 20–27, a runner-up's exactly the reverse). No whole-body start reaches the right map, but the
+refinement does from a start whose halves come from the two runs — and the learned features tell which:
+the fused map's feature cost is 20–40 % below the winner's (0.116 against 0.187 on 59→66), while the wrong
+fusion (each half from the wrong run) is costlier than either.
+
+For the winner :math:`W` and every run :math:`Q` whose map disagrees with it (less than ``agreement`` of the
+source area mapped within 0.1 :math:`\sqrt{\mathrm{area}}` of :math:`W`'s images, and of every run tried before),
+the source is cut at the area median along its principal axis into halves; the half :math:`H` where :math:`Q`'s
+descriptor distances :math:`\lVert f_x(i) - f_y(\pi_Q(i))\rVert^2` sum lower than :math:`W`'s is taken from
+:math:`Q`:
+
+.. math::
+    \pi(i) = \begin{cases} \pi_Q(i) & i \in H \\ \pi_W(i) & \text{otherwise,} \end{cases} \qquad
+    \pi'(j) = \begin{cases} \pi'_Q(j) & \pi'_W(j) \in H \\ \pi'_W(j) & \text{otherwise} \end{cases}
+
+(the target side takes its labels through :math:`W`'s reverse map) starts the hard refinement up to the run-off's
+:math:`k`. A fused map replaces :math:`W` when it keeps orientation and its feature cost is below :math:`W`'s by
+more than ``margin``; only the winner of that comparison goes on to ``refinement.k_max``.
+
+The principal axis is the body's length for people and animals; the cut is where the run-off's whole-body starts
+disagree about a twist between the two ends. A body turned at more than one joint is not repaired (SCAPE 63→70 stays
+wrong: no runner-up holds the other half).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+
+import numpy as np
+import torch
+
+logger = logging.getLogger(__name__)
+
+__all__ = ["principal_halves", "map_agreement", "fuse_halves"]
+
+
+def principal_halves(vertices: np.ndarray, weights: np.ndarray) -> np.ndarray:
+    """(n,) bool: the vertices above the area-weighted median along the principal axis of the point set."""
+    w = np.asarray(weights, dtype=np.float64)
+    p = np.asarray(vertices, dtype=np.float64)
+    centred = p - (w[:, None] * p).sum(axis=0) / w.sum()
+    axis = np.linalg.eigh((w[:, None] * centred).T @ centred)[1][:, -1]
+    height = centred @ axis
+    order = np.argsort(height)
+    cumulative = np.cumsum(w[order])
+    median = height[order][min(np.searchsorted(cumulative, cumulative[-1] / 2), len(order) - 1)]
+    return height >= median
+
+
+def map_agreement(map_a: np.ndarray, map_b: np.ndarray, target_vertices: np.ndarray, weights: np.ndarray,
+                  tolerance: float) -> float:
+    """Share of the source's weight whose images under the two maps lie within ``tolerance`` of each other."""
+    close = np.linalg.norm(target_vertices[map_a] - target_vertices[map_b], axis=1) < tolerance
+    return float((weights * close).sum() / weights.sum())
+
+
+@dataclasses.dataclass
+class Fusion:
+    """The outcome: ``refined``, the best fused start refined to the run-off's k (None when the winner stays);
+    ``feature_cost``, ``chirality`` of its map; ``tried`` fused starts; ``partner`` the run it took half from."""
+
+    refined: object | None
+    feature_cost: float
+    chirality: float
+    tried: int
+    partner: str | None
+
+
+def fuse_halves(winner, runs, features, refine, score, agreement: float, margin: float, upright: float) -> Fusion:
+    """Try the half fusion of ``winner`` with each disagreeing run of ``runs`` (see the module docstring).
+
+    Runs that agree with one already tried (``agreement``) are one basin and tried once; of a run's two halves the
+    one where its descriptor distances are lower than the winner's is taken, so a partner costs one refinement.
+    ``features`` = (F_x, F_y) per vertex; ``refine(map_xy, map_yx)`` runs the hard refinement up to the run-off's k
+    from the given maps (on the winner's shapes) and returns its result; ``score(map_xy)`` gives (feature cost,
+    chirality) as the run-off measures them.
+    """
+    x, y = winner.x, winner.y
+    fx, fy = features
+    weights = x.mass.double().numpy()
+    target = y.vertices.double().numpy()
+    tolerance = 0.1 * np.sqrt(float(y.mass.double().sum()))
+    halves = principal_halves(x.vertices.double().numpy(), weights)
+    w_xy, w_yx = winner.refined.map_xy, winner.refined.map_yx
+    w_cost = np.sum((fx - fy[w_xy]) ** 2, axis=1)
+    best = Fusion(None, winner.figures["feature_cost"], winner.figures["chirality"], 0, None)
+    bar = winner.figures["feature_cost"] * (1.0 - margin)
+    seen = [w_xy]
+    for run in sorted((r for r in runs if r is not winner), key=lambda r: r.figures["feature_cost"]):
+        r_xy = run.refined.map_xy
+        if any(map_agreement(r_xy, m, target, weights, tolerance) > agreement for m in seen):
+            continue
+        seen.append(r_xy)
+        gain = weights * (w_cost - np.sum((fx - fy[r_xy]) ** 2, axis=1))  # > 0 where the run's pairs are closer
+        half = halves if gain[halves].sum() >= gain[~halves].sum() else ~halves
+        refined = refine(torch.as_tensor(np.where(half, r_xy, w_xy)),
+                         torch.as_tensor(np.where(half[w_yx], run.refined.map_yx, w_yx)))
+        cost, chirality = score(refined.map_xy)
+        tried = best.tried + 1
+        if chirality >= upright and cost < bar and cost < best.feature_cost:
+            best = Fusion(refined, cost, chirality, tried, run.start.name if run.start is not None else None)
+        else:
+            best.tried = tried
+    if best.refined is not None:
+        logger.info("half fusion with the %s run: feature cost %.3f against the winner's %.3f", best.partner,
+                    best.feature_cost, winner.figures["feature_cost"])
+    return best
