@@ -105,6 +105,7 @@ class MatchingConfig:
     half_fusion: bool = True  # try the winner with half of the body from a disagreeing runner-up (matching/fusion.py)
     fusion_agreement: float = 0.8  # runners-up whose map agrees with the winner's on more of the area are not tried
     fusion_margin: float = 0.1  # a fused map replaces the winner when its feature cost is lower by this (relative)
+    fusion_runoff_margin: float = 0.03  # tried only when the run-off's winner leads by less (near-tied basins); 1 = always
     sigma: float = 0.1  # reference: log K = -D / (2 sigma^2) with D normalised by its mean
     sinkhorn_iterations: int = 3  # reference: 3 row/column projections (paper: 10)
     feature_sinkhorn_iterations: int = 10  # initial feature matching
@@ -120,9 +121,10 @@ class MatchingConfig:
         _choice(self, "marginals", ("uniform", "area"))
         _choice(self, "rigid_alignment", ("search", "features", "none"))
         _positive(self, "prune_margin", "finalists", "runoff_k", "runoff_points")
-        if not 0.0 <= self.fusion_agreement <= 1.0 or not 0.0 <= self.fusion_margin < 1.0:
-            raise ConfigError(f"matching.fusion_agreement must lie in [0, 1] and matching.fusion_margin in [0, 1), "
-                              f"got {self.fusion_agreement} and {self.fusion_margin}")
+        if not 0.0 <= self.fusion_agreement <= 1.0 or not 0.0 <= self.fusion_margin < 1.0 or self.fusion_runoff_margin < 0.0:
+            raise ConfigError(f"matching.fusion_agreement must lie in [0, 1], matching.fusion_margin in [0, 1) and "
+                              f"matching.fusion_runoff_margin be >= 0, got {self.fusion_agreement}, {self.fusion_margin} "
+                              f"and {self.fusion_runoff_margin}")
         for name in ("schedule", "test_schedule"):
             ks = list(getattr(self, name))
             if not ks or any(k < 2 for k in ks) or ks != sorted(ks):

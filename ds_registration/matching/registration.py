@@ -200,7 +200,8 @@ def _register(source: Any, target: Any, max_correspondence_distance: float | Non
     normals = (vertex_normals(px.vertices, px.shape.faces), vertex_normals(py.vertices, py.shape.faces))
     runs = [_race(px, py, posed_shape(x, start), y, start, cfg, fx, fy, normals, low, timings) for start in finalists]
     winner, figures = _run_off(runs, cfg)
-    if len(runs) > 1 and mc.half_fusion:
+    # Near-tied basins may each hold half of the truth (measured: the two repaired pairs led by 0.4 % and 1.1 %).
+    if len(runs) > 1 and mc.half_fusion and figures["runoff_margin"] < mc.fusion_runoff_margin:
         winner, fusion_figures = _fuse(px, py, runs, winner, cfg, fx, fy, normals, low)
         figures.update(fusion_figures)
     return _finish(px, py, winner, schedule[len(low):], cfg, winner.start.rotation @ rotation, winner.start.translation,
