@@ -105,7 +105,7 @@ class MatchingConfig:
     half_fusion: bool = True  # try the winner with half of the body from a disagreeing runner-up (matching/fusion.py)
     fusion_agreement: float = 0.8  # runners-up whose map agrees with the winner's on more of the area are not tried
     fusion_margin: float = 0.1  # a fused map replaces the winner when its feature cost is lower by this (relative)
-    fusion_runoff_margin: float = 0.03  # tried only when the run-off's winner leads by less (near-tied basins); 1 = always
+    fusion_runoff_margin: float = 0.06  # tried only when the run-off's winner leads by less (near-tied basins); 1 = always
     sigma: float = 0.1  # reference: log K = -D / (2 sigma^2) with D normalised by its mean
     sinkhorn_iterations: int = 3  # reference: 3 row/column projections (paper: 10)
     feature_sinkhorn_iterations: int = 10  # initial feature matching

@@ -21,8 +21,8 @@ descriptor distances :math:`\lVert f_x(i) - f_y(\pi_Q(i))\rVert^2` sum lower tha
 (the target side takes its labels through :math:`W`'s reverse map) starts the hard refinement up to the run-off's
 :math:`k`. A fused map replaces :math:`W` when it keeps orientation and its feature cost is below :math:`W`'s by
 more than ``margin``; only the winner of that comparison goes on to ``refinement.k_max``. The registration tries it
-only when the run-off was close (``matching.fusion_runoff_margin``, 3 %): each half-right run then scores about as
-well as the other (the two repaired pairs led by 0.4 % and 1.1 %), and a clear winner is left alone.
+only when the run-off was close (``matching.fusion_runoff_margin``, 6 %): each half-right run then scores about as
+well as the other (the three repaired pairs led by 0.4 %, 1.1 % and 3.6 %), and a clear winner is left alone.
 
 The principal axis is the body's length for people and animals; the cut is where the run-off's whole-body starts
 disagree about a twist between the two ends. A body turned at more than one joint is not repaired (SCAPE 63→70 stays

@@ -200,7 +200,7 @@ def _register(source: Any, target: Any, max_correspondence_distance: float | Non
     normals = (vertex_normals(px.vertices, px.shape.faces), vertex_normals(py.vertices, py.shape.faces))
     runs = [_race(px, py, posed_shape(x, start), y, start, cfg, fx, fy, normals, low, timings) for start in finalists]
     winner, figures = _run_off(runs, cfg)
-    # Near-tied basins may each hold half of the truth (measured: the two repaired pairs led by 0.4 % and 1.1 %).
+    # Near-tied basins may each hold half of the truth (measured: the three repaired pairs led by 0.4 %, 1.1 % and 3.6 %).
     if len(runs) > 1 and mc.half_fusion and figures["runoff_margin"] < mc.fusion_runoff_margin:
         winner, fusion_figures = _fuse(px, py, runs, winner, cfg, fx, fy, normals, low)
         figures.update(fusion_figures)
