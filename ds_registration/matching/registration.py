@@ -241,9 +241,13 @@ def _race(px, py, x: SpectralShape, y: SpectralShape, start, cfg: Config, fx, fy
         plan = _initial_plan(x, y, fx, fy, start.xyz_weight, cfg)
     run_timings["initial_plan"] = time.perf_counter() - t
     refined = _refine_from_plan(x, y, plan, cfg, schedule, run_timings)
-    figures = {"feature_cost": map_feature_cost(fx, fy, refined.map_xy, px.mass),
-               "chirality": map_chirality(px.vertices, normals[0], py.vertices[refined.map_xy], normals[1][refined.map_xy], px.mass)}
-    return _Run(start, x, y, refined, run_timings, figures)
+    return _Run(start, x, y, refined, run_timings, _map_figures(px, py, fx, fy, normals, refined.map_xy))
+
+
+def _map_figures(px, py, fx, fy, normals, map_xy) -> dict:
+    """What the run-off compares: the map's agreement with the features and its orientation."""
+    return {"feature_cost": map_feature_cost(fx, fy, map_xy, px.mass),
+            "chirality": map_chirality(px.vertices, normals[0], py.vertices[map_xy], normals[1][map_xy], px.mass)}
 
 
 def _run_off(runs: list[_Run], cfg: Config) -> tuple[_Run, dict]:
@@ -270,8 +274,8 @@ def _fuse(px, py, runs: list[_Run], winner: _Run, cfg: Config, fx, fy, normals, 
         return _refine_from_plan(winner.x, winner.y, None, cfg, schedule, {}, (map_xy, map_yx))
 
     def score(map_xy):
-        return (map_feature_cost(fx, fy, map_xy, px.mass),
-                map_chirality(px.vertices, normals[0], py.vertices[map_xy], normals[1][map_xy], px.mass))
+        figures = _map_figures(px, py, fx, fy, normals, map_xy)
+        return figures["feature_cost"], figures["chirality"]
 
     fusion = fuse_halves(winner, runs, (fx, fy), refine, score, mc.fusion_agreement, mc.fusion_margin, UPRIGHT_CHIRALITY)
     winner.timings["half_fusion"] = time.perf_counter() - t
