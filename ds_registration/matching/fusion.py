@@ -104,11 +104,9 @@ def fuse_halves(winner, runs, features, refine, score, agreement: float, margin:
         refined = refine(torch.as_tensor(np.where(half, r_xy, w_xy)),
                          torch.as_tensor(np.where(half[w_yx], run.refined.map_yx, w_yx)))
         cost, chirality = score(refined.map_xy)
-        tried = best.tried + 1
+        best.tried += 1
         if chirality >= upright and cost < bar and cost < best.feature_cost:
-            best = Fusion(refined, cost, chirality, tried, run.start.name if run.start is not None else None)
-        else:
-            best.tried = tried
+            best = Fusion(refined, cost, chirality, best.tried, run.start.name if run.start is not None else None)
     if best.refined is not None:
         logger.info("half fusion with the %s run: feature cost %.3f against the winner's %.3f", best.partner,
                     best.feature_cost, winner.figures["feature_cost"])
