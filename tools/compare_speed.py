@@ -1,10 +1,12 @@
 """Seconds per registration against an earlier commit, in one command (cached preprocessing, same pairs).
 
-    python tools/compare_speed.py [--baseline ba90a1a] [--pairs 6] [--config YAML]
+    python tools/compare_speed.py [--baseline ba90a1a] [--pairs 6] [--config YAML] [--warm]
 
 The baseline commit is checked out into a temporary git worktree; each pair is registered alternately by the
 baseline and by this tree, each in a fresh Python process with the same warm preprocessing cache and the same
-shipped weights file, and the registration call alone is timed. Prints both medians and their ratio. Research
+shipped weights file, and the registration call alone is timed: the process's first call (imports such as
+Open3D's, weights, first-use costs: ~1 s), or with ``--warm`` a second call of the same pair, what each pair of a
+batch costs. Threads: ``OMP_NUM_THREADS`` (default 1). Prints both medians and their ratio. Research
 data (FAUST_r under ``$DS_REGISTRATION_DATA`` or ../shared/data) is read, never written.
 """
 
@@ -35,6 +37,8 @@ def shape(i):
 a, b = shape(spec["source"]), shape(spec["target"])
 cfg = dsr.load_config(spec["config"])
 pa, pb = dsr.preprocess(a, cfg), dsr.preprocess(b, cfg)
+if spec["warm"]:  # what each pair of a batch sees: the process's first-call costs paid once, untimed
+    dsr.registration_deep_shells(pa, pb, config=cfg, weights=spec["weights"])
 t = time.perf_counter()
 dsr.registration_deep_shells(pa, pb, config=cfg, weights=spec["weights"])
 print(json.dumps({"seconds": time.perf_counter() - t}))
@@ -53,6 +57,7 @@ def main() -> None:
     p.add_argument("--baseline", default="ba90a1a")
     p.add_argument("--pairs", type=int, default=6)
     p.add_argument("--config", default=None)
+    p.add_argument("--warm", action="store_true", help="time a second call in the process (a batch's per-pair cost)")
     args = p.parse_args()
     from ds_registration.evaluation.datasets import data_root, faust_r_test_pairs
     from ds_registration.matching.weights import shipped_weights
@@ -66,7 +71,8 @@ def main() -> None:
         try:
             times: dict[str, list[float]] = {"baseline": [], "this tree": []}
             for source, target in faust_r_test_pairs(args.pairs):
-                spec = {"faust": str(faust), "source": source, "target": target, "weights": weights, "config": args.config}
+                spec = {"faust": str(faust), "source": source, "target": target, "weights": weights, "config": args.config,
+                        "warm": args.warm}
                 run(REPO, spec)  # warms the cache for both (rigid-invariant preprocessing, same key scheme)
                 times["baseline"].append(run(base, spec))
                 times["this tree"].append(run(REPO, spec))

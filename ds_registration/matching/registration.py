@@ -13,6 +13,7 @@ caller's vertices), :mod:`.remeshed_inputs` (irregular inputs through a remeshed
 
 from __future__ import annotations
 
+import concurrent.futures
 import dataclasses
 import logging
 import time
@@ -198,7 +199,7 @@ def _register(source: Any, target: Any, max_correspondence_distance: float | Non
         y = spectral_shape(py, k_needed, mc.runoff_points, cfg.seed + 1)
         _rotate((x,), rotation)
     normals = (vertex_normals(px.vertices, px.shape.faces), vertex_normals(py.vertices, py.shape.faces))
-    runs = [_race(px, py, posed_shape(x, start), y, start, cfg, fx, fy, normals, low, timings) for start in finalists]
+    runs = _races(px, py, x, y, finalists, cfg, fx, fy, normals, low, timings)
     winner, figures = _run_off(runs, cfg)
     # Near-tied basins may each hold half of the truth (measured: the three repaired pairs led by 0.4 %, 1.1 % and 3.6 %).
     if len(runs) > 1 and mc.half_fusion and figures["runoff_margin"] < mc.fusion_runoff_margin:
@@ -242,6 +243,26 @@ def _race(px, py, x: SpectralShape, y: SpectralShape, start, cfg: Config, fx, fy
     run_timings["initial_plan"] = time.perf_counter() - t
     refined = _refine_from_plan(x, y, plan, cfg, schedule, run_timings)
     return _Run(start, x, y, refined, run_timings, _map_figures(px, py, fx, fy, normals, refined.map_xy))
+
+
+def _races(px, py, x, y, finalists, cfg: Config, fx, fy, normals, schedule: list[int], timings: dict) -> list[_Run]:
+    """The finalists' races, side by side on the CPU's threads: the races are independent, and their many
+    small tensor operations use two cores better as two streams than split within each operation."""
+    grad = torch.is_grad_enabled()
+
+    def race(start):
+        return _race(px, py, posed_shape(x, start), y, start, cfg, fx, fy, normals, schedule, timings)
+
+    def race_on_worker(start):
+        # Grad mode and the subnormal flushing are per thread.
+        with torch.set_grad_enabled(grad), flush_denormals():
+            return race(start)
+
+    workers = min(len(finalists), torch.get_num_threads())
+    if workers < 2:
+        return [race(start) for start in finalists]
+    with concurrent.futures.ThreadPoolExecutor(workers) as pool:
+        return list(pool.map(race_on_worker, finalists))
 
 
 def _map_figures(px, py, fx, fy, normals, map_xy) -> dict:

@@ -70,6 +70,18 @@ class SpectralShape(CompactRepr):
     faces: torch.Tensor  # (m, 3) int64
     sample: torch.Tensor | None = None
     sample_weights: torch.Tensor | None = None
+    # Values derived from the vertices and the basis, reused by every level and every start of a registration;
+    # each entry remembers the vertices tensor it was computed from (registration and tracking move shapes by
+    # assigning a new one).
+    _derived: dict = dataclasses.field(default_factory=dict, init=False, repr=False, compare=False)
+
+    def derived(self, name: str, compute: Callable[[], object]):
+        """``compute()``, cached for as long as ``vertices`` and ``evecs`` are the same tensors."""
+        entry = self._derived.get(name)
+        if entry is None or entry[0] is not self.vertices or entry[1] is not self.evecs:
+            entry = (self.vertices, self.evecs, compute())
+            self._derived[name] = entry
+        return entry[2]
 
     @property
     def n(self) -> int:
@@ -105,8 +117,7 @@ def shell_weights(k: int) -> tuple[int, np.ndarray]:
 
 def smooth_source(shape: SpectralShape, k: int) -> torch.Tensor:
     """:math:`X_k = \\Phi_k \\Phi_k^\\top A V` (hard truncation), all vertices."""
-    phi = shape.evecs[:, :k]
-    return phi @ (phi.T @ (shape.mass[:, None] * shape.vertices))
+    return shape.evecs[:, :k] @ _vertex_coefficients(shape)[:k]
 
 
 def smooth_target(shape: SpectralShape, k: int) -> torch.Tensor:
@@ -114,8 +125,14 @@ def smooth_target(shape: SpectralShape, k: int) -> torch.Tensor:
     k_prime, w = shell_weights(k)
     k_prime = min(k_prime, shape.evecs.shape[1])
     w = torch.as_tensor(w[:k_prime], dtype=shape.vertices.dtype)
-    phi = shape.evecs[:, :k_prime]
-    return phi @ (w[:, None] * (phi.T @ (shape.mass[:, None] * shape.vertices)))
+    return shape.evecs[:, :k_prime] @ (w[:, None] * _vertex_coefficients(shape)[:k_prime])
+
+
+def _vertex_coefficients(shape: SpectralShape) -> torch.Tensor:
+    """:math:`\\Phi^\\top A V` for the whole basis, once per shape (each level takes its first k rows)."""
+    if shape.vertices.requires_grad or shape.evecs.requires_grad or shape.mass.requires_grad:
+        return shape.evecs.T @ (shape.mass[:, None] * shape.vertices)
+    return shape.derived("vertex_coefficients", lambda: shape.evecs.T @ (shape.mass[:, None] * shape.vertices))
 
 
 def vertex_normals_torch(vertices: torch.Tensor, faces: torch.Tensor) -> torch.Tensor:
@@ -300,8 +317,15 @@ class RefinementResult(CompactRepr):
     distance: np.ndarray  # (n_x,) embedding distance to the chosen target
 
 
-def _nearest(e_q: torch.Tensor, e_db: torch.Tensor, chunk: int = 2048) -> torch.Tensor:
-    """Exact nearest neighbour of each query row among the database rows (squared Euclidean)."""
+def _nearest(e_q: torch.Tensor, e_db: torch.Tensor, chunk: int = 2048, tree_max_dim: int = 32) -> torch.Tensor:
+    """Exact nearest neighbour of each query row among the database rows (squared Euclidean).
+
+    Up to ``tree_max_dim`` dimensions a k-d tree answers (about 15x faster at 5k points and 12 dimensions than
+    the dense product, which writes an n x n matrix); above it the dense product in chunks.
+    """
+    if e_db.shape[1] <= tree_max_dim:
+        tree = scipy.spatial.cKDTree(e_db.double().numpy())
+        return torch.as_tensor(tree.query(e_q.double().numpy())[1], dtype=torch.long)
     db_sq = (e_db * e_db).sum(dim=1)[None, :]
     out = torch.empty(e_q.shape[0], dtype=torch.long)
     for s in range(0, e_q.shape[0], chunk):
@@ -369,8 +393,10 @@ def refine_hard(
     rw = None
     if area_weights:
         rw = (x.mass / x.mass.mean(), y.mass / y.mass.mean())
-    neighbours_y = surface_neighbours(y.vertices.double().numpy(), local_candidates)
-    neighbours_x = surface_neighbours(x.vertices.double().numpy(), local_candidates)
+    neighbours_y, neighbours_x = (
+        s.derived(f"surface_neighbours_{local_candidates}", lambda s=s: surface_neighbours(s.vertices.double().numpy(), local_candidates))
+        for s in (y, x)
+    )
     C = tau = None
     cand_d = cand_i = None
     for k in schedule:
