@@ -36,6 +36,31 @@ def test_loss_is_finite_and_reaches_the_weights(shapes):
     assert model.filter.weight.grad.abs().sum() > 0
 
 
+def test_a_step_on_two_threads_gives_the_gradient_of_the_summed_losses(shapes):
+    from ds_registration.config import load_config
+    from ds_registration.matching.features import SpectralConvFeatures
+
+    cfg = load_config(CONFIG)
+    torch.manual_seed(0)
+    model = SpectralConvFeatures(352, 16, 16, 2.5e4)
+    pairs = [(0, 1), (2, 0), (1, 2)]
+
+    def jobs():
+        return [training.PairJob(shapes[i], shapes[j], np.random.default_rng([7, n])) for n, (i, j) in enumerate(pairs)]
+
+    model.zero_grad()
+    losses = [pair_loss(model, shapes[i], shapes[j], cfg, np.random.default_rng([7, n]), 300) for n, (i, j) in enumerate(pairs)]
+    torch.stack(losses).sum().backward()
+    expected = [p.grad.clone() for p in model.parameters()]
+    threaded, grads = training.step_gradients(model, jobs(), cfg, 300, workers=2)
+    again, grads_again = training.step_gradients(model, jobs(), cfg, 300, workers=2)
+    np.testing.assert_allclose(threaded, [float(v) for v in losses], rtol=1e-5)
+    for g, e, g2 in zip(grads, expected, grads_again):
+        assert float((g - e).norm() / e.norm()) < 1e-4, float((g - e).norm() / e.norm())  # float32 sums in another order
+        assert torch.equal(g, g2)  # the same sum whichever thread finishes first
+    assert threaded == again
+
+
 def _run(out, stop_after=None):
     settings = TrainSettings(steps=4, pairs_per_step=2, samples=300, checkpoint_every=2, seed=3)
     return train(_SHAPES, out, settings, config={**CONFIG, "features": {"num_eigenpairs": 50, "out_channels": 16}},

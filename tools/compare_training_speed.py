@@ -1,6 +1,6 @@
 """Seconds per training pair (loss + backward) against an earlier commit, in one command; and the same numbers.
 
-    OMP_NUM_THREADS=1 python tools/compare_training_speed.py [--baseline fa73829] [--samples 2000] [--repeats 5] [--threads 1]
+    OMP_NUM_THREADS=1 python tools/compare_training_speed.py [--baseline fa73829] [--samples 2000] [--repeats 5] [--threads 1] [--step]
 
 The baseline commit is checked out into a temporary git worktree. Each measurement runs in a fresh Python
 process (``--threads``, default one), alternating baseline and this tree, on the same FAUST_r pairs (cached preprocessing),
@@ -37,8 +37,23 @@ ds = FaustR(spec["root"])
 shapes = [dsr.preprocess(ds.shape(i), cfg) for i in spec["ids"]]
 model = load_weights(spec["weights"])
 times = []
+from ds_registration.learning import training
+step_pairs = [(a % len(shapes), (a + 1) % len(shapes)) for a in range(spec["pairs"])]
+def sequential_step():
+    model.zero_grad()
+    for r, (i, j) in enumerate(step_pairs):
+        pair_loss(model, shapes[i], shapes[j], cfg, np.random.default_rng([spec["seed"], r]), spec["samples"]).backward()
+def training_step():  # this tree's step: the pairs side by side on the threads
+    jobs = [training.PairJob(shapes[i], shapes[j], np.random.default_rng([spec["seed"], r])) for r, (i, j) in enumerate(step_pairs)]
+    training.step_gradients(model, jobs, cfg, spec["samples"])
 with flush_denormals():
-    for r, (i, j) in enumerate([(0, 1)] + [(a % len(shapes), (a + 1) % len(shapes)) for a in range(spec["pairs"])]):
+    if spec["step"]:
+        step = training_step if hasattr(training, "step_gradients") else sequential_step
+        step()  # warm-up
+        t = time.perf_counter()
+        step()
+        times = [(time.perf_counter() - t) / len(step_pairs)] * len(step_pairs)
+    for r, (i, j) in enumerate([] if spec["step"] else [(0, 1)] + [(a % len(shapes), (a + 1) % len(shapes)) for a in range(spec["pairs"])]):
         model.zero_grad()
         t = time.perf_counter()
         loss = pair_loss(model, shapes[i], shapes[j], cfg, np.random.default_rng([spec["seed"], r]), spec["samples"])
@@ -71,12 +86,14 @@ def main() -> None:
     p.add_argument("--pairs", type=int, default=3, help="timed pairs per process")
     p.add_argument("--repeats", type=int, default=3, help="processes per side")
     p.add_argument("--threads", type=int, default=1, help="torch / BLAS threads per process")
+    p.add_argument("--step", action="store_true", help="time whole training steps of --pairs pairs (seconds per pair = "
+                   "step time / pairs): the baseline's pairs one after the other, this tree's as its training runs them")
     args = p.parse_args()
     from ds_registration.evaluation.datasets import data_root
     from ds_registration.matching.weights import shipped_weights
 
     spec = {"root": str(data_root()), "ids": [0, 11, 25, 37], "weights": str(shipped_weights()), "samples": args.samples,
-            "pairs": args.pairs, "threads": args.threads}
+            "pairs": args.pairs, "threads": args.threads, "step": args.step}
     with tempfile.TemporaryDirectory() as tmp:
         base = Path(tmp) / "baseline"
         subprocess.run(["git", "-C", str(REPO), "worktree", "add", "--detach", str(base), args.baseline], check=True,

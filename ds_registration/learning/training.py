@@ -13,6 +13,7 @@ killed run restarted with the same arguments continues exactly where its last ch
 
 from __future__ import annotations
 
+import concurrent.futures
 import dataclasses
 import json
 import logging
@@ -34,7 +35,7 @@ from ds_registration.learning.folder import random_rotations
 logger = logging.getLogger(__name__)
 
 __all__ = ["TrainSettings", "load_train_settings", "pair_loss", "train", "plot_loss_curve", "lowpass_principal_directions",
-           "model_from_checkpoint", "train_folder", "prepare_folder", "euclidean_validation", "FolderRun"]
+           "model_from_checkpoint", "PairJob", "step_gradients", "train_folder", "prepare_folder", "euclidean_validation", "FolderRun"]
 
 CHECKPOINT_FORMAT = 1
 
@@ -202,10 +203,9 @@ def train(
             rng = np.random.default_rng([settings.seed, step])
             augment_rng = np.random.default_rng([settings.seed, step, 1])  # separate: no augmentation = the old draws
             t = time.perf_counter()
-            optimiser.zero_grad()
-            total = 0.0
             chosen = rng.choice(len(pairs), size=min(settings.pairs_per_step, len(pairs)), replace=False)
-            for p in chosen:
+            jobs = []
+            for slot, p in enumerate(chosen):
                 i, j = pairs[p]
                 x, y = shapes[i], shapes[j]
                 if settings.augment_anisotropic > 0:
@@ -214,9 +214,12 @@ def train(
                 rotations = None
                 if settings.augment_rotation_deg > 0:
                     rotations = tuple(random_rotations(augment_rng, 2, settings.augment_rotation_deg))
-                loss = pair_loss(model, x, y, cfg, rng, settings.samples, device=device, rotations=rotations)
-                loss.backward()  # summed over the pairs of the step, as the reference
-                total += float(loss.detach())
+                jobs.append(PairJob(x, y, np.random.default_rng([settings.seed, step, 2, slot]), rotations))
+            losses, grads = step_gradients(model, jobs, cfg, settings.samples, device)
+            optimiser.zero_grad()
+            for param, grad in zip(model.parameters(), grads):
+                param.grad = grad
+            total = float(sum(losses))
             optimiser.step()
             log.write(json.dumps({"step": step + 1, "loss": total / len(chosen), "seconds": time.perf_counter() - t}) + "\n")
             log.flush()
@@ -230,6 +233,58 @@ def train(
             if done % settings.checkpoint_every == 0 or done == end:
                 _save_checkpoint(ckpt_path, done, model, optimiser, _count_lines(metrics_path), _count_lines(val_path))
     return _cpu_copy(model).eval()
+
+
+@dataclasses.dataclass(frozen=True)
+class PairJob:
+    """One training pair of a step: the shapes, the generator of its vertex samples, its rotations (or None)."""
+
+    x: PreparedShape
+    y: PreparedShape
+    rng: np.random.Generator
+    rotations: "tuple[np.ndarray, np.ndarray] | None" = None
+
+
+def step_gradients(model: SpectralConvFeatures, jobs: Sequence[PairJob], config, samples: int,
+                   device: "str | torch.device | None" = None, workers: int | None = None) -> tuple[list[float], list[torch.Tensor]]:
+    r"""The losses of a step's pairs and the gradient of their sum, :math:`\nabla_w \sum_p L_p` (as the reference).
+
+    On the CPU the pairs run side by side on ``workers`` threads (default: torch's thread count), each operation
+    on one thread: a pair is a long chain of small operations that two cores run better as two streams than
+    split within each operation (measured: 0.97 s a pair on one thread; docs/training.md). Each pair's gradient
+    is taken apart (``torch.autograd.grad``) and the sum is formed in the jobs' order, so the result does not
+    depend on which thread finished first. Elsewhere (a GPU) the pairs run one after the other.
+    """
+    params = list(model.parameters())
+    device = torch.device(device) if device is not None else params[0].device
+    if workers is None:
+        workers = torch.get_num_threads() if device.type == "cpu" else 1
+    workers = max(1, min(int(workers), len(jobs)))
+
+    def one(job: PairJob):
+        with torch.enable_grad():
+            loss = pair_loss(model, job.x, job.y, config, job.rng, samples, device=device, rotations=job.rotations)
+            return float(loss.detach()), torch.autograd.grad(loss, params)
+
+    def one_on_worker(job: PairJob):
+        with flush_denormals():  # per thread
+            return one(job)
+
+    if workers == 1:
+        results = [one(job) for job in jobs]
+    else:
+        threads = torch.get_num_threads()
+        torch.set_num_threads(1)
+        try:
+            with concurrent.futures.ThreadPoolExecutor(workers) as pool:
+                results = list(pool.map(one_on_worker, jobs))
+        finally:
+            torch.set_num_threads(threads)
+    grads = [g.clone() for g in results[0][1]]
+    for _, pair_grads in results[1:]:
+        for total, g in zip(grads, pair_grads):
+            total += g
+    return [loss for loss, _ in results], grads
 
 
 def _cpu_copy(model: SpectralConvFeatures) -> SpectralConvFeatures:
