@@ -54,6 +54,7 @@ Y. Chen, G. Medioni, "Object modelling by registration of multiple range images"
 
 from __future__ import annotations
 
+import concurrent.futures
 import dataclasses
 import logging
 import time
@@ -141,25 +142,32 @@ def _observed(basis: TemplateBasis, frame, vertices: np.ndarray, distance: float
 
 
 def partial_starts(basis: TemplateBasis, points: np.ndarray, *, rotations: int = 64, finalists: int = 4,
-                   sample: int = 1500, seed: int = 0) -> list[PartialStart]:
+                   sample: int = 1500, seed: int = 0, workers: int = 2) -> list[PartialStart]:
     """Rigid starts of the template on a partial scan, best scan fitness first, poses at least 30° apart
-    (see the module docstring). ``points``: the scan (downsampled or not; ``sample`` of them are used)."""
+    (see the module docstring). ``points``: the scan (downsampled or not; ``sample`` of them are used).
+    The rotations' ICPs are independent and run on ``workers`` threads (the k-d queries release the GIL);
+    the result does not depend on it."""
     rng = np.random.default_rng(seed)
     pts = np.asarray(points, dtype=np.float64)
     sub = pts[rng.choice(len(pts), size=min(sample, len(pts)), replace=False)]
     normals = basis.normals(basis.vertices)
     centre_scan, centre_template = sub.mean(axis=0), basis.vertices.mean(axis=0)
     wide, narrow = 0.1 * basis.sqrt_area, 0.03 * basis.sqrt_area
-    scored = []
-    for rotation in Rotation.random(rotations, random_state=seed).as_matrix():
+    tree = scipy.spatial.cKDTree(basis.vertices)
+
+    def start(rotation: np.ndarray) -> PartialStart:
         # ICP runs scan -> template (the complete direction); poses are kept template -> scan.
         inverse = np.eye(4)
         inverse[:3, :3] = rotation.T
         inverse[:3, 3] = centre_template - rotation.T @ centre_scan
-        pose, _, _ = point_to_plane_icp(sub, basis.vertices, normals, inverse, wide, max_iterations=15)
-        pose, fitness, rmse = point_to_plane_icp(sub, basis.vertices, normals, pose, narrow, max_iterations=15)
+        pose, _, _ = point_to_plane_icp(sub, basis.vertices, normals, inverse, wide, max_iterations=15, tree=tree)
+        pose, fitness, rmse = point_to_plane_icp(sub, basis.vertices, normals, pose, narrow, max_iterations=15, tree=tree)
         forward = np.linalg.inv(pose)
-        scored.append(PartialStart(forward[:3, :3], forward[:3, 3], fitness, rmse))
+        return PartialStart(forward[:3, :3], forward[:3, 3], fitness, rmse)
+
+    poses = Rotation.random(rotations, random_state=seed).as_matrix()
+    with concurrent.futures.ThreadPoolExecutor(max(1, int(workers))) as pool:
+        scored = list(pool.map(start, poses))
     scored.sort(key=lambda s: (-s.scan_fitness, s.rmse))
     chosen: list[PartialStart] = []
     for start in scored:

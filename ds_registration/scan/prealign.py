@@ -252,6 +252,7 @@ def point_to_plane_icp(
     *,
     max_iterations: int = 60,
     tolerance: float = 1e-7,
+    tree: "scipy.spatial.cKDTree | None" = None,
 ) -> tuple[np.ndarray, float, float]:
     r"""Point-to-plane ICP (Chen & Medioni 1992): refine ``init`` so that ``source`` lies on ``target``'s planes.
 
@@ -264,8 +265,10 @@ def point_to_plane_icp(
     -------
     transform : (4, 4) float64
     fitness, rmse : float — inlier fraction of ``source`` and RMS inlier distance, at ``transform``
+
+    ``tree``: a k-d tree of ``target``, for callers that run many ICPs onto one target.
     """
-    tree = scipy.spatial.cKDTree(target)
+    tree = scipy.spatial.cKDTree(target) if tree is None else tree
     pose = np.asarray(init, dtype=np.float64).copy()
     fitness = rmse = 0.0
     for _ in range(max_iterations):
