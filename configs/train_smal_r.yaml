@@ -2,7 +2,7 @@
 # its .vts ground truth is read for the validation figures only). The shipped `animals.pt` came from this file:
 #   OMP_NUM_THREADS=1 ds-registration train --config configs/train_smal_r.yaml -o runs/animals   (resumes)
 train:
-  steps: 330               # optimiser steps (sized to the CPU time of one session on a shared, overloaded 2-core CPU: ~12 s a step)
+  steps: 1200              # optimiser steps (session 8: 1.1-1.7 s a step on the 2-core CPU; 250 steps in session 6 at 11-22 s)
   pairs_per_step: 8        # gradients summed over this many pairs (reference: 53)
   samples: 1000            # vertices drawn per shape per pair (reference: 2000; 1000 gives 3x the pairs in the same time)
   learning_rate: 0.0002    # Adam (as the shipped FAUST_r weights)

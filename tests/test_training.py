@@ -186,6 +186,24 @@ def test_shipped_weights_beat_the_untrained_mode_on_a_hard_faust_pair(shared_dat
     assert errors["untrained, searched"] < 3.5, errors
 
 
+def test_shipped_animal_weights_beat_the_untrained_features_on_an_animal_pair(shared_data):
+    """SMAL_r Hippo_for_Nat -> lion3 (cross-species; transductive: both are training shapes, the training read no
+    labels). Default call, geodesic error x100: animal weights 19.9, untrained features 95.3 (a whole-body mismatch)."""
+    from ds_registration.evaluation.datasets import evaluation_dataset
+    from ds_registration.evaluation.metrics import geodesic_error
+    from ds_registration.matching.registration import registration_deep_shells
+
+    ds = evaluation_dataset("folder", shared_data / "SMAL_r_train" / "off_gz")
+    names = list(ds.base.names)
+    i, j = names.index("Hippo_for_Nat"), names.index("lion3")
+    (va, fa), (vb, fb) = ds.source_shape(i), ds.shape(j)
+    errors = {}
+    for weights in ("animals", None):
+        result = registration_deep_shells((va, fa), (vb, fb), weights=weights)
+        errors[weights] = 100 * geodesic_error(vb, fb, result.source_to_target[ds.gt(i)], ds.gt(j)).mean()
+    assert errors["animals"] < 30 and errors["animals"] < 0.5 * errors[None], errors
+
+
 # ------------------------------------------------------------------------------------------------
 # the fused loss (hand-written Sinkhorn backward) against the plain autograd reference
 # ------------------------------------------------------------------------------------------------

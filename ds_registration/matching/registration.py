@@ -79,9 +79,10 @@ def registration_deep_shells(
         Inlier threshold for ``fitness``/``inlier_rmse``, in the target's units; default 2 % of
         :math:`\sqrt{\mathrm{area}(Y)}`.
     config : Config, mapping, YAML path or None
-    weights : "auto", "shipped", path, SpectralConvFeatures or None
+    weights : "auto", "shipped", "animals", path, SpectralConvFeatures or None
         Feature weights (files are read with ``torch.load(..., weights_only=True)``). ``"auto"`` (default) and
-        ``"shipped"``: the package's trained weights; ``None`` (or ``"none"``): the untrained features.
+        ``"shipped"``: the package's trained (human) weights; ``"animals"``: the shipped animal set; ``None`` (or
+        ``"none"``): the untrained features.
     init : (4, 4) array, optional
         Rigid pose of the source relative to the target (source units → target units), as Open3D's
         ``init``: the matching sees the source in this pose. Because preprocessing is invariant to rigid
@@ -118,7 +119,7 @@ def _register_regularised(source, target, max_correspondence_distance, cfg: Conf
 def _feature_model(weights: Any, cfg: Config) -> SpectralConvFeatures | None:
     if weights is None or isinstance(weights, SpectralConvFeatures):
         return weights
-    if isinstance(weights, str) and weights.strip().lower() in ("auto", "shipped", "none", ""):
+    if isinstance(weights, str):  # "auto", "shipped", a shipped set's name ("animals"), "none" or a file
         weights = resolve_weights(weights)
         if weights is None:
             return None

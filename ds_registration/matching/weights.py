@@ -113,7 +113,8 @@ def resolve_weights(value: "str | os.PathLike | None", base: "str | os.PathLike 
 
     ``auto`` is the best measured choice on humans (docs/benchmarks.md): the shipped weights, trained on human bodies,
     beat the untrained features there (FAUST_r 1.70 vs 2.93). On SMAL_r animals, 12 validation pairs (issue 13), the
-    untrained features did best (18.3 mean ×100, animal weights 20.4, human weights 30.6; MODEL_CARD_animals.md).
+    shipped animal set does best on average (``"animals"``: 14.0 mean ×100, untrained 18.3, human weights 30.6;
+    MODEL_CARD_animals.md); pass it by name, ``auto`` does not guess the category.
     """
     if value is None or str(value).strip().lower() in ("", "none"):
         return None
