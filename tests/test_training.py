@@ -54,7 +54,7 @@ def test_a_step_on_two_threads_gives_the_gradient_of_the_summed_losses(shapes):
     expected = [p.grad.clone() for p in model.parameters()]
     threaded, grads = training.step_gradients(model, jobs(), cfg, 300, workers=2)
     again, grads_again = training.step_gradients(model, jobs(), cfg, 300, workers=2)
-    np.testing.assert_allclose(threaded, [float(v) for v in losses], rtol=1e-5)
+    np.testing.assert_allclose(threaded, [float(v.detach()) for v in losses], rtol=1e-5)
     for g, e, g2 in zip(grads, expected, grads_again):
         assert float((g - e).norm() / e.norm()) < 1e-4, float((g - e).norm() / e.norm())  # float32 sums in another order
         assert torch.equal(g, g2)  # the same sum whichever thread finishes first
