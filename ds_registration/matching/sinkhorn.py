@@ -293,12 +293,20 @@ class _SinkhornReadouts(torch.autograd.Function):
         xx = (x * x).sum(dim=1, keepdim=True)
         yy = (y * y).sum(dim=1)[None, :]
         work = torch.addmm(yy, x, y.T, alpha=-2.0, out=_POOL.take((n, m), dtype, device)).add_(xx)
-        negative = (work < 0).nonzero() if bool(work.min() < 0) else torch.empty((0, 2), dtype=torch.long, device=device)
+        # _stabilised_kernel's row minima, taken before the clamp and the scaling (both monotone, so the same minima):
+        # only rows whose minimum is negative hold the rounding negatives the clamp zeroes, found without a full pass.
+        r, arg_r = work.min(dim=1)
+        rows = (r < 0).nonzero()[:, 0]
+        if rows.numel():
+            hits = (work[rows] < 0).nonzero()
+            negative = torch.stack([rows[hits[:, 0]], hits[:, 1]], dim=1)
+        else:
+            negative = torch.empty((0, 2), dtype=torch.long, device=device)
         work.clamp_min_(0.0)
         scale = work.mean().clamp_min(1e-30)
         work.div_(scale)
         # _stabilised_kernel: r = row minima, c = column minima of cost - r
-        r, arg_r = work.min(dim=1)
+        r = r.clamp_min(0.0).div_(scale)
         work.sub_(r[:, None])
         c = work.amin(dim=0)
         # torch.min's index (the first minimum) without its slow strided pass: the first row holding c_j
