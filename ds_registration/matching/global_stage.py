@@ -159,7 +159,9 @@ def plan_chirality(plan, x: SpectralShape, y: SpectralShape, weights: np.ndarray
 def posed_shape(shape: SpectralShape, start: Start) -> SpectralShape:
     """A copy of ``shape`` with its vertices in the pose of ``start``."""
     moved = shape.vertices.double().numpy() @ start.rotation.T + start.translation
-    return dataclasses.replace(shape, vertices=torch.as_tensor(moved, dtype=shape.vertices.dtype))
+    posed = dataclasses.replace(shape, vertices=torch.as_tensor(moved, dtype=shape.vertices.dtype))
+    posed._derived.update(shape.rigid_derived())  # e.g. the surface neighbourhoods: the same in any pose
+    return posed
 
 
 def _expected(plan, cost: torch.Tensor, a: torch.Tensor) -> float:

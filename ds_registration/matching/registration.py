@@ -35,7 +35,8 @@ from ds_registration.geometry.shape import vertex_normals
 from ds_registration.matching.quality import assess_figures, assess_map, map_chirality, map_feature_cost
 from ds_registration.matching.result import DeepShellsResult, assemble_result
 from ds_registration.matching.fusion import fuse_halves
-from ds_registration.matching.shells import SpectralShape, hard_maps_from_ot, ot_shells, refine_hard, refinement_schedule
+from ds_registration.matching.shells import (SpectralShape, hard_maps_from_ot, ot_shells, refine_hard, refinement_schedule,
+                                             shape_neighbours)
 from ds_registration.matching.sinkhorn import flush_denormals, sinkhorn
 from ds_registration.matching.warm import warm_start_plan
 from ds_registration.matching.weights import DEFAULT_WEIGHTS, load_weights, resolve_weights
@@ -250,6 +251,7 @@ def _races(px, py, x, y, finalists, cfg: Config, fx, fy, normals, schedule: list
     """The finalists' races, side by side on the CPU's threads: the races are independent, and their many
     small tensor operations use two cores better as two streams than split within each operation."""
     grad = torch.is_grad_enabled()
+    shape_neighbours(x, cfg.refinement.local_candidates)  # once, before the posed copies (they keep it)
 
     def race(start):
         return _race(px, py, posed_shape(x, start), y, start, cfg, fx, fy, normals, schedule, timings)

@@ -52,6 +52,7 @@ __all__ = [
     "refinement_schedule",
     "hard_maps_from_ot",
     "surface_neighbours",
+    "shape_neighbours",
 ]
 
 
@@ -75,13 +76,20 @@ class SpectralShape(CompactRepr):
     # assigning a new one).
     _derived: dict = dataclasses.field(default_factory=dict, init=False, repr=False, compare=False)
 
-    def derived(self, name: str, compute: Callable[[], object]):
-        """``compute()``, cached for as long as ``vertices`` and ``evecs`` are the same tensors."""
+    def derived(self, name: str, compute: Callable[[], object], rigid: bool = False):
+        """``compute()``, cached for as long as ``vertices`` and ``evecs`` are the same tensors; a ``rigid`` value
+        (unchanged by a rigid motion of the vertices, such as neighbourhoods) only needs the same ``evecs`` and is
+        kept by :func:`~ds_registration.matching.global_stage.posed_shape` copies. Vertices are only ever moved
+        rigidly once a shape is built (``registration._rotate``, the warm start's pose)."""
         entry = self._derived.get(name)
-        if entry is None or entry[0] is not self.vertices or entry[1] is not self.evecs:
-            entry = (self.vertices, self.evecs, compute())
+        if entry is None or (entry[0] is not None and entry[0] is not self.vertices) or entry[1] is not self.evecs:
+            entry = (None if rigid else self.vertices, self.evecs, compute())
             self._derived[name] = entry
         return entry[2]
+
+    def rigid_derived(self) -> dict:
+        """The cached values a rigidly moved copy keeps (see :meth:`derived`)."""
+        return {name: entry for name, entry in self._derived.items() if entry[0] is None}
 
     @property
     def n(self) -> int:
@@ -365,6 +373,11 @@ def surface_neighbours(vertices: np.ndarray, count: int) -> torch.Tensor:
     return torch.as_tensor(idx.reshape(vertices.shape[0], count), dtype=torch.long)
 
 
+def shape_neighbours(shape: SpectralShape, count: int) -> torch.Tensor:
+    """:func:`surface_neighbours` of the shape's vertices, once per shape and its rigidly moved copies."""
+    return shape.derived(f"surface_neighbours_{count}", lambda: surface_neighbours(shape.vertices.double().numpy(), count), rigid=True)
+
+
 @torch.no_grad()
 def refine_hard(
     x: SpectralShape,
@@ -393,10 +406,7 @@ def refine_hard(
     rw = None
     if area_weights:
         rw = (x.mass / x.mass.mean(), y.mass / y.mass.mean())
-    neighbours_y, neighbours_x = (
-        s.derived(f"surface_neighbours_{local_candidates}", lambda s=s: surface_neighbours(s.vertices.double().numpy(), local_candidates))
-        for s in (y, x)
-    )
+    neighbours_y, neighbours_x = shape_neighbours(y, local_candidates), shape_neighbours(x, local_candidates)
     C = tau = None
     cand_d = cand_i = None
     for k in schedule:
