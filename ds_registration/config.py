@@ -106,6 +106,10 @@ class MatchingConfig:
     fusion_agreement: float = 0.8  # runners-up whose map agrees with the winner's on more of the area are not tried
     fusion_margin: float = 0.1  # a fused map replaces the winner when its feature cost is lower by this (relative)
     fusion_runoff_margin: float = 0.06  # tried only when the run-off's winner leads by less (near-tied basins); 1 = always
+    reanchor: bool = True  # a second opinion: the map re-anchored on its most consistent geodesic landmarks, refined (matching/reanchor.py)
+    reanchor_landmarks: int = 64  # farthest-point landmarks of the re-anchoring
+    reanchor_keep: float = 0.5  # fraction of the landmarks, the most consistent, kept as anchors
+    reanchor_margin: float = 0.0  # the re-anchored map replaces the winner when its feature cost is lower by this (relative)
     sigma: float = 0.1  # reference: log K = -D / (2 sigma^2) with D normalised by its mean
     sinkhorn_iterations: int = 3  # reference: 3 row/column projections (paper: 10)
     feature_sinkhorn_iterations: int = 10  # initial feature matching

@@ -24,21 +24,22 @@ import torch
 
 from ds_registration.config import Config, load_config
 from ds_registration.geometry.preprocess import PreparedShape
-from ds_registration.geometry.rigid import check_rigid_transform
+from ds_registration.geometry.rigid import check_rigid_transform, weighted_kabsch
 from ds_registration.geometry.shape import mesh_arrays
 from ds_registration.matching.adaptation import adapt_features
 from ds_registration.matching.features import SpectralConvFeatures
-from ds_registration.matching.global_stage import choose_start, initial_cost, posed_shape
+from ds_registration.matching.global_stage import Start, choose_start, initial_cost, posed_shape
 from ds_registration.matching.inputs import eigenpairs_needed, prepared_input, shape_features, spectral_shape
 from ds_registration.matching.remeshed_inputs import carry_back, regularise_input
 from ds_registration.geometry.shape import vertex_normals
 from ds_registration.matching.quality import assess_figures, assess_map, map_chirality, map_feature_cost
+from ds_registration.matching.reanchor import reanchored_map
 from ds_registration.matching.result import DeepShellsResult, assemble_result
 from ds_registration.matching.fusion import fuse_halves
 from ds_registration.matching.shells import (SpectralShape, hard_maps_from_ot, ot_shells, refine_hard, refinement_schedule,
                                              shape_neighbours)
 from ds_registration.matching.sinkhorn import flush_denormals, sinkhorn
-from ds_registration.matching.warm import warm_start_plan
+from ds_registration.matching.warm import prior_plan, warm_start_plan
 from ds_registration.matching.weights import DEFAULT_WEIGHTS, load_weights, resolve_weights
 
 logger = logging.getLogger(__name__)
@@ -207,6 +208,8 @@ def _register(source: Any, target: Any, max_correspondence_distance: float | Non
     if len(runs) > 1 and mc.half_fusion and figures["runoff_margin"] < mc.fusion_runoff_margin:
         winner, fusion_figures = _fuse(px, py, runs, winner, cfg, fx, fy, normals, low)
         figures.update(fusion_figures)
+    if mc.reanchor:
+        winner = _reanchor(px, py, x, y, winner, cfg, fx, fy, normals, low, timings, figures)
     return _finish(px, py, winner, schedule[len(low):], cfg, winner.start.rotation @ rotation, winner.start.translation,
                    max_correspondence_distance, choice, (fx, fy), figures)
 
@@ -248,24 +251,27 @@ def _race(px, py, x: SpectralShape, y: SpectralShape, start, cfg: Config, fx, fy
 
 
 def _races(px, py, x, y, finalists, cfg: Config, fx, fy, normals, schedule: list[int], timings: dict) -> list[_Run]:
-    """The finalists' races, side by side on the CPU's threads: the races are independent, and their many
-    small tensor operations use two cores better as two streams than split within each operation."""
-    grad = torch.is_grad_enabled()
+    """The finalists' races, side by side on the CPU's threads."""
     shape_neighbours(x, cfg.refinement.local_candidates)  # once, before the posed copies (they keep it)
+    return _side_by_side([lambda start=start: _race(px, py, posed_shape(x, start), y, start, cfg, fx, fy, normals, schedule, timings)
+                          for start in finalists])
 
-    def race(start):
-        return _race(px, py, posed_shape(x, start), y, start, cfg, fx, fy, normals, schedule, timings)
 
-    def race_on_worker(start):
+def _side_by_side(tasks: list) -> list:
+    """``[task() for task in tasks]`` on the CPU's threads: the tasks are independent, and their many small tensor
+    operations use two cores better as two streams than split within each operation."""
+    grad = torch.is_grad_enabled()
+
+    def on_worker(task):
         # Grad mode and the subnormal flushing are per thread.
         with torch.set_grad_enabled(grad), flush_denormals():
-            return race(start)
+            return task()
 
-    workers = min(len(finalists), torch.get_num_threads())
+    workers = min(len(tasks), torch.get_num_threads())
     if workers < 2:
-        return [race(start) for start in finalists]
+        return [task() for task in tasks]
     with concurrent.futures.ThreadPoolExecutor(workers) as pool:
-        return list(pool.map(race_on_worker, finalists))
+        return list(pool.map(on_worker, tasks))
 
 
 def _map_figures(px, py, fx, fy, normals, map_xy) -> dict:
@@ -309,6 +315,40 @@ def _fuse(px, py, runs: list[_Run], winner: _Run, cfg: Config, fx, fy, normals, 
     fused = _Run(winner.start, winner.x, winner.y, fusion.refined, winner.timings,
                  {"feature_cost": fusion.feature_cost, "chirality": fusion.chirality})
     return fused, figures
+
+
+def _reanchor(px, py, x, y, winner: _Run, cfg: Config, fx, fy, normals, schedule: list[int], timings: dict,
+              figures: dict) -> _Run:
+    """The winner, or its map re-anchored on its most consistent geodesic landmarks (:mod:`.reanchor`) and raced
+    through the same levels, whichever agrees better with the features. Measured: it repairs limbs paired with the
+    target's nearest limb instead of their own (docs/global_matching.md, "Session 9")."""
+    t = time.perf_counter()
+    mc = cfg.matching
+    reanchored, found = reanchored_map(px.vertices, px.shape.faces, py.vertices, py.shape.faces, winner.refined.map_xy,
+                                       mc.reanchor_landmarks, mc.reanchor_keep, cfg.seed)
+    # The source as the races see it (the caller's ``init`` applied), placed on the re-anchored partners.
+    rotation, translation = weighted_kabsch(x.vertices.double().numpy(), py.vertices[reanchored], px.mass)
+    start = Start("reanchored", rotation, translation, 0.0)
+    posed = posed_shape(x, start)
+    with torch.no_grad():
+        plan = prior_plan(posed, y, fx, fy, py.vertices[reanchored], cfg)
+    refined = _refine_from_plan(posed, y, plan, cfg, schedule, {})
+    other = _Run(start, posed, y, refined, winner.timings, _map_figures(px, py, fx, fy, normals, refined.map_xy))
+    cost, other_cost = winner.figures["feature_cost"], other.figures["feature_cost"]
+    taken = other_cost < cost * (1.0 - mc.reanchor_margin) and (
+        other.figures["chirality"] >= UPRIGHT_CHIRALITY or winner.figures["chirality"] < UPRIGHT_CHIRALITY)
+    found.update({"feature_cost": other_cost, "winner_feature_cost": cost, "chirality": other.figures["chirality"],
+                  "taken": bool(taken)})
+    figures["reanchor"] = found
+    chosen = other if taken else winner
+    if taken and "runoff_margin" in figures:
+        # The run-off's margin, taken again against the new map (all costs at the same level).
+        rivals = [(c["feature_cost"], c["start"]) for c in figures.get("runoff_candidates", []) if c["start"] != winner.start.name]
+        rival_cost, rival = min(rivals + [(cost, winner.start.name)])
+        figures["runoff_margin"] = float((rival_cost - other_cost) / max(other_cost, 1e-30))
+        figures["runoff_runner_up"] = rival
+    chosen.timings["reanchor"] = time.perf_counter() - t
+    return chosen
 
 
 def _refine_from_plan(x: SpectralShape, y: SpectralShape, plan, cfg: Config, schedule: list[int], timings: dict, maps=None):

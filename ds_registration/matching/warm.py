@@ -12,7 +12,7 @@ from ds_registration.matching.inputs import eigenpairs_needed, shape_features, s
 from ds_registration.matching.result import follow_nearest_kept
 from ds_registration.matching.sinkhorn import sinkhorn, squared_distances
 
-__all__ = ["warm_start_plan"]
+__all__ = ["prior_plan", "warm_start_plan"]
 
 
 def warm_start_plan(px: PreparedShape, py: PreparedShape, init_correspondence, cfg: Config, model=None):
@@ -35,7 +35,6 @@ def warm_start_plan(px: PreparedShape, py: PreparedShape, init_correspondence, c
     if init_map.min() < 0 or init_map.max() >= py.input_vertices.shape[0]:
         raise ValueError(f"init_correspondence has target ids outside 0..{py.input_vertices.shape[0] - 1}")
     mc = cfg.matching
-    area = mc.marginals == "area"
     partner = follow_nearest_kept(py.input_vertices, py.report.vertex_map)[init_map[px.report.vertex_map]]
     rotation, translation = weighted_kabsch(px.vertices, py.vertices[partner], px.mass)
     k_needed = eigenpairs_needed(cfg)
@@ -44,12 +43,22 @@ def warm_start_plan(px: PreparedShape, py: PreparedShape, init_correspondence, c
     x.vertices = torch.as_tensor(px.vertices @ rotation.T + translation, dtype=x.vertices.dtype)
     with torch.no_grad():
         fx, fy = shape_features(px, cfg, model), shape_features(py, cfg, model)
-        cost = squared_distances(torch.as_tensor(fx, dtype=torch.float32)[x.idx()], torch.as_tensor(fy, dtype=torch.float32)[y.idx()])
-        cost.div_(cost.mean().clamp_min(1e-30))
-        predicted = torch.as_tensor(py.vertices[partner], dtype=torch.float32)
-        prior = squared_distances(predicted[x.idx()], y.vertices[y.idx()])
-        cost.add_(prior.mul_(mc.warm_prior_weight / prior.mean().clamp_min(1e-30)))
-        del prior
-        plan = sinkhorn(cost, 2.0 * mc.sigma**2, mc.feature_sinkhorn_iterations, x.weights(area), y.weights(area))
-        del cost
+        plan = prior_plan(x, y, fx, fy, py.vertices[partner], cfg)
     return x, y, plan, rotation, translation
+
+
+def prior_plan(x, y, fx, fy, predicted: np.ndarray, cfg: Config):
+    """Sinkhorn on the (mean-normalised) feature distances plus ``matching.warm_prior_weight`` times the
+    (mean-normalised) squared distance between each source vertex's predicted position on the target,
+    ``predicted`` (n_source, 3), and every target vertex: a plan that follows given pairs where the features allow."""
+    mc = cfg.matching
+    area = mc.marginals == "area"
+    cost = squared_distances(torch.as_tensor(fx, dtype=torch.float32)[x.idx()], torch.as_tensor(fy, dtype=torch.float32)[y.idx()])
+    cost.div_(cost.mean().clamp_min(1e-30))
+    predicted = torch.as_tensor(predicted, dtype=torch.float32)
+    prior = squared_distances(predicted[x.idx()], y.vertices[y.idx()])
+    cost.add_(prior.mul_(mc.warm_prior_weight / prior.mean().clamp_min(1e-30)))
+    del prior
+    plan = sinkhorn(cost, 2.0 * mc.sigma**2, mc.feature_sinkhorn_iterations, x.weights(area), y.weights(area))
+    del cost
+    return plan
