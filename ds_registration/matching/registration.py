@@ -204,12 +204,18 @@ def _register(source: Any, target: Any, max_correspondence_distance: float | Non
     normals = (vertex_normals(px.vertices, px.shape.faces), vertex_normals(py.vertices, py.shape.faces))
     runs = _races(px, py, x, y, finalists, cfg, fx, fy, normals, low, timings)
     winner, figures = _run_off(runs, cfg)
-    # Near-tied basins may each hold half of the truth (measured: the three repaired pairs led by 0.4 %, 1.1 % and 3.6 %).
-    if len(runs) > 1 and mc.half_fusion and figures["runoff_margin"] < mc.fusion_runoff_margin:
-        winner, fusion_figures = _fuse(px, py, runs, winner, cfg, fx, fy, normals, low)
+    # Near-tied basins may each hold half of the truth (measured: the three repaired pairs led by 0.4 %, 1.1 % and 3.6 %);
+    # a limb may sit on the target's nearest limb instead of its own (the re-anchoring). The two repairs start from
+    # the run-off's winner and run side by side.
+    fuse = len(runs) > 1 and mc.half_fusion and figures["runoff_margin"] < mc.fusion_runoff_margin
+    repairs = ([lambda: _fuse(px, py, runs, winner, cfg, fx, fy, normals, low)] if fuse else []) + (
+        [lambda: _reanchored_race(px, py, x, y, winner, cfg, fx, fy, normals, low)] if mc.reanchor else [])
+    repaired = _side_by_side(repairs)
+    if fuse:
+        winner, fusion_figures = repaired.pop(0)
         figures.update(fusion_figures)
     if mc.reanchor:
-        winner = _reanchor(px, py, x, y, winner, cfg, fx, fy, normals, low, timings, figures)
+        winner = _prefer_reanchored(winner, *repaired[0], cfg, figures)
     return _finish(px, py, winner, schedule[len(low):], cfg, winner.start.rotation @ rotation, winner.start.translation,
                    max_correspondence_distance, choice, (fx, fy), figures)
 
@@ -317,11 +323,9 @@ def _fuse(px, py, runs: list[_Run], winner: _Run, cfg: Config, fx, fy, normals, 
     return fused, figures
 
 
-def _reanchor(px, py, x, y, winner: _Run, cfg: Config, fx, fy, normals, schedule: list[int], timings: dict,
-              figures: dict) -> _Run:
-    """The winner, or its map re-anchored on its most consistent geodesic landmarks (:mod:`.reanchor`) and raced
-    through the same levels, whichever agrees better with the features. Measured: it repairs limbs paired with the
-    target's nearest limb instead of their own (docs/global_matching.md, "Session 9")."""
+def _reanchored_race(px, py, x, y, winner: _Run, cfg: Config, fx, fy, normals, schedule: list[int]) -> tuple[_Run, dict]:
+    """The winner's map re-anchored on its most consistent geodesic landmarks (:mod:`.reanchor`), raced through the
+    same levels from a plan that follows the re-anchored pairs where the features allow."""
     t = time.perf_counter()
     mc = cfg.matching
     reanchored, found = reanchored_map(px.vertices, px.shape.faces, py.vertices, py.shape.faces, winner.refined.map_xy,
@@ -333,22 +337,31 @@ def _reanchor(px, py, x, y, winner: _Run, cfg: Config, fx, fy, normals, schedule
     with torch.no_grad():
         plan = prior_plan(posed, y, fx, fy, py.vertices[reanchored], cfg)
     refined = _refine_from_plan(posed, y, plan, cfg, schedule, {})
-    other = _Run(start, posed, y, refined, winner.timings, _map_figures(px, py, fx, fy, normals, refined.map_xy))
+    found["seconds"] = time.perf_counter() - t
+    return _Run(start, posed, y, refined, {}, _map_figures(px, py, fx, fy, normals, refined.map_xy)), found
+
+
+def _prefer_reanchored(winner: _Run, other: _Run, found: dict, cfg: Config, figures: dict) -> _Run:
+    """The re-anchored run when it agrees better with the features (and keeps orientation, if the winner does).
+    Measured: it repairs limbs paired with the target's nearest limb instead of their own (docs/global_matching.md,
+    "Session 9: re-anchoring")."""
     cost, other_cost = winner.figures["feature_cost"], other.figures["feature_cost"]
-    taken = other_cost < cost * (1.0 - mc.reanchor_margin) and (
+    taken = other_cost < cost * (1.0 - cfg.matching.reanchor_margin) and (
         other.figures["chirality"] >= UPRIGHT_CHIRALITY or winner.figures["chirality"] < UPRIGHT_CHIRALITY)
     found.update({"feature_cost": other_cost, "winner_feature_cost": cost, "chirality": other.figures["chirality"],
                   "taken": bool(taken)})
     figures["reanchor"] = found
-    chosen = other if taken else winner
-    if taken and "runoff_margin" in figures:
+    winner.timings["reanchor"] = found["seconds"]
+    if not taken:
+        return winner
+    other.timings = winner.timings
+    if "runoff_margin" in figures:
         # The run-off's margin, taken again against the new map (all costs at the same level).
         rivals = [(c["feature_cost"], c["start"]) for c in figures.get("runoff_candidates", []) if c["start"] != winner.start.name]
         rival_cost, rival = min(rivals + [(cost, winner.start.name)])
         figures["runoff_margin"] = float((rival_cost - other_cost) / max(other_cost, 1e-30))
         figures["runoff_runner_up"] = rival
-    chosen.timings["reanchor"] = time.perf_counter() - t
-    return chosen
+    return other
 
 
 def _refine_from_plan(x: SpectralShape, y: SpectralShape, plan, cfg: Config, schedule: list[int], timings: dict, maps=None):
