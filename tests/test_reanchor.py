@@ -5,7 +5,7 @@ import pytest
 import scipy.spatial
 
 from ds_registration.assets.template import load_human_template
-from ds_registration.matching.reanchor import edge_graph, landmark_geodesics, reanchored_map
+from ds_registration.matching.reanchor import edge_graph, landmark_geodesics, landmark_signatures, reanchored_map
 
 
 @pytest.fixture(scope="module")
@@ -25,7 +25,7 @@ def test_a_limb_matched_to_its_mirror_image_is_put_back(body):
     swapped = np.arange(len(v))
     swapped[arm] = mirror[arm]
     assert (np.linalg.norm(v[swapped] - v, axis=1) / scale)[arm].mean() > 0.3
-    repaired, figures = reanchored_map(v, f, v, f, swapped)
+    repaired, figures = reanchored_map(landmark_signatures(v, f, v, f, swapped))
     error = np.linalg.norm(v[repaired] - v, axis=1) / scale
     assert error[arm].mean() < 0.01 and error[~arm].mean() < 0.01, (error[arm].mean(), error[~arm].mean())
     assert figures["anchors"] >= 32  # at least the most consistent half (ties kept)
@@ -33,7 +33,7 @@ def test_a_limb_matched_to_its_mirror_image_is_put_back(body):
 
 def test_a_consistent_map_is_kept(body):
     v, f, mirror, scale = body
-    repaired, figures = reanchored_map(v, f, v, f, mirror)  # the whole mirror: intrinsically an isometry
+    repaired, figures = reanchored_map(landmark_signatures(v, f, v, f, mirror))  # the whole mirror: intrinsically an isometry
     assert (np.linalg.norm(v[repaired] - v[mirror], axis=1) / scale).mean() < 0.01
     assert figures["landmark_inconsistency"] < 0.01
 
@@ -54,9 +54,9 @@ def test_edge_path_distances_bound_the_straight_line():
 def test_a_map_of_the_wrong_length_is_refused(body):
     v, f, _, _ = body
     with pytest.raises(ValueError, match="one target vertex for every source vertex"):
-        reanchored_map(v, f, v, f, np.arange(len(v) - 1))
+        landmark_signatures(v, f, v, f, np.arange(len(v) - 1))
     with pytest.raises(ValueError, match="outside"):
-        reanchored_map(v, f, v, f, np.full(len(v), len(v)))
+        landmark_signatures(v, f, v, f, np.full(len(v), len(v)))
 
 
 def _smal_pair(shared_data, source, target):
@@ -76,9 +76,9 @@ def test_reanchoring_repairs_swapped_forelegs_on_an_animal_pair(shared_data):
     (va, fa), (vb, fb) = ds.source_shape(i), ds.shape(j)
     scale = np.sqrt(dsr.Shape(np.asarray(vb), np.asarray(fb)).area)
     errors = {}
-    for reanchor in (False, True):
-        config = dsr.load_config(None).replace(matching={"reanchor": reanchor})
+    for keep in ((), (0.5, 0.7)):
+        config = dsr.load_config(None).replace(matching={"reanchor_keep": keep})
         result = dsr.registration_deep_shells((va, fa), (vb, fb), config=config, weights="animals")
-        errors[reanchor] = 100 * np.linalg.norm(vb[result.source_to_target[ds.gt(i)]] - vb[ds.gt(j)], axis=1).mean() / scale
-    assert errors[True] < 4.0 and errors[False] > 6.0, errors
+        errors[keep] = 100 * np.linalg.norm(vb[result.source_to_target[ds.gt(i)]] - vb[ds.gt(j)], axis=1).mean() / scale
+    assert errors[(0.5, 0.7)] < 4.0 and errors[()] > 6.0, errors
     assert result.quality.figures["reanchor"]["taken"] and result.quality.ok

@@ -1,6 +1,6 @@
 """Non-human, same-animal pairs without ground truth: the 30 camel-gallop pairs of pyFM, against its noisy maps.
 
-    python tools/camel_bench.py [--weights auto|none|animals|PATH] [--rotate] [--set matching.reanchor=false] [--out rows.json]
+    python tools/camel_bench.py [--weights auto|none|animals|PATH] [--rotate] [--set matching.reanchor_keep=[]] [--out rows.json]
 
 The ten frames of the camel gallop (`../shared/data/camel_gallop_pyFM`, each frame remeshed on its own to ~5k vertices)
 come with 30 "noisy pointwise maps" and no ground truth. Most of a noisy map is exact and a minority of vertices is
@@ -24,7 +24,7 @@ p = argparse.ArgumentParser()
 p.add_argument("--data-root", default=None)
 p.add_argument("--weights", default="auto")
 p.add_argument("--rotate", action="store_true", help="turn each source by a random rotation seeded by the pair")
-p.add_argument("--set", action="append", default=[], help="section.key=JSON, e.g. matching.reanchor=false")
+p.add_argument("--set", action="append", default=[], help="section.key=JSON, e.g. matching.reanchor_keep=[]")
 p.add_argument("--out", default=None)
 a = p.parse_args()
 cfg = dsr.load_config(None)

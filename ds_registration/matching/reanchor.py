@@ -25,6 +25,8 @@ consistent correspondences in Blended Intrinsic Maps (Kim et al., SIGGRAPH 2011)
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import scipy.sparse
 import scipy.sparse.csgraph
@@ -33,7 +35,7 @@ import scipy.spatial
 from ds_registration.geometry.sampling import farthest_point_sampling
 from ds_registration.matching.quality import mesh_edges
 
-__all__ = ["edge_graph", "landmark_geodesics", "reanchored_map"]
+__all__ = ["LandmarkSignatures", "edge_graph", "landmark_geodesics", "landmark_signatures", "reanchored_map"]
 
 
 def edge_graph(vertices: np.ndarray, faces: np.ndarray) -> scipy.sparse.csr_matrix:
@@ -52,23 +54,20 @@ def landmark_geodesics(graph: scipy.sparse.csr_matrix, sources: np.ndarray, scal
     return np.where(np.isfinite(distances), distances, 1e3)
 
 
-def reanchored_map(source_vertices: np.ndarray, source_faces: np.ndarray, target_vertices: np.ndarray,
-                   target_faces: np.ndarray, map_xy: np.ndarray, landmarks: int = 64, keep: float = 0.5,
-                   seed: int = 0) -> tuple[np.ndarray, dict]:
-    r"""The map from geodesic signatures to the most consistent ``keep`` of ``landmarks`` landmarks of ``map_xy``.
+@dataclasses.dataclass
+class LandmarkSignatures:
+    """Geodesic distances of every vertex to the landmarks (source) and to their images (target), in units of
+    :math:`\sqrt{\mathrm{area}}`, and each landmark's inconsistency :math:`c_l` (see the module notes)."""
 
-    Parameters
-    ----------
-    source_vertices, source_faces, target_vertices, target_faces : the two meshes (any common units).
-    map_xy : (n_source,) int — the map to re-anchor, a target vertex for every source vertex.
-    landmarks : farthest-point landmarks on the source.
-    keep : fraction of the landmarks, the most consistent, used as anchors.
+    source: np.ndarray  # (n_source, L)
+    target: np.ndarray  # (n_target, L)
+    inconsistency: np.ndarray  # (L,)
 
-    Returns
-    -------
-    (map, figures) — the re-anchored map (n_source,) and ``{"landmark_inconsistency": median c_l,
-    "anchors": |K|}`` (``c_l`` in units of :math:`\sqrt{\mathrm{area}}`).
-    """
+
+def landmark_signatures(source_vertices: np.ndarray, source_faces: np.ndarray, target_vertices: np.ndarray,
+                        target_faces: np.ndarray, map_xy: np.ndarray, landmarks: int = 64, seed: int = 0) -> LandmarkSignatures:
+    """Steps 1–3 of the module notes for the map ``map_xy`` (a target vertex for every source vertex): ``landmarks``
+    farthest-point landmarks on the source, their images, the distances and the landmarks' inconsistencies."""
     map_xy = np.asarray(map_xy)
     if map_xy.shape != (source_vertices.shape[0],) or not np.issubdtype(map_xy.dtype, np.integer):
         raise ValueError(f"the map must give one target vertex for every source vertex: ({source_vertices.shape[0]},) "
@@ -81,11 +80,23 @@ def reanchored_map(source_vertices: np.ndarray, source_faces: np.ndarray, target
     marks = farthest_point_sampling(source_vertices, min(landmarks, source_vertices.shape[0]), seed)
     dx = landmark_geodesics(edge_graph(source_vertices, source_faces), marks, sx)
     dy = landmark_geodesics(edge_graph(target_vertices, target_faces), map_xy[marks], sy)
-    inconsistency = np.median(np.abs(dx[marks] - dy[map_xy[marks]]), axis=1)
-    anchors = inconsistency <= np.quantile(inconsistency, keep)
-    _, reanchored = scipy.spatial.cKDTree(dy[:, anchors]).query(dx[:, anchors])
-    return reanchored.astype(np.int64), {"landmark_inconsistency": float(np.median(inconsistency)),
-                                         "anchors": int(anchors.sum())}
+    return LandmarkSignatures(dx, dy, np.median(np.abs(dx[marks] - dy[map_xy[marks]]), axis=1))
+
+
+def reanchored_map(signatures: LandmarkSignatures, keep: float = 0.5) -> tuple[np.ndarray, dict]:
+    r"""Step 4: every source vertex to the target vertex with the nearest signature over the anchors, the most
+    consistent fraction ``keep`` of the landmarks (ties kept).
+
+    Returns
+    -------
+    (map, figures) — the re-anchored map (n_source,) and ``{"landmark_inconsistency": median c_l, "anchors": |K|,
+    "keep": keep}``.
+    """
+    c = signatures.inconsistency
+    anchors = c <= np.quantile(c, keep)
+    _, reanchored = scipy.spatial.cKDTree(signatures.target[:, anchors]).query(signatures.source[:, anchors])
+    return reanchored.astype(np.int64), {"landmark_inconsistency": float(np.median(c)), "anchors": int(anchors.sum()),
+                                         "keep": float(keep)}
 
 
 def _area(vertices: np.ndarray, faces: np.ndarray) -> float:

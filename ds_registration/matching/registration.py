@@ -33,7 +33,7 @@ from ds_registration.matching.inputs import eigenpairs_needed, prepared_input, s
 from ds_registration.matching.remeshed_inputs import carry_back, regularise_input
 from ds_registration.geometry.shape import vertex_normals
 from ds_registration.matching.quality import assess_figures, assess_map, map_chirality, map_feature_cost
-from ds_registration.matching.reanchor import reanchored_map
+from ds_registration.matching.reanchor import landmark_signatures, reanchored_map
 from ds_registration.matching.result import DeepShellsResult, assemble_result
 from ds_registration.matching.fusion import fuse_halves
 from ds_registration.matching.shells import (SpectralShape, hard_maps_from_ot, ot_shells, refine_hard, refinement_schedule,
@@ -208,14 +208,21 @@ def _register(source: Any, target: Any, max_correspondence_distance: float | Non
     # a limb may sit on the target's nearest limb instead of its own (the re-anchoring). The two repairs start from
     # the run-off's winner and run side by side.
     fuse = len(runs) > 1 and mc.half_fusion and figures["runoff_margin"] < mc.fusion_runoff_margin
-    repairs = ([lambda: _fuse(px, py, runs, winner, cfg, fx, fy, normals, low)] if fuse else []) + (
-        [lambda: _reanchored_race(px, py, x, y, winner, cfg, fx, fy, normals, low)] if mc.reanchor else [])
+    repairs = [lambda: _fuse(px, py, runs, winner, cfg, fx, fy, normals, low)] if fuse else []
+    if mc.reanchor_keep:
+        t = time.perf_counter()
+        signatures = landmark_signatures(px.vertices, px.shape.faces, py.vertices, py.shape.faces, winner.refined.map_xy,
+                                         mc.reanchor_landmarks, cfg.seed)
+        landmark_seconds = time.perf_counter() - t
+        repairs += [lambda keep=keep: _reanchored_race(px, py, x, y, signatures, keep, cfg, fx, fy, normals, low)
+                    for keep in mc.reanchor_keep]
     repaired = _side_by_side(repairs)
     if fuse:
         winner, fusion_figures = repaired.pop(0)
         figures.update(fusion_figures)
-    if mc.reanchor:
-        winner = _prefer_reanchored(winner, *repaired[0], cfg, figures)
+    if repaired:
+        winner = _prefer_reanchored(winner, repaired, cfg, figures)
+        winner.timings["reanchor"] += landmark_seconds
     return _finish(px, py, winner, schedule[len(low):], cfg, winner.start.rotation @ rotation, winner.start.translation,
                    max_correspondence_distance, choice, (fx, fy), figures)
 
@@ -323,16 +330,14 @@ def _fuse(px, py, runs: list[_Run], winner: _Run, cfg: Config, fx, fy, normals, 
     return fused, figures
 
 
-def _reanchored_race(px, py, x, y, winner: _Run, cfg: Config, fx, fy, normals, schedule: list[int]) -> tuple[_Run, dict]:
-    """The winner's map re-anchored on its most consistent geodesic landmarks (:mod:`.reanchor`), raced through the
-    same levels from a plan that follows the re-anchored pairs where the features allow."""
+def _reanchored_race(px, py, x, y, signatures, keep: float, cfg: Config, fx, fy, normals, schedule: list[int]) -> tuple[_Run, dict]:
+    """The winner's map re-anchored on the most consistent ``keep`` of its geodesic landmarks (:mod:`.reanchor`),
+    raced through the same levels from a plan that follows the re-anchored pairs where the features allow."""
     t = time.perf_counter()
-    mc = cfg.matching
-    reanchored, found = reanchored_map(px.vertices, px.shape.faces, py.vertices, py.shape.faces, winner.refined.map_xy,
-                                       mc.reanchor_landmarks, mc.reanchor_keep, cfg.seed)
+    reanchored, found = reanchored_map(signatures, keep)
     # The source as the races see it (the caller's ``init`` applied), placed on the re-anchored partners.
     rotation, translation = weighted_kabsch(x.vertices.double().numpy(), py.vertices[reanchored], px.mass)
-    start = Start("reanchored", rotation, translation, 0.0)
+    start = Start(f"reanchored({keep:g})", rotation, translation, 0.0)
     posed = posed_shape(x, start)
     with torch.no_grad():
         plan = prior_plan(posed, y, fx, fy, py.vertices[reanchored], cfg)
@@ -341,27 +346,32 @@ def _reanchored_race(px, py, x, y, winner: _Run, cfg: Config, fx, fy, normals, s
     return _Run(start, posed, y, refined, {}, _map_figures(px, py, fx, fy, normals, refined.map_xy)), found
 
 
-def _prefer_reanchored(winner: _Run, other: _Run, found: dict, cfg: Config, figures: dict) -> _Run:
-    """The re-anchored run when it agrees better with the features (and keeps orientation, if the winner does).
-    Measured: it repairs limbs paired with the target's nearest limb instead of their own (docs/global_matching.md,
-    "Session 9: re-anchoring")."""
-    cost, other_cost = winner.figures["feature_cost"], other.figures["feature_cost"]
-    taken = other_cost < cost * (1.0 - cfg.matching.reanchor_margin) and (
-        other.figures["chirality"] >= UPRIGHT_CHIRALITY or winner.figures["chirality"] < UPRIGHT_CHIRALITY)
-    found.update({"feature_cost": other_cost, "winner_feature_cost": cost, "chirality": other.figures["chirality"],
-                  "taken": bool(taken)})
-    figures["reanchor"] = found
-    winner.timings["reanchor"] = found["seconds"]
+def _prefer_reanchored(winner: _Run, reanchored: list[tuple[_Run, dict]], cfg: Config, figures: dict) -> _Run:
+    """The re-anchored run that agrees best with the features, when it beats the winner (and keeps orientation, if
+    the winner does). Measured: it repairs limbs paired with the target's nearest limb instead of their own
+    (docs/global_matching.md, "Session 9: re-anchoring")."""
+    cost = winner.figures["feature_cost"]
+    upright = winner.figures["chirality"] >= UPRIGHT_CHIRALITY
+    allowed = [(run, found) for run, found in reanchored if run.figures["chirality"] >= UPRIGHT_CHIRALITY or not upright]
+    best, _ = min(allowed, key=lambda pair: pair[0].figures["feature_cost"]) if allowed else (None, None)
+    taken = best is not None and best.figures["feature_cost"] < cost * (1.0 - cfg.matching.reanchor_margin)
+    figures["reanchor"] = {"taken": best.start.name if taken else None, "winner_feature_cost": cost,
+                           "candidates": [{"keep": found["keep"], "feature_cost": run.figures["feature_cost"],
+                                           "chirality": run.figures["chirality"], "anchors": found["anchors"]}
+                                          for run, found in reanchored],
+                           "landmark_inconsistency": reanchored[0][1]["landmark_inconsistency"]}
+    winner.timings["reanchor"] = max(found["seconds"] for _, found in reanchored)
     if not taken:
         return winner
-    other.timings = winner.timings
+    best.timings = winner.timings
     if "runoff_margin" in figures:
         # The run-off's margin, taken again against the new map (all costs at the same level).
+        other_cost = best.figures["feature_cost"]
         rivals = [(c["feature_cost"], c["start"]) for c in figures.get("runoff_candidates", []) if c["start"] != winner.start.name]
         rival_cost, rival = min(rivals + [(cost, winner.start.name)])
         figures["runoff_margin"] = float((rival_cost - other_cost) / max(other_cost, 1e-30))
         figures["runoff_runner_up"] = rival
-    return other
+    return best
 
 
 def _refine_from_plan(x: SpectralShape, y: SpectralShape, plan, cfg: Config, schedule: list[int], timings: dict, maps=None):
