@@ -167,8 +167,9 @@ def test_test_time_adaptation_changes_a_copy_and_lowers_the_loss(shapes):
 
 
 def test_shipped_weights_beat_the_untrained_mode_on_a_hard_faust_pair(shared_data):
-    """FAUST_r 081 -> 098 (inter-subject). With aligned poses assumed (no pose search), the untrained mode lands
-    at ~7.6 and the shipped weights at ~2.5; the default pose search and run-off rescue the untrained mode too."""
+    """FAUST_r 081 -> 098 (inter-subject). With aligned poses assumed and one run (no pose search, no re-anchoring),
+    the untrained mode lands at ~7.6 and the shipped weights at ~2.5; the default pose search and run-off rescue the
+    untrained mode, and so does the re-anchoring alone (1.4, session 9)."""
     from ds_registration.evaluation.datasets import FaustR
     from ds_registration.evaluation.metrics import geodesic_error
     from ds_registration.matching.registration import registration_deep_shells
@@ -177,13 +178,15 @@ def test_shipped_weights_beat_the_untrained_mode_on_a_hard_faust_pair(shared_dat
     model = load_weights(shipped_weights(), expected={"in_channels": 352, "out_channels": 120})
     ds = FaustR(shared_data)
     (va, fa), (vb, fb) = ds.shape(81), ds.shape(98)
-    aligned = {"matching": {"rigid_alignment": "none"}}
+    aligned = {"matching": {"rigid_alignment": "none", "reanchor_keep": []}}
+    reanchored = {"matching": {"rigid_alignment": "none"}}
     errors = {}
-    for name, weights, config in (("trained", model, aligned), ("untrained", None, aligned), ("untrained, searched", None, None)):
+    for name, weights, config in (("trained", model, aligned), ("untrained", None, aligned), ("untrained, searched", None, None),
+                                  ("untrained, re-anchored", None, reanchored)):
         result = registration_deep_shells((va, fa), (vb, fb), weights=weights, config=config)
         errors[name] = 100 * geodesic_error(vb, fb, result.source_to_target[ds.gt(81)], ds.gt(98)).mean()
     assert errors["trained"] < 3.5 and errors["trained"] < 0.6 * errors["untrained"], errors
-    assert errors["untrained, searched"] < 3.5, errors
+    assert errors["untrained, searched"] < 3.5 and errors["untrained, re-anchored"] < 3.5, errors
 
 
 def test_shipped_animal_weights_beat_the_untrained_features_on_an_animal_pair(shared_data):
