@@ -16,8 +16,8 @@ pose. This module builds the intrinsic alternative to a map :math:`m: X \to Y`:
    :math:`m'(x) = \arg\min_y \lVert D_X(x, a_K) - D_Y(y, b_K)\rVert_2`.
 
 :math:`m'` is coarse (geodesic signatures are blunt on non-isometric pairs: 5–12 ×100 on SMAL_r), but it puts each
-limb in the basin its anchors imply; the caller refines it (the warm path of the registration) and keeps whichever
-map the features and the orientation prefer.
+limb in the basin its anchors imply; the registration refines it from a plan that follows it where the features
+allow (the warm start's plan) and keeps whichever map the features and the orientation prefer.
 
 References: landmark geodesic signatures as in generalised MDS (Bronstein et al., PNAS 2006) and the voting of
 consistent correspondences in Blended Intrinsic Maps (Kim et al., SIGGRAPH 2011).
@@ -33,6 +33,7 @@ import scipy.sparse.csgraph
 import scipy.spatial
 
 from ds_registration.geometry.sampling import farthest_point_sampling
+from ds_registration.geometry.shape import Shape
 from ds_registration.matching.quality import mesh_edges
 
 __all__ = ["LandmarkSignatures", "edge_graph", "landmark_geodesics", "landmark_signatures", "reanchored_map"]
@@ -75,8 +76,8 @@ def landmark_signatures(source_vertices: np.ndarray, source_faces: np.ndarray, t
     if map_xy.min() < 0 or map_xy.max() >= target_vertices.shape[0]:
         raise ValueError(f"the map has target vertices outside 0..{target_vertices.shape[0] - 1}")
     map_xy = map_xy.astype(np.int64)
-    sx = np.sqrt(_area(source_vertices, source_faces))
-    sy = np.sqrt(_area(target_vertices, target_faces))
+    sx = np.sqrt(Shape(source_vertices, source_faces).area)
+    sy = np.sqrt(Shape(target_vertices, target_faces).area)
     marks = farthest_point_sampling(source_vertices, min(landmarks, source_vertices.shape[0]), seed)
     dx = landmark_geodesics(edge_graph(source_vertices, source_faces), marks, sx)
     dy = landmark_geodesics(edge_graph(target_vertices, target_faces), map_xy[marks], sy)
@@ -97,9 +98,3 @@ def reanchored_map(signatures: LandmarkSignatures, keep: float = 0.5) -> tuple[n
     _, reanchored = scipy.spatial.cKDTree(signatures.target[:, anchors]).query(signatures.source[:, anchors])
     return reanchored.astype(np.int64), {"landmark_inconsistency": float(np.median(c)), "anchors": int(anchors.sum()),
                                          "keep": float(keep)}
-
-
-def _area(vertices: np.ndarray, faces: np.ndarray) -> float:
-    v = np.asarray(vertices, dtype=np.float64)
-    f = np.asarray(faces)
-    return float(0.5 * np.linalg.norm(np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]]), axis=1).sum())
