@@ -108,6 +108,7 @@ class MatchingConfig:
     fusion_runoff_margin: float = 0.06  # tried only when the run-off's winner leads by less (near-tied basins); 1 = always
     reanchor_keep: tuple[float, ...] = (0.5, 0.7)  # re-anchoring (matching/reanchor.py): one race per fraction of the most consistent landmarks kept as anchors; () = off
     reanchor_landmarks: int = 64  # farthest-point landmarks of the re-anchoring
+    reanchor_points: int = 2500  # the re-anchored races' plan and OT level run on this many farthest points (refinement: all)
     reanchor_margin: float = 0.0  # the re-anchored map replaces the winner when its feature cost is lower by this (relative)
     sigma: float = 0.1  # reference: log K = -D / (2 sigma^2) with D normalised by its mean
     sinkhorn_iterations: int = 3  # reference: 3 row/column projections (paper: 10)

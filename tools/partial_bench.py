@@ -3,6 +3,11 @@ cameras stand 45° apart), registered with the default ``register_scan_to_templa
 automatically) onto another FAUST_r shape.
 
     python tools/partial_bench.py [--scans 5] [--views 1 2 4 8] [--points 40000] [--out rows.json]
+    python tools/partial_bench.py --cuts left right front back top [--scans 5] [--out rows.json]
+
+With ``--cuts`` the "scans" are the posed subjects' own meshes cut by a plane through their median along one of the
+body's axes (turned with it: left/right, front/back, top = the upper half), every vertex of the remaining part
+having known ground truth; they reach the same default call as a mesh.
 
 Per scan: the error on the seen part — for every ground-truth template vertex whose true position on the posed
 subject lies within 1 % of sqrt(area) of a noise-free scan hit, the distance ×100 (over sqrt(subject area)) between
@@ -26,6 +31,41 @@ from ds_registration.evaluation.datasets import evaluation_dataset, posed_scan_p
 from ds_registration.evaluation.scan_simulation import simulate_scan
 
 RING = {1: (0,), 2: (0, 1), 4: (0, 2, 4, 6), 8: tuple(range(8))}
+# FAUST's axes: x across the body (its +x side called "left" here), y up, z to the front; the cut keeps the named side.
+CUTS = {"left": (0, 1.0), "right": (0, -1.0), "top": (1, 1.0), "front": (2, 1.0), "back": (2, -1.0)}
+
+
+def cut_by_plane(vertices: np.ndarray, faces: np.ndarray, axis: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The faces whose vertices all lie on the positive side of the plane through the median along ``axis``:
+    (kept vertex ids, the part's vertices, its faces)."""
+    side = vertices @ axis
+    kept_faces = faces[(side > np.median(side))[faces].all(axis=1)]
+    used = np.unique(kept_faces)
+    index = np.full(len(vertices), -1)
+    index[used] = np.arange(len(used))
+    return used, vertices[used], index[kept_faces]
+
+
+def summary(rows: list, key: str, value) -> str:
+    sel = [r for r in rows if r[key] == value]
+    e = np.array([r["error_seen_x100"] for r in sel])
+    return (f"{key} {value}: mean {np.nanmean(e):.2f} median {np.nanmedian(e):.2f} above 10: {(e > 10).sum()}/{len(e)} "
+            f"(refused {int(np.isnan(e).sum())}) "
+            f"(unflagged {sum(r['error_seen_x100'] > 10 and r['ok'] for r in sel)}), flagged {sum(not r['ok'] for r in sel)}, "
+            f"ok mean {np.mean([r['error_seen_x100'] for r in sel if r['ok']] or [np.nan]):.2f}, "
+            f"partial path {sum(r['partial'] for r in sel)}/{len(sel)}, stretched edges max {max(r['stretched_edge_fraction'] for r in sel):.3f}, "
+            f"seconds max {max(r['seconds'] for r in sel):.1f}")
+
+
+def row_figures(result, error: np.ndarray, seen: np.ndarray, gt: np.ndarray, seconds: float) -> dict:
+    q = result.quality
+    return {"error_seen_x100": round(float(error.mean()), 2),
+            "partial": bool(q.get("partial", False)), "ok": bool(q["ok"]), "reasons": q["warnings"],
+            "stretched_edge_fraction": round(float(q["stretched_edge_fraction"]), 4),
+            "observed_fraction": None if result.observed is None else round(float(result.observed.mean()), 3),
+            "observed_precision": None if result.observed is None else round(float(np.mean(seen[result.observed[gt]])) if result.observed[gt].any() else 0.0, 3),
+            "vector_area_ratio": round(float(q["view_vector_area_ratio"]), 3), "seconds": round(seconds, 1),
+            "figures": {k: round(v, 4) for k, v in q.items() if isinstance(v, float)}}
 
 
 def main() -> None:
@@ -34,12 +74,16 @@ def main() -> None:
     p.add_argument("--first", type=int, default=0)
     p.add_argument("--views", type=int, nargs="+", default=[1, 2], choices=sorted(RING))
     p.add_argument("--points", type=int, default=40_000, help="points per scan (hits of the chosen cameras, plus 1 %% outliers)")
+    p.add_argument("--cuts", nargs="+", default=None, choices=sorted(CUTS), help="plane-cut meshes instead of camera views")
     p.add_argument("--out", default=None)
     args = p.parse_args()
     logging.basicConfig(level=logging.ERROR)
     ds = evaluation_dataset("faust_r")
     rows = []
     for n, subject, template, posed, fs, (vt, ft), rotation in posed_scan_pairs(args.first, args.scans):
+        if args.cuts:
+            rows += cut_rows(ds, n, subject, template, posed, fs, (vt, ft), rotation, args.cuts)
+            continue
         ring = simulate_scan(posed, fs, n_cameras=8, seed=n, up=tuple(rotation[:, 1]), target_points=None, outlier_fraction=0.0,
                              resolution=(480, 360))
         scale = np.sqrt(dsr.Shape(posed, fs).area)
@@ -57,27 +101,46 @@ def main() -> None:
             seen = scipy.spatial.cKDTree(clean).query(posed[gs])[0] < 0.01 * scale
             matched = points[result.template_to_scan_point[gt[seen]]]
             error = 100 * np.linalg.norm(matched - posed[gs[seen]], axis=1) / scale
-            q = result.quality
             row = {"subject": subject, "template": template, "views": views, "points": int(points.shape[0]),
-                   "seen_fraction": round(float(seen.mean()), 3), "error_seen_x100": round(float(error.mean()), 2),
-                   "partial": bool(q.get("partial", False)), "ok": bool(q["ok"]), "reasons": q["warnings"],
-                   "stretched_edge_fraction": round(float(q["stretched_edge_fraction"]), 4),
-                   "observed_fraction": None if result.observed is None else round(float(result.observed.mean()), 3),
-                   "observed_precision": None if result.observed is None else round(float(np.mean(seen[result.observed[gt]])) if result.observed[gt].any() else 0.0, 3),
-                   "vector_area_ratio": round(float(q["view_vector_area_ratio"]), 3), "seconds": round(seconds, 1),
-                   "figures": {k: round(v, 4) for k, v in q.items() if isinstance(v, float)}}
+                   "seen_fraction": round(float(seen.mean()), 3), **row_figures(result, error, seen, gt, seconds)}
             rows.append(row)
             print(json.dumps(row), flush=True)
-    for views in args.views:
-        sel = [r for r in rows if r["views"] == views]
-        e = np.array([r["error_seen_x100"] for r in sel])
-        print(f"{views} view(s): mean {e.mean():.2f} median {np.median(e):.2f} above 10: {(e > 10).sum()}/{len(e)} "
-              f"(unflagged {sum(r['error_seen_x100'] > 10 and r['ok'] for r in sel)}), flagged {sum(not r['ok'] for r in sel)}, "
-              f"partial path {sum(r['partial'] for r in sel)}/{len(sel)}, stretched edges max {max(r['stretched_edge_fraction'] for r in sel):.3f}, "
-              f"seconds max {max(r['seconds'] for r in sel):.1f}")
+    key, values = ("cut", args.cuts) if args.cuts else ("views", args.views)
+    for value in values:
+        print(summary(rows, key, value))
     if args.out:
         with open(args.out, "w", encoding="utf-8") as fh:
             json.dump(rows, fh)
+
+
+def cut_rows(ds, n, subject, template, posed, fs, template_mesh, rotation, cuts) -> list:
+    scale = np.sqrt(dsr.Shape(posed, fs).area)
+    gs, gt = ds.gt(subject), ds.gt(template)
+    rows = []
+    for cut in cuts:
+        axis, sign = CUTS[cut]
+        used, part_v, part_f = cut_by_plane(posed, fs, sign * rotation[:, axis])
+        t = time.perf_counter()
+        try:
+            result = dsr.register_scan_to_template((part_v, part_f), template_mesh)
+        except dsr.ScanError as error:  # refused with a reason: visible, counted as flagged
+            row = {"subject": subject, "template": template, "cut": cut, "vertices": int(len(used)), "refused": str(error),
+                   "error_seen_x100": float("nan"), "ok": False, "partial": False, "stretched_edge_fraction": 0.0,
+                   "seconds": round(time.perf_counter() - t, 1)}
+            rows.append(row)
+            print(json.dumps(row), flush=True)
+            continue
+        seconds = time.perf_counter() - t
+        kept = np.zeros(len(posed), dtype=bool)
+        kept[used] = True
+        seen = kept[gs]
+        matched = result.scan_mesh.vertices[result.template_to_scan_vertex[gt[seen]]]
+        error = 100 * np.linalg.norm(matched - posed[gs[seen]], axis=1) / scale
+        row = {"subject": subject, "template": template, "cut": cut, "vertices": int(len(used)),
+               "seen_fraction": round(float(seen.mean()), 3), **row_figures(result, error, seen, gt, seconds)}
+        rows.append(row)
+        print(json.dumps(row), flush=True)
+    return rows
 
 
 if __name__ == "__main__":

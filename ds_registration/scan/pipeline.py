@@ -84,6 +84,12 @@ def _is_mesh(scan: Any) -> bool:
     return (isinstance(scan, tuple) and len(scan) == 2 and np.asarray(scan[1]).ndim == 2) or hasattr(scan, "triangles")
 
 
+#: A two-sided scan goes to the partial path (``scan.partial: auto``) when the complete path's rigid alignment leaves
+#: less than ``scan.min_overlap`` of the template near it, but at least this much, and its area is at least this
+#: fraction of the template's (an upper body cut at the waist: overlap 0.27; a human-sized blob: no overlap).
+PARTIAL_MIN_OVERLAP = 0.1
+PARTIAL_MIN_AREA_RATIO = 0.2
+
 #: Scan and template bounding-box diagonals further apart than this factor are a units mismatch.
 UNITS_RATIO = 20.0
 _UNIT_PAIRS = {1000.0: ("millimetres", "metres"), 100.0: ("centimetres", "metres"), 25.4: ("millimetres", "inches"),
@@ -247,7 +253,21 @@ def register_scan_mesh(
             transform = np.asarray(known_pose, dtype=np.float64)
         aligned = template_v @ transform[:3, :3].T + transform[:3, 3]
         timings["rigid_alignment"] = time.perf_counter() - t
-        _check_overlap(aligned, scan_mesh.vertices, cfg.scan.min_overlap)
+        overlap = template_overlap(aligned, scan_mesh.vertices)
+        area_ratio = Shape(scan_mesh.vertices, scan_mesh.faces).area / Shape(template_v, template_f).area
+        if (overlap < cfg.scan.min_overlap and cfg.scan.partial == "auto" and known_pose is None
+                and overlap >= PARTIAL_MIN_OVERLAP and area_ratio >= PARTIAL_MIN_AREA_RATIO):
+            # A two-sided partial scan (an upper body, a body cut by a plane) has a low vector-area ratio; that it covers
+            # too little of the template for the complete path, while its area is a good part of the template's, says it.
+            say(f"the scan covers {overlap:.0%} of the rigidly aligned template: partial, the template is fitted in its own basis")
+            result = register_partial_scan_mesh(scan_mesh, scan_points, template, normals=normals,
+                                                camera_locations=camera_locations, config=cfg, progress=say)
+            result.quality["view_vector_area_ratio"] = ratio
+            result.quality["template_overlap"] = overlap
+            result.quality["scan_over_template_area"] = area_ratio
+            result.quality["partial_reason"] = f"low coverage of the template ({overlap:.0%})"
+            return result
+        _check_overlap(overlap, cfg.scan.min_overlap)
 
     t = time.perf_counter()
     say("Deep Shells registration" + (" (warm start)" if init_correspondence is not None else ""))
@@ -420,11 +440,15 @@ def _template_arrays(template: Any) -> tuple[np.ndarray, np.ndarray]:
     return np.asarray(v, dtype=np.float64), np.asarray(f, dtype=np.int64)
 
 
-def _check_overlap(template_vertices: np.ndarray, scan_vertices: np.ndarray, min_overlap: float) -> None:
-    """Fail clearly when, after alignment, too little of the template lies near the scan."""
+def template_overlap(template_vertices: np.ndarray, scan_vertices: np.ndarray) -> float:
+    """The fraction of the (aligned) template's vertices within 5 % of the scan's diagonal of a scan vertex."""
     extent = np.linalg.norm(scan_vertices.max(0) - scan_vertices.min(0))
     distance, _ = scipy.spatial.cKDTree(scan_vertices).query(template_vertices)
-    overlap = float(np.mean(distance < 0.05 * extent))
+    return float(np.mean(distance < 0.05 * extent))
+
+
+def _check_overlap(overlap: float, min_overlap: float) -> None:
+    """Fail clearly when, after alignment, too little of the template lies near the scan."""
     if overlap < min_overlap:
         raise ScanError(
             f"the scan does not overlap the template: after rigid alignment only {overlap:.0%} of the template "
