@@ -118,3 +118,26 @@ def test_register_command_writes_the_observed_vertices_of_a_partial_scan(ring_sc
         assert not json.loads((tmp_path / "full" / "result.json").read_text())["quality"].get("partial", False)
     else:
         assert code == 2
+
+
+def test_an_upper_body_is_told_partial_by_its_coverage_of_the_template():
+    # Cut at the waist, a body is two-sided (low vector-area ratio), so only its coverage of the rigidly aligned template
+    # says that it is partial; the complete path would refuse it for too little overlap.
+    template = load_human_template()
+    v, f = np.asarray(template.vertices, dtype=np.float64), np.asarray(template.faces, dtype=np.int64)
+    rotation = random_rotation(32)
+    posed = (pose_template(template, seed=6) - v.mean(0)) @ rotation.T
+    up = posed @ rotation[:, 1]
+    kept_faces = f[(up > np.median(up))[f].all(axis=1)]
+    used = np.unique(kept_faces)
+    index = np.full(len(posed), -1)
+    index[used] = np.arange(len(used))
+    result = register_scan_to_template((posed[used], index[kept_faces]), (v, f))
+    q = result.quality
+    assert q["partial"] and q["view_vector_area_ratio"] < PARTIAL_RATIO and "coverage" in q["partial_reason"], q
+    scale = np.sqrt(Shape(posed, f).area)
+    error = 100 * np.linalg.norm(result.scan_mesh.vertices[result.template_to_scan_vertex[used]] - posed[used], axis=1) / scale
+    # Measured: 19.1, flagged (the arms, in another pose than the template's, are not pulled onto the scan; plane-cut
+    # upper bodies are the partial path's hardest case, docs/partial.md). A result that passes must be right.
+    assert error.mean() < 6.0 or not q["ok"], (error.mean(), q["warnings"])
+    assert result.observed is not None and result.observed.shape == (len(v),)

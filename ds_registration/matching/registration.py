@@ -20,6 +20,7 @@ import time
 from typing import Any
 
 import numpy as np
+import scipy.spatial
 import torch
 
 from ds_registration.config import Config, load_config
@@ -214,7 +215,7 @@ def _register(source: Any, target: Any, max_correspondence_distance: float | Non
         signatures = landmark_signatures(px.vertices, px.shape.faces, py.vertices, py.shape.faces, winner.refined.map_xy,
                                          mc.reanchor_landmarks, cfg.seed)
         landmark_seconds = time.perf_counter() - t
-        if mc.reanchor_points != (x.n if x.sample is None else len(x.sample)):
+        if mc.reanchor_points not in (0, x.n if x.sample is None else len(x.sample)):
             xr, yr = spectral_shape(px, k_needed, mc.reanchor_points, cfg.seed), spectral_shape(py, k_needed, mc.reanchor_points, cfg.seed + 1)
             _rotate((xr,), rotation)
             xr._derived.update(x.rigid_derived())
@@ -346,9 +347,13 @@ def _reanchored_race(px, py, x, y, signatures, keep: float, cfg: Config, fx, fy,
     rotation, translation = weighted_kabsch(x.vertices.double().numpy(), py.vertices[reanchored], px.mass)
     start = Start(f"reanchored({keep:g})", rotation, translation, 0.0)
     posed = posed_shape(x, start)
-    with torch.no_grad():
-        plan = prior_plan(posed, y, fx, fy, py.vertices[reanchored], cfg)
-    refined = _refine_from_plan(posed, y, plan, cfg, schedule, {})
+    if cfg.matching.reanchor_points == 0:
+        inverse = scipy.spatial.cKDTree(py.vertices[reanchored]).query(py.vertices)[1]
+        refined = _refine_from_plan(posed, y, None, cfg, schedule, {}, (torch.as_tensor(reanchored), torch.as_tensor(inverse)))
+    else:
+        with torch.no_grad():
+            plan = prior_plan(posed, y, fx, fy, py.vertices[reanchored], cfg)
+        refined = _refine_from_plan(posed, y, plan, cfg, schedule, {})
     found["seconds"] = time.perf_counter() - t
     return _Run(start, posed, y, refined, {}, _map_figures(px, py, fx, fy, normals, refined.map_xy)), found
 
