@@ -44,6 +44,7 @@ matching:
   fusion_runoff_margin: 0.06 # tried only when the run-off's winner leads by less (near-tied basins); 1 = always
   reanchor_keep: [0.5, 0.7] # re-anchoring (matching/reanchor.py): one race per fraction of the most consistent geodesic landmarks kept as anchors; [] = off
   reanchor_landmarks: 64 # farthest-point landmarks of the re-anchoring
+  reanchor_points: 1000  # the re-anchored races' plan and OT level run on this many farthest points (refinement: all)
   reanchor_margin: 0.0 # a re-anchored map replaces the winner when its feature cost is lower by this (relative)
   sigma: 0.1                 # log K = -D / (2 sigma^2), D normalised by its mean (reference)
   sinkhorn_iterations: 3     # row/column projections per OT level (reference; paper: 10)

@@ -108,7 +108,7 @@ class MatchingConfig:
     fusion_runoff_margin: float = 0.06  # tried only when the run-off's winner leads by less (near-tied basins); 1 = always
     reanchor_keep: tuple[float, ...] = (0.5, 0.7)  # re-anchoring (matching/reanchor.py): one race per fraction of the most consistent landmarks kept as anchors; () = off
     reanchor_landmarks: int = 64  # farthest-point landmarks of the re-anchoring
-    reanchor_points: int = 2500  # the re-anchored races' plan and OT level run on this many farthest points (refinement: all)
+    reanchor_points: int = 1000  # the re-anchored races' plan and OT level run on this many farthest points (refinement: all)
     reanchor_margin: float = 0.0  # the re-anchored map replaces the winner when its feature cost is lower by this (relative)
     sigma: float = 0.1  # reference: log K = -D / (2 sigma^2) with D normalised by its mean
     sinkhorn_iterations: int = 3  # reference: 3 row/column projections (paper: 10)
@@ -129,6 +129,8 @@ class MatchingConfig:
             raise ConfigError(f"matching.fusion_agreement must lie in [0, 1], matching.fusion_margin in [0, 1) and "
                               f"matching.fusion_runoff_margin be >= 0, got {self.fusion_agreement}, {self.fusion_margin} "
                               f"and {self.fusion_runoff_margin}")
+        if self.reanchor_points < 100:
+            raise ConfigError(f"matching.reanchor_points must be at least 100, got {self.reanchor_points}")
         if any(not 0.0 < keep <= 1.0 for keep in self.reanchor_keep) or self.reanchor_margin < 0.0 or self.reanchor_landmarks < 4:
             raise ConfigError(f"matching.reanchor_keep must list fractions in (0, 1], matching.reanchor_margin be >= 0 and "
                               f"matching.reanchor_landmarks >= 4, got {list(self.reanchor_keep)}, {self.reanchor_margin} "

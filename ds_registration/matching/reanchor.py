@@ -97,4 +97,4 @@ def reanchored_map(signatures: LandmarkSignatures, keep: float = 0.5) -> tuple[n
     anchors = c <= np.quantile(c, keep)
     _, reanchored = scipy.spatial.cKDTree(signatures.target[:, anchors]).query(signatures.source[:, anchors])
     return reanchored.astype(np.int64), {"landmark_inconsistency": float(np.median(c)), "anchors": int(anchors.sum()),
-                                         "keep": float(keep), "q": [float(v) for v in np.quantile(c, [0.5, 0.75, 0.9, 0.95, 1.0])]}
+                                         "keep": float(keep)}

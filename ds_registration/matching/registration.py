@@ -20,7 +20,6 @@ import time
 from typing import Any
 
 import numpy as np
-import scipy.spatial
 import torch
 
 from ds_registration.config import Config, load_config
@@ -215,12 +214,12 @@ def _register(source: Any, target: Any, max_correspondence_distance: float | Non
         signatures = landmark_signatures(px.vertices, px.shape.faces, py.vertices, py.shape.faces, winner.refined.map_xy,
                                          mc.reanchor_landmarks, cfg.seed)
         landmark_seconds = time.perf_counter() - t
-        if mc.reanchor_points not in (0, x.n if x.sample is None else len(x.sample)):
-            xr, yr = spectral_shape(px, k_needed, mc.reanchor_points, cfg.seed), spectral_shape(py, k_needed, mc.reanchor_points, cfg.seed + 1)
-            _rotate((xr,), rotation)
-            xr._derived.update(x.rigid_derived())
-        else:
-            xr, yr = x, y
+        # The re-anchored races' plan and OT level on a coarser sample than the run-off's (measured: the same repairs,
+        # 0.3 s less a pair); their refinement is at full resolution, with the run-off's surface neighbourhoods.
+        xr = spectral_shape(px, k_needed, mc.reanchor_points, cfg.seed)
+        yr = spectral_shape(py, k_needed, mc.reanchor_points, cfg.seed + 1)
+        _rotate((xr,), rotation)
+        xr._derived.update(x.rigid_derived())
         repairs += [lambda keep=keep: _reanchored_race(px, py, xr, yr, signatures, keep, cfg, fx, fy, normals, low)
                     for keep in mc.reanchor_keep]
     repaired = _side_by_side(repairs)
@@ -342,18 +341,13 @@ def _reanchored_race(px, py, x, y, signatures, keep: float, cfg: Config, fx, fy,
     raced through the same levels from a plan that follows the re-anchored pairs where the features allow."""
     t = time.perf_counter()
     reanchored, found = reanchored_map(signatures, keep)
-    found["coarse_cost"] = map_feature_cost(fx, fy, reanchored, px.mass)
     # The source as the races see it (the caller's ``init`` applied), placed on the re-anchored partners.
     rotation, translation = weighted_kabsch(x.vertices.double().numpy(), py.vertices[reanchored], px.mass)
     start = Start(f"reanchored({keep:g})", rotation, translation, 0.0)
     posed = posed_shape(x, start)
-    if cfg.matching.reanchor_points == 0:
-        inverse = scipy.spatial.cKDTree(py.vertices[reanchored]).query(py.vertices)[1]
-        refined = _refine_from_plan(posed, y, None, cfg, schedule, {}, (torch.as_tensor(reanchored), torch.as_tensor(inverse)))
-    else:
-        with torch.no_grad():
-            plan = prior_plan(posed, y, fx, fy, py.vertices[reanchored], cfg)
-        refined = _refine_from_plan(posed, y, plan, cfg, schedule, {})
+    with torch.no_grad():
+        plan = prior_plan(posed, y, fx, fy, py.vertices[reanchored], cfg)
+    refined = _refine_from_plan(posed, y, plan, cfg, schedule, {})
     found["seconds"] = time.perf_counter() - t
     return _Run(start, posed, y, refined, {}, _map_figures(px, py, fx, fy, normals, refined.map_xy)), found
 
@@ -369,9 +363,9 @@ def _prefer_reanchored(winner: _Run, reanchored: list[tuple[_Run, dict]], cfg: C
     taken = best is not None and best.figures["feature_cost"] < cost * (1.0 - cfg.matching.reanchor_margin)
     figures["reanchor"] = {"taken": best.start.name if taken else None, "winner_feature_cost": cost,
                            "candidates": [{"keep": found["keep"], "feature_cost": run.figures["feature_cost"],
-                                           "chirality": run.figures["chirality"], "anchors": found["anchors"], "coarse_cost": found["coarse_cost"]}
+                                           "chirality": run.figures["chirality"], "anchors": found["anchors"]}
                                           for run, found in reanchored],
-                           "landmark_inconsistency": reanchored[0][1]["landmark_inconsistency"], "lq": reanchored[0][1]["q"]}
+                           "landmark_inconsistency": reanchored[0][1]["landmark_inconsistency"]}
     winner.timings["reanchor"] = max(found["seconds"] for _, found in reanchored)
     if not taken:
         return winner
