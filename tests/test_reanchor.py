@@ -82,3 +82,13 @@ def test_reanchoring_repairs_swapped_forelegs_on_an_animal_pair(shared_data):
         errors[keep] = 100 * np.linalg.norm(vb[result.source_to_target[ds.gt(i)]] - vb[ds.gt(j)], axis=1).mean() / scale
     assert errors[(0.5, 0.7)] < 4.0 and errors[()] > 6.0, errors
     assert result.quality.figures["reanchor"]["taken"] and result.quality.ok
+
+
+def test_reanchoring_settings_out_of_range_are_refused():
+    import ds_registration as dsr
+    from ds_registration.config import ConfigError
+
+    with pytest.raises(ConfigError, match="reanchor_points must be at least 100"):
+        dsr.load_config({"matching": {"reanchor_points": 10}})
+    with pytest.raises(ConfigError, match="reanchor_keep must list fractions"):
+        dsr.load_config({"matching": {"reanchor_keep": [1.5]}})
