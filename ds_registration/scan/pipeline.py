@@ -86,7 +86,7 @@ def _is_mesh(scan: Any) -> bool:
 
 #: A two-sided scan goes to the partial path (``scan.partial: auto``) when the complete path's rigid alignment leaves
 #: less than ``scan.min_overlap`` of the template near it, but at least this much, and its area is at least this
-#: fraction of the template's (an upper body cut at the waist: overlap 0.27; a human-sized blob: no overlap).
+#: fraction of the template's (measured: FAUST_r upper bodies cut at the waist 0.25–0.47; the CLI test's potato 0.004).
 PARTIAL_MIN_OVERLAP = 0.1
 PARTIAL_MIN_AREA_RATIO = 0.2
 
