@@ -254,9 +254,9 @@ def register_scan_mesh(
         aligned = template_v @ transform[:3, :3].T + transform[:3, 3]
         timings["rigid_alignment"] = time.perf_counter() - t
         overlap = template_overlap(aligned, scan_mesh.vertices)
-        area_ratio = Shape(scan_mesh.vertices, scan_mesh.faces).area / Shape(template_v, template_f).area
-        if (overlap < cfg.scan.min_overlap and cfg.scan.partial == "auto" and known_pose is None
-                and overlap >= PARTIAL_MIN_OVERLAP and area_ratio >= PARTIAL_MIN_AREA_RATIO):
+        may_be_partial = PARTIAL_MIN_OVERLAP <= overlap < cfg.scan.min_overlap and cfg.scan.partial == "auto" and known_pose is None
+        area_ratio = (Shape(scan_mesh.vertices, scan_mesh.faces).area / Shape(template_v, template_f).area) if may_be_partial else None
+        if may_be_partial and area_ratio >= PARTIAL_MIN_AREA_RATIO:
             # A two-sided partial scan (an upper body, a body cut by a plane) has a low vector-area ratio; that it covers
             # too little of the template for the complete path, while its area is a good part of the template's, says it.
             say(f"the scan covers {overlap:.0%} of the rigidly aligned template: partial, the template is fitted in its own basis")
