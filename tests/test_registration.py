@@ -213,3 +213,38 @@ def test_warm_start_from_approximate_pairs(blob):
         registration_deep_shells((v, f), (bent, f), config=CONFIG, init_correspondence=pairs[:-1])
     with pytest.raises(ValueError, match="target ids outside"):
         registration_deep_shells((v, f), (bent, f), config=CONFIG, init_correspondence=pairs + len(v))
+
+
+def test_a_target_resampled_for_another_race_refines_as_a_fresh_one(blob):
+    # The refinement caches the target's side of every level on the shape; a copy with another OT sample shares
+    # it, and a target moved to new vertices must not reuse it.
+    import torch
+
+    from ds_registration.config import load_config
+    from ds_registration.geometry.preprocess import preprocess
+    from ds_registration.matching.inputs import resampled_shape, spectral_shape
+    from ds_registration.matching.shells import refine_hard
+
+    v, f = blob
+    cfg = load_config(CONFIG)
+    moved = v @ np.array([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]]).T * 1.1
+    px, py = preprocess((v, f), cfg), preprocess((moved, f), cfg)
+    x, y = spectral_shape(px, 40, 10**6, 0), spectral_shape(py, 40, 10**6, 1)
+    rng = np.random.default_rng(0)
+    start = torch.as_tensor(rng.integers(0, len(v), len(v))), torch.as_tensor(rng.integers(0, len(v), len(v)))
+    schedule = [6, 10, 20, 30]
+
+    def refined(target):
+        return refine_hard(x, target, *start, schedule, exact_search_max_k=6, local_candidates=8)
+
+    fresh = refined(spectral_shape(py, 40, 10**6, 1))
+    first = refined(y)
+    again = refined(resampled_shape(y, py, 50, 1))
+    assert any(name.startswith("target_level_") for name in y._derived)
+    for other in (first, again):
+        np.testing.assert_array_equal(other.map_xy, fresh.map_xy)
+        np.testing.assert_array_equal(other.map_yx, fresh.map_yx)
+    y.vertices = y.vertices * 2.0  # another tensor: the cached levels are stale
+    doubled = spectral_shape(py, 40, 10**6, 1)
+    doubled.vertices = doubled.vertices * 2.0
+    np.testing.assert_allclose(refined(y).tau, refined(doubled).tau)

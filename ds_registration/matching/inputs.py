@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import scipy.spatial
 import torch
@@ -13,7 +15,7 @@ from ds_registration.matching import features
 from ds_registration.matching.shells import SpectralShape
 
 
-__all__ = ['prepared_input', 'spectral_shape', 'shape_features', 'eigenpairs_needed']
+__all__ = ['prepared_input', 'spectral_shape', 'resampled_shape', 'shape_features', 'eigenpairs_needed']
 
 
 def prepared_input(obj, config: Config) -> PreparedShape:
@@ -31,14 +33,27 @@ def spectral_shape(prepared: PreparedShape, k: int, max_points: int, seed: int) 
         mass=torch.as_tensor(prepared.mass, dtype=dtype),
         faces=torch.tensor(prepared.shape.faces, dtype=torch.long),
     )
+    _set_ot_sample(shape, prepared, max_points, seed)
+    return shape
+
+
+def resampled_shape(shape: SpectralShape, prepared: PreparedShape, max_points: int, seed: int) -> SpectralShape:
+    """``shape`` with another OT subsample: the same tensors, and the same cache of derived values (what the
+    refinement computes on the target once serves every race, whatever its OT sample)."""
+    other = dataclasses.replace(shape, sample=None, sample_weights=None)
+    other._derived = shape._derived
+    _set_ot_sample(other, prepared, max_points, seed)
+    return other
+
+
+def _set_ot_sample(shape: SpectralShape, prepared: PreparedShape, max_points: int, seed: int) -> None:
     if prepared.n_vertices > max_points:
         sample = farthest_point_sampling(prepared.vertices, max_points, seed)
         # Each sample carries the area of the vertices nearest to it, so marginals stay area-true.
         _, owner = scipy.spatial.cKDTree(prepared.vertices[sample]).query(prepared.vertices)
         weights = np.bincount(owner, weights=prepared.mass, minlength=max_points)
         shape.sample = torch.as_tensor(sample, dtype=torch.long)
-        shape.sample_weights = torch.as_tensor(weights, dtype=dtype)
-    return shape
+        shape.sample_weights = torch.as_tensor(weights, dtype=shape.vertices.dtype)
 
 
 def shape_features(prepared: PreparedShape, config: Config, model) -> np.ndarray:

@@ -29,7 +29,7 @@ from ds_registration.geometry.shape import mesh_arrays
 from ds_registration.matching.adaptation import adapt_features
 from ds_registration.matching.features import SpectralConvFeatures
 from ds_registration.matching.global_stage import Start, choose_start, initial_cost, posed_shape
-from ds_registration.matching.inputs import eigenpairs_needed, prepared_input, shape_features, spectral_shape
+from ds_registration.matching.inputs import eigenpairs_needed, prepared_input, resampled_shape, shape_features, spectral_shape
 from ds_registration.matching.remeshed_inputs import carry_back, regularise_input
 from ds_registration.geometry.shape import vertex_normals
 from ds_registration.matching.quality import assess_figures, assess_map, map_chirality, map_feature_cost
@@ -217,7 +217,7 @@ def _register(source: Any, target: Any, max_correspondence_distance: float | Non
         # The re-anchored races' plan and OT level on a coarser sample than the run-off's (measured: the same repairs,
         # 0.3 s less a pair); their refinement is at full resolution, with the run-off's surface neighbourhoods.
         xr = spectral_shape(px, k_needed, mc.reanchor_points, cfg.seed)
-        yr = spectral_shape(py, k_needed, mc.reanchor_points, cfg.seed + 1)
+        yr = resampled_shape(y, py, mc.reanchor_points, cfg.seed + 1)
         _rotate((xr,), rotation)
         xr._derived.update(x.rigid_derived())
         repairs += [lambda keep=keep: _reanchored_race(px, py, xr, yr, signatures, keep, cfg, fx, fy, normals, low)

@@ -341,12 +341,14 @@ def _nearest(e_q: torch.Tensor, e_db: torch.Tensor, chunk: int = 2048, tree_max_
     return out
 
 
-def _nearest_local(e_q: torch.Tensor, e_db: torch.Tensor, start: torch.Tensor, neighbours: torch.Tensor):
+def _nearest_local(e_q: torch.Tensor, e_db: torch.Tensor, start: torch.Tensor, neighbours: torch.Tensor,
+                   q_sq: torch.Tensor | None = None, db_sq: torch.Tensor | None = None):
     """Nearest neighbour restricted to the surface neighbourhood of the previous match.
 
     ``neighbours`` (n_db, c) lists, for each database point, its c nearest points on the surface
-    (itself included); the candidates of query i are the neighbours of ``start[i]``. Returns
-    (index, squared distances to all candidates, candidate indices).
+    (itself included); the candidates of query i are the neighbours of ``start[i]``. ``q_sq``, ``db_sq``: the
+    rows' squared norms, when the caller has them. Returns (index, squared distances to all candidates,
+    candidate indices).
 
     The n × c dot products are a sampled dense–dense product (SDDMM) with the candidate pattern as a
     sparse CSR matrix: no n × c × d copy of the database rows is made, about 13× faster at d = 500.
@@ -361,9 +363,28 @@ def _nearest_local(e_q: torch.Tensor, e_db: torch.Tensor, start: torch.Tensor, n
             size=(n, e_db.shape[0]),
         )
         dots = torch.sparse.sampled_addmm(pattern, e_q, e_db.T, beta=0.0).values().view(n, c)
-    d = (e_db * e_db).sum(dim=1)[cand] + (e_q * e_q).sum(dim=1)[:, None] - 2.0 * dots
+    q_sq = _squared_norms(e_q) if q_sq is None else q_sq
+    db_sq = _squared_norms(e_db) if db_sq is None else db_sq
+    d = db_sq[cand] + q_sq[:, None] - 2.0 * dots
     best = cand.gather(1, d.argmin(dim=1, keepdim=True))[:, 0]
     return best, d, cand
+
+
+def _squared_norms(rows: torch.Tensor) -> torch.Tensor:
+    return (rows * rows).sum(dim=1)
+
+
+def _target_level(y: SpectralShape, k: int, fac_spec: float, fac_norm: float):
+    """The target's side of refinement level k — :math:`Y_k`, its normals, the channel scales and the embedding's
+    squared row norms —, the same for every start raced on ``y``: computed once per registration."""
+
+    def compute():
+        y_k = smooth_target(y, k)
+        n_y = vertex_normals_torch(y_k, y.faces)
+        alpha, beta = _scales(y_k, y.evecs[:, :k], n_y, fac_spec, fac_norm)
+        return y_k, n_y, alpha, beta, _squared_norms(_embedding(y_k, y.evecs[:, :k], n_y, alpha, beta))
+
+    return y.derived(f"target_level_{k}_{fac_spec}_{fac_norm}", compute)
 
 
 def surface_neighbours(vertices: np.ndarray, count: int) -> torch.Tensor:
@@ -411,21 +432,22 @@ def refine_hard(
     cand_d = cand_i = None
     for k in schedule:
         phi_x, phi_y = x.evecs[:, :k], y.evecs[:, :k]
-        x_k, y_k = smooth_source(x, k), smooth_target(y, k)
+        x_k = smooth_source(x, k)
+        y_k, n_y, alpha, beta, e_y_sq = _target_level(y, k, fac_spec, fac_norm)
         C, tau = solve_deformation_hard(phi_x, phi_y, x_k, y_k, map_xy, map_yx, ridge, rw)
         x_star = x_k + phi_x @ tau
-        n_x, n_y = vertex_normals_torch(x_star, x.faces), vertex_normals_torch(y_k, y.faces)
-        alpha, beta = _scales(y_k, phi_y, n_y, fac_spec, fac_norm)
+        n_x = vertex_normals_torch(x_star, x.faces)
         e_x = _embedding(x_star, phi_x @ C, n_x, alpha, beta).to(dtype)
         e_y = _embedding(y_k, phi_y, n_y, alpha, beta).to(dtype)
+        e_x_sq = _squared_norms(e_x)
         if k <= exact_search_max_k:
             map_xy, map_yx = _nearest(e_x, e_y), _nearest(e_y, e_x)
             cand_d = None
         else:
-            map_xy, cand_d, cand_i = _nearest_local(e_x, e_y, map_xy, neighbours_y)
-            map_yx, _, _ = _nearest_local(e_y, e_x, map_yx, neighbours_x)
+            map_xy, cand_d, cand_i = _nearest_local(e_x, e_y, map_xy, neighbours_y, e_x_sq, e_y_sq)
+            map_yx, _, _ = _nearest_local(e_y, e_x, map_yx, neighbours_x, e_y_sq, e_x_sq)
     if cand_d is None:  # the last level was exact: score the final pairs among their neighbourhoods
-        _, cand_d, cand_i = _nearest_local(e_x, e_y, map_xy, neighbours_y)
+        _, cand_d, cand_i = _nearest_local(e_x, e_y, map_xy, neighbours_y, e_x_sq, e_y_sq)
     slot = (cand_i == map_xy[:, None]).float().argmax(dim=1, keepdim=True)
     chosen = cand_d.gather(1, slot)[:, 0]
     # Softmax over the partner's surface neighbourhood at the temperature of a typical matched pair:
