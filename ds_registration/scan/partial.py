@@ -62,6 +62,7 @@ import time
 import numpy as np
 import scipy.spatial
 from scipy.spatial.transform import Rotation
+from threadpoolctl import threadpool_limits
 
 from ds_registration.display import CompactRepr
 from ds_registration.geometry.rigid import rotation_angle_deg
@@ -180,21 +181,27 @@ def partial_starts(basis: TemplateBasis, points: np.ndarray, *, rotations: int =
 
 def fit_partial(basis: TemplateBasis, points: np.ndarray, normals: np.ndarray | None = None,
                 camera_locations: np.ndarray | None = None, *, rotations: int = 64, finalists: int = 3,
-                params: WarmFitParams = FROM_SCRATCH, seed: int = 0) -> PartialFit:
+                params: WarmFitParams = FROM_SCRATCH, seed: int = 0, workers: int = 2) -> PartialFit:
     """Register the complete template (``basis``) onto a partial scan ``points`` (n, 3), from no pose.
 
     ``normals`` (n, 3), oriented towards the sensor, are estimated (Open3D) when not given and turned
-    towards the nearest of ``camera_locations`` (c, 3) when known. See the module docstring.
+    towards the nearest of ``camera_locations`` (c, 3) when known. See the module docstring. The rigid starts
+    and the finalists' fits are independent and run on ``workers`` threads; the result does not depend on it.
     """
     timings = {}
     t = time.perf_counter()
     frame = prepare_frame(basis, points, normals, params, camera_locations=camera_locations)
     timings["prepare"] = time.perf_counter() - t
     t = time.perf_counter()
-    starts = partial_starts(basis, frame.sample_points, rotations=rotations, finalists=finalists, seed=seed)
+    starts = partial_starts(basis, frame.sample_points, rotations=rotations, finalists=finalists, seed=seed,
+                            workers=workers)
     timings["rigid_starts"] = time.perf_counter() - t
     t = time.perf_counter()
-    fits = [warm_fit(basis, frame, WarmState(st.rotation, st.translation, np.zeros((8, 3))), params) for st in starts]
+    # One BLAS thread for the whole block: each fit limits BLAS to one thread on entry and restores the setting on
+    # exit, a process-wide switch that fits running side by side would otherwise leave in the wrong state.
+    with threadpool_limits(limits=1, user_api="blas"), concurrent.futures.ThreadPoolExecutor(max(1, int(workers))) as pool:
+        fits = list(pool.map(lambda st: warm_fit(basis, frame, WarmState(st.rotation, st.translation, np.zeros((8, 3))), params),
+                             starts))
     timings["deformation"] = time.perf_counter() - t
     scores = [f.figures["explained_fraction"] * st.scan_fitness for f, st in zip(fits, starts)]
     best = int(np.argmax(scores))
