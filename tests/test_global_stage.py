@@ -1,6 +1,7 @@
 """The global stage's choice of finalists: different basins race, one basin races once."""
 
 import numpy as np
+import pytest
 
 from ds_registration.geometry.rigid import rotation_angle_deg
 from ds_registration.matching.global_stage import GlobalChoice, Start, half_turns
@@ -39,3 +40,25 @@ def test_half_turns_are_half_turns_about_the_principal_axes():
         assert np.isclose(rotation_angle_deg(rotation), 180.0)
     major = turns[2][1]
     assert np.allclose(np.abs(major @ np.array([1.0, 0, 0])), [1.0, 0, 0], atol=0.1)  # the long axis stays put
+
+
+def test_a_shape_in_another_meshing_and_pose_is_matched_across_triangulations(shared_data):
+    # FAUST test shape 080 in the original 6890-vertex SMPL mesh, turned at random, onto FAUST_r 084 (5k vertices,
+    # another triangulation): measured 0.98 (tools/meshing_bench.py); a wrong basin gives 10 and more.
+    from ds_registration.evaluation import metrics
+    from ds_registration.evaluation.datasets import FaustR
+    from ds_registration.evaluation.synthetic import random_rotation
+    from ds_registration.geometry.io import read_mesh
+    from ds_registration.matching.registration import registration_deep_shells
+
+    original = shared_data / "FAUST_original_sample" / "off_gz" / "tr_reg_080.off.gz"
+    if not original.is_file():
+        pytest.skip("FAUST_original_sample not available")
+    va, fa = read_mesh(original)
+    faust_r = FaustR(shared_data)
+    vb, fb = faust_r.shape(84)
+    sample = np.loadtxt(shared_data / "FAUST_r" / "corres" / "sampleID.vts", dtype=np.int64) - 1
+    result = registration_deep_shells((va @ random_rotation(80084).T, fa), (vb, fb))
+    error = 100 * metrics.geodesic_error(vb, fb, result.source_to_target[sample], faust_r.gt(84)).mean()
+    assert error < 2.0, error
+    assert result.quality.ok, result.quality.reasons

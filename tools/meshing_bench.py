@@ -13,7 +13,7 @@ Per pair: the Princeton geodesic error ×100 on the target (heat-method distance
 reasons, seconds. Prints the mean, the median and the pairs above 10, flagged or not. Research data
 (``$DS_REGISTRATION_DATA`` or ../shared/data) is read, never written.
 """
-import argparse, gzip, json, time
+import argparse, json, time
 from pathlib import Path
 
 import numpy as np
@@ -22,17 +22,10 @@ import ds_registration as dsr
 from ds_registration.evaluation import metrics
 from ds_registration.evaluation.datasets import FaustR, data_root
 from ds_registration.evaluation.synthetic import random_rotation
+from ds_registration.geometry.io import read_mesh
 
 ORIGINAL_TO_R = [(80, j) for j in (84, 85, 86, 87, 92, 94, 96, 98)] + [(81, j) for j in (83, 86, 88, 89, 91, 93, 95, 97)]
 R_TO_ORIGINAL = [(84, 80), (95, 81), (98, 80), (89, 81)]
-
-
-def read_off_gz(path: Path):
-    lines = [l for l in gzip.open(path, "rt").read().split("\n") if l.strip() and not l.startswith("#")]
-    nv, nf = map(int, lines[1].split()[:2])
-    v = np.array([[float(t) for t in l.split()[:3]] for l in lines[2:2 + nv]])
-    f = np.array([[int(t) for t in l.split()[1:4]] for l in lines[2 + nv:2 + nv + nf]], dtype=np.int64)
-    return v, f
 
 
 def main() -> None:
@@ -49,7 +42,7 @@ def main() -> None:
     sample = np.loadtxt(root / "FAUST_r" / "corres" / "sampleID.vts", dtype=np.int64) - 1
 
     def original(i):
-        v, f = read_off_gz(root / "FAUST_original_sample" / "off_gz" / f"tr_reg_{i:03d}.off.gz")
+        v, f = read_mesh(root / "FAUST_original_sample" / "off_gz" / f"tr_reg_{i:03d}.off.gz")
         return v, f, sample
 
     def remeshed(i):
