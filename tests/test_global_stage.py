@@ -57,8 +57,7 @@ def test_a_shape_in_another_meshing_and_pose_is_matched_across_triangulations(sh
     va, fa = read_mesh(original)
     faust_r = FaustR(shared_data)
     vb, fb = faust_r.shape(84)
-    sample = np.loadtxt(shared_data / "FAUST_r" / "corres" / "sampleID.vts", dtype=np.int64) - 1
     result = registration_deep_shells((va @ random_rotation(80084).T, fa), (vb, fb))
-    error = 100 * metrics.geodesic_error(vb, fb, result.source_to_target[sample], faust_r.gt(84)).mean()
+    error = 100 * metrics.geodesic_error(vb, fb, result.source_to_target[faust_r.template_points()], faust_r.gt(84)).mean()
     assert error < 2.0, error
     assert result.quality.ok, result.quality.reasons

@@ -39,11 +39,10 @@ def main() -> None:
     weights = None if a.weights == "none" else a.weights
     root = data_root()
     faust_r = FaustR(root)
-    sample = np.loadtxt(root / "FAUST_r" / "corres" / "sampleID.vts", dtype=np.int64) - 1
 
     def original(i):
         v, f = read_mesh(root / "FAUST_original_sample" / "off_gz" / f"tr_reg_{i:03d}.off.gz")
-        return v, f, sample
+        return v, f, faust_r.template_points()
 
     def remeshed(i):
         v, f = faust_r.shape(i)

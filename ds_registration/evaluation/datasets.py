@@ -241,6 +241,13 @@ class FaustR:
         """(5000,) int64, 0-based vertex of shape ``i`` at each template point (read-only)."""
         return _read_vts(self.gt_path(i))
 
+    @functools.lru_cache(maxsize=1)
+    def template_points(self) -> np.ndarray:
+        """(5000,) int64, 0-based vertex of the 6890-vertex FAUST template (SMPL) at each ground-truth point
+        (``sampleID.vts``): the ground truth of a shape in the original FAUST meshing, whose vertex i is template
+        vertex i (read-only)."""
+        return _read_vts(self.root / "corres" / "sampleID.vts")
+
     @functools.lru_cache(maxsize=128)
     def gt_sym(self, i: int) -> np.ndarray:
         """(5000,) int64, like :meth:`gt` but at the left-right mirrored template point (``.sym.vts``).
