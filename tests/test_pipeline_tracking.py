@@ -116,9 +116,9 @@ def test_scan_folder_graph_registers_each_scan(recording, tmp_path):
              "params": {"path": str(recording / "frames"), "ground_truth": str(recording / "ground_truth"), "limit": 2}},
             {"name": "mesh", "type": "meshing", "input": "clouds", "output": "meshes"},
             {"name": "rigid", "type": "rigid_icp", "input": "meshes", "output": "aligned"},
-            # As configs/pipeline_scan_folder.yaml: untrained features. With the shipped (FAUST) weights these
-            # 2500-vertex walk frames of the CC0 template end 20 cm off (measured; see docs/global_matching.md).
-            {"name": "register", "type": "deep_shells", "input": "aligned", "output": "results", "params": {"weights": "none"}},
+            # As configs/pipeline_scan_folder.yaml: the default weights (the shipped human set). Measured on these
+            # 2500-vertex walk frames of the CC0 template: 2.5–2.6 cm (docs/global_matching.md, session 11).
+            {"name": "register", "type": "deep_shells", "input": "aligned", "output": "results"},
             {"name": "save", "type": "frame_sink", "input": "results"},
         ],
     }
