@@ -4,6 +4,7 @@
 
     python -m ros_free_nodes.bench_tracking [--kind hard|walk] [--cameras 4] [--frames 25] [--old-frames 6]
                                             [--recording DIR] [--out results/tracking] [--skip-end-to-end]
+                                            [--weights auto|none|PATH]
 
 1. A recording is generated into ``<out>/recording_<kind>_<cameras>cam`` unless ``--recording`` names one:
    ``hard`` (default) is :func:`~ds_registration.evaluation.sequence.hard_sequence` — a subject of another body
@@ -58,7 +59,7 @@ def _frame(recording: Path, i: int):
     return points, normals, truth
 
 
-def per_frame(recording: Path, frames: int, old_frames: int, config=None) -> list[dict]:
+def per_frame(recording: Path, frames: int, old_frames: int, config=None, weights: str = "auto") -> list[dict]:
     """Rows of per-frame figures (see the module docstring)."""
     from tqdm.auto import tqdm
 
@@ -71,8 +72,9 @@ def per_frame(recording: Path, frames: int, old_frames: int, config=None) -> lis
     cfg = load_config(config)
     t = load_human_template()
     faces = np.asarray(t.faces, dtype=np.int64)
-    new = DeformableTracker((np.asarray(t.vertices, dtype=np.float64), faces), cfg, weights=None)
-    old = DeformableTracker(new.template, cfg, weights=None)
+    features = None if weights == "none" else weights  # for frame 0 (warm frames use no features)
+    new = DeformableTracker((np.asarray(t.vertices, dtype=np.float64), faces), cfg, weights=features)
+    old = DeformableTracker(new.template, cfg, weights=features)
     rows = []
     for i in tqdm(range(frames), desc="frames", unit="frame"):
         points, normals, truth = _frame(recording, i)
@@ -100,7 +102,7 @@ def per_frame(recording: Path, frames: int, old_frames: int, config=None) -> lis
     return rows
 
 
-def end_to_end(recording: Path, out: Path) -> dict:
+def end_to_end(recording: Path, out: Path, weights: str = "auto") -> dict:
     """The tracking graph (points in, no meshing node) on the recording's folder, fresh run folder."""
     from .graph import Pipeline, graph_from_dict
     from .store import FrameStore
@@ -113,7 +115,7 @@ def end_to_end(recording: Path, out: Path) -> dict:
     graph = graph_from_dict({"output": str(run), "queue_size": 2, "nodes": [
         {"name": "frames", "type": "folder_source", "output": "clouds",
          "params": {"path": str(recording / "frames"), "ground_truth": str(recording / "ground_truth")}},
-        {"name": "track", "type": "tracking", "input": "clouds", "output": "results", "params": {"weights": "none"}},
+        {"name": "track", "type": "tracking", "input": "clouds", "output": "results", "params": {"weights": weights}},
         {"name": "save", "type": "frame_sink", "input": "results"},
         {"name": "summary", "type": "summary_sink", "input": "results"},
     ]})
@@ -165,19 +167,20 @@ def main(argv=None) -> int:
     p.add_argument("--recording", help="an existing recording folder (frames/, ground_truth/)")
     p.add_argument("--out", default="results/tracking")
     p.add_argument("--skip-end-to-end", action="store_true")
+    p.add_argument("--weights", default="auto", help="features for frame 0 and re-initialisations: auto (shipped), none, a file")
     args = p.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     load_before = os.getloadavg()
     recording = _recording(args, out)
-    rows = per_frame(recording, args.frames, args.old_frames)
+    rows = per_frame(recording, args.frames, args.old_frames, weights=args.weights)
     result = {"machine": machine_info(), "load_average_before": load_before,
               "command": " ".join(["python -m ros_free_nodes.bench_tracking", *(argv if argv is not None else sys.argv[1:])]),
               "recording": str(recording), "summary": summarise(rows), "per_frame": rows}
     (out / "tracking.json").write_text(json.dumps(result, indent=1))  # kept if the end-to-end part fails
     if not args.skip_end_to_end:
-        result["end_to_end"] = end_to_end(recording, out)
+        result["end_to_end"] = end_to_end(recording, out, args.weights)
     result["load_average_after"] = os.getloadavg()
     (out / "tracking.json").write_text(json.dumps(result, indent=1))
     s = result["summary"]
