@@ -72,9 +72,8 @@ def per_frame(recording: Path, frames: int, old_frames: int, config=None, weight
     cfg = load_config(config)
     t = load_human_template()
     faces = np.asarray(t.faces, dtype=np.int64)
-    features = None if weights == "none" else weights  # for frame 0 (warm frames use no features)
-    new = DeformableTracker((np.asarray(t.vertices, dtype=np.float64), faces), cfg, weights=features)
-    old = DeformableTracker(new.template, cfg, weights=features)
+    new = DeformableTracker((np.asarray(t.vertices, dtype=np.float64), faces), cfg, weights=weights)
+    old = DeformableTracker(new.template, cfg, weights=weights)
     rows = []
     for i in tqdm(range(frames), desc="frames", unit="frame"):
         points, normals, truth = _frame(recording, i)

@@ -36,7 +36,6 @@ def main() -> None:
     p.add_argument("--out", default=None)
     a = p.parse_args()
     cfg = dsr.load_config(a.config)
-    weights = None if a.weights == "none" else a.weights
     root = data_root()
     faust_r = FaustR(root)
 
@@ -55,7 +54,7 @@ def main() -> None:
         (va, fa, ga), (vb, fb, gb) = load_s(s), load_t(t)
         va = va @ random_rotation(1000 * s + t).T
         start = time.perf_counter()
-        r = dsr.registration_deep_shells((va, fa), (vb, fb), config=cfg, weights=weights)
+        r = dsr.registration_deep_shells((va, fa), (vb, fb), config=cfg, weights=a.weights)
         seconds = time.perf_counter() - start
         e = 100 * metrics.geodesic_error(vb, fb, np.asarray(r.source_to_target)[ga], gb, geodesics=cache)
         rows.append({"pair": [s, t], "direction": f"{load_s.__name__} -> {load_t.__name__}",

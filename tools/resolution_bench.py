@@ -102,10 +102,9 @@ def main() -> None:
             print(json.dumps(row), flush=True)
     else:
         rows, limit = [], 10.0
-        weights = None if a.weights == "none" else a.weights
         for name, (va, fa, ga), (vb, fb, gb) in mesh_pairs(a.set, a.vertices, a.pairs):
             start = time.perf_counter()
-            r = dsr.registration_deep_shells((va @ random_rotation(len(rows) + 7).T, fa), (vb, fb), weights=weights)
+            r = dsr.registration_deep_shells((va @ random_rotation(len(rows) + 7).T, fa), (vb, fb), weights=a.weights)
             rows.append({"name": name, "err": round(_proxy(r, vb, fb, ga, gb), 2), "ok": bool(r.quality.ok),
                          "reasons": r.quality.reasons, "sec": round(time.perf_counter() - start, 1)})
             print(json.dumps(rows[-1]), flush=True)
