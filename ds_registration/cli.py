@@ -74,7 +74,7 @@ def _cmd_register(args) -> int:
     from ds_registration.scan.outputs import OutputFolder, write_scan_registration
     from ds_registration.config import load_config
     from ds_registration.scan.pipeline import register_scan_to_template
-    from ds_registration.matching.weights import resolve_weights
+    from ds_registration.matching.weights import weights_option
 
     scan, normals = _read_scan(args.scan)
     template = read_mesh(args.template)
@@ -85,7 +85,7 @@ def _cmd_register(args) -> int:
     with OutputFolder(args.output, overwrite=args.overwrite) as out:
         _stage(f"registering template {args.template} onto scan {args.scan}")
         result = register_scan_to_template(scan, template, normals=normals, camera_locations=cameras, config=config,
-                                           weights=resolve_weights(args.weights), progress=_stage)
+                                           weights=weights_option(args.weights), progress=_stage)
         for stage, seconds in result.timings.items():
             if "." not in stage:
                 _stage(f"  {stage:<16s} {seconds:7.2f} s")

@@ -41,11 +41,12 @@ def load_template(node: Node, value: str):
 
 
 def load_weights_param(node: Node, value: str):
-    """``auto``/``shipped`` = the package's trained weights (the default), ``none`` = untrained features, else a path."""
-    from ds_registration.matching.weights import WeightsError, resolve_weights
+    """``auto`` (the default: chosen per registration by the shapes, ``matching.domains``), ``shipped`` = the
+    package's trained human weights, ``animals``, ``none`` = untrained features, else a path."""
+    from ds_registration.matching.weights import WeightsError, weights_option
 
     try:
-        return resolve_weights(value, node.context.base_dir)
+        return weights_option(value, node.context.base_dir)
     except WeightsError as exc:
         raise node.error(str(exc)) from exc
 

@@ -36,7 +36,7 @@ from ds_registration.display import CompactRepr
 from ds_registration.geometry.io import read_mesh
 from ds_registration.geometry.preprocess import PreparedShape, preprocess
 from ds_registration.matching.remeshed_inputs import regularise_input
-from ds_registration.matching.weights import load_weights, resolve_weights
+from ds_registration.matching.weights import load_weights, weights_option
 from ds_registration.batch.jobs import ScanJob, is_finished, read_scan
 
 logger = logging.getLogger(__name__)
@@ -61,8 +61,9 @@ class BatchTemplate(CompactRepr):
     matched : what the matcher takes — the :class:`PreparedShape` (normalised, eigenpairs, SHOT), or the
         raw ``(V, F)`` when the config remeshes irregular inputs and the template is one (the matcher then
         works on a remeshed stand-in, which a prepared shape would skip).
-    model : the loaded feature network, or None (untrained features).
-    weights : the weights file used (or None), for the records.
+    model : the loaded feature network, None (untrained features) or ``"auto"`` (each scan's registration picks a
+        shipped set by the shapes' spectra, ``matching.domains``).
+    weights : the weights file used, ``"auto"`` or None, for the records.
     config : the effective configuration.
     seconds : how long the preparation took.
     """
@@ -87,9 +88,9 @@ def prepare_template(path: "str | os.PathLike", config: Any = None, weights: Any
         matched = preprocess(matched, cfg, cache=cfg.cache.enabled)
     else:
         logger.info("%s is irregularly sampled: each worker matches through a remeshed stand-in (prepared there)", path)
-    weights_path = resolve_weights(weights)
-    model = None
-    if weights_path is not None:
+    weights_path = weights_option(weights)
+    model = weights_path
+    if weights_path not in (None, "auto"):
         model = load_weights(weights_path, expected={"in_channels": 352, "out_channels": cfg.features.out_channels})
     return BatchTemplate(str(path), vertices, faces, matched, model, None if weights_path is None else str(weights_path), cfg,
                          time.perf_counter() - t)

@@ -212,14 +212,6 @@ def machine_info() -> dict:
     return info
 
 
-def _file_sha256(path: "str | os.PathLike") -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as fh:
-        for block in iter(lambda: fh.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
-
-
 def code_fingerprint() -> str:
     """SHA-256 (16 hex digits) of the package's ``*.py`` and ``*.yaml`` files, ``bench_*.py`` excepted.
 
@@ -237,13 +229,15 @@ def code_fingerprint() -> str:
 def config_hash(config_dict: dict, weights: "str | None", method: str, code: "str | None" = None,
                 dataset: str = "faust_r") -> str:
     """SHA-256 (16 hex digits) of what changes the results: dataset, config, weights bytes, method, code, format."""
+    from ds_registration.matching.weights import weights_fingerprint
+
     payload = {
         "bench_format": BENCH_FORMAT,
         "dataset": dataset,
         "code": code,
         "method": method,
         "config": config_dict if method == "deep_shells" else None,
-        "weights_sha256": _file_sha256(weights) if (weights and method == "deep_shells") else None,
+        "weights_sha256": weights_fingerprint(weights) if (weights and method == "deep_shells") else None,
         "geodesics": {"t_coef": 1.0, "robust": True, "symmetrize": True},
     }
     return hashlib.sha256(json.dumps(payload, sort_keys=True).encode()).hexdigest()[:16]
@@ -597,9 +591,9 @@ def _effective_config(settings: BenchSettings):
 
 
 def _weights_path(weights: "str | None") -> "str | None":
-    from ds_registration.matching.weights import resolve_weights
+    from ds_registration.matching.weights import weights_option
 
-    path = resolve_weights(weights)
+    path = weights_option(weights)
     return None if path is None else str(path)
 
 
@@ -730,7 +724,8 @@ def add_arguments(p: argparse.ArgumentParser, dataset_required: bool = False) ->
     p.add_argument("--pairs", type=_pairs_arg, default=None, metavar="N|all|FILE",
                    help="first N pairs of the dataset's fixed list (default: its 24), 'all' (380), or for --dataset folder "
                         "a file of 'SOURCE TARGET [KIND]' shape names")
-    p.add_argument("--weights", metavar="PATH|shipped|none", help="trained feature weights: a file, 'shipped' (the package's), or 'none' (default: untrained features)")
+    p.add_argument("--weights", metavar="PATH|shipped|animals|auto|none", help="trained feature weights: a file, 'shipped' (the package's human set), 'animals', 'auto' (chosen per pair by "
+                   "the shapes, as the registration's default), or 'none' (default: untrained features)")
     p.add_argument("--config", metavar="YAML", help="YAML configuration (default: the package defaults)")
     p.add_argument("--adapt-steps", type=int, metavar="K", help="set adaptation.steps = K (test-time adaptation)")
     p.add_argument("--data-root", metavar="DIR", help="folder holding FAUST_r/ and SCAPE_original/ "

@@ -57,7 +57,7 @@ def landmark_geodesics(graph: scipy.sparse.csr_matrix, sources: np.ndarray, scal
 
 @dataclasses.dataclass
 class LandmarkSignatures:
-    """Geodesic distances of every vertex to the landmarks (source) and to their images (target), in units of
+    r"""Geodesic distances of every vertex to the landmarks (source) and to their images (target), in units of
     :math:`\sqrt{\mathrm{area}}`, and each landmark's inconsistency :math:`c_l` (see the module notes)."""
 
     source: np.ndarray  # (n_source, L)

@@ -33,6 +33,7 @@ from ds_registration.matching.inputs import eigenpairs_needed, prepared_input, r
 from ds_registration.matching.remeshed_inputs import carry_back, regularise_input
 from ds_registration.geometry.shape import vertex_normals
 from ds_registration.matching.quality import assess_figures, assess_map, map_chirality, map_feature_cost
+from ds_registration.matching.domains import choose_weights, spectral_signature
 from ds_registration.matching.reanchor import landmark_signatures, reanchored_map
 from ds_registration.matching.result import DeepShellsResult, assemble_result
 from ds_registration.matching.fusion import fuse_halves
@@ -82,9 +83,11 @@ def registration_deep_shells(
         :math:`\sqrt{\mathrm{area}(Y)}`.
     config : Config, mapping, YAML path or None
     weights : "auto", "shipped", "animals", path, SpectralConvFeatures or None
-        Feature weights (files are read with ``torch.load(..., weights_only=True)``). ``"auto"`` (default) and
-        ``"shipped"``: the package's trained (human) weights; ``"animals"``: the shipped animal set; ``None`` (or
-        ``"none"``): the untrained features.
+        Feature weights (files are read with ``torch.load(..., weights_only=True)``). ``"auto"`` (default): the
+        shipped set whose training shapes the two inputs resemble, by their Laplacian spectra
+        (:mod:`~ds_registration.matching.domains`: people → the human set, quadrupeds → the animal set, else the
+        untrained features; ``result.quality.figures["weights"]`` says which); ``"shipped"``: the trained human
+        weights; ``"animals"``: the shipped animal set; ``None`` (or ``"none"``): the untrained features.
     init : (4, 4) array, optional
         Rigid pose of the source relative to the target (source units → target units), as Open3D's
         ``init``: the matching sees the source in this pose. Because preprocessing is invariant to rigid
@@ -118,14 +121,19 @@ def _register_regularised(source, target, max_correspondence_distance, cfg: Conf
     return result
 
 
-def _feature_model(weights: Any, cfg: Config) -> SpectralConvFeatures | None:
+def _feature_model(weights: Any, cfg: Config, px: PreparedShape, py: PreparedShape) -> tuple[SpectralConvFeatures | None, dict]:
+    """The feature model and, for ``"auto"``, the figures of the choice (:mod:`.domains`: by the shapes' spectra)."""
     if weights is None or isinstance(weights, SpectralConvFeatures):
-        return weights
-    if isinstance(weights, str):  # "auto", "shipped", a shipped set's name ("animals"), "none" or a file
+        return weights, {}
+    figures = {}
+    if isinstance(weights, str) and weights.strip().lower() == "auto":
+        choice = choose_weights(spectral_signature(px.evals, px.mass.sum()), spectral_signature(py.evals, py.mass.sum()))
+        weights, figures = choice.weights, choice.figures()
+    if isinstance(weights, str):  # "shipped", a shipped set's name ("animals"), "none" or a file
         weights = resolve_weights(weights)
         if weights is None:
-            return None
-    return load_weights(weights, expected={"in_channels": 352, "out_channels": cfg.features.out_channels})
+            return None, figures
+    return load_weights(weights, expected={"in_channels": 352, "out_channels": cfg.features.out_channels}), figures
 
 
 def _check_eigenpairs(px: PreparedShape, py: PreparedShape, cfg: Config) -> int:
@@ -156,7 +164,7 @@ def _register(source: Any, target: Any, max_correspondence_distance: float | Non
     px, py = prepared_input(source, cfg), prepared_input(target, cfg)
     timings["preprocess"] = time.perf_counter() - t
 
-    model = _feature_model(weights, cfg)
+    model, weights_figures = _feature_model(weights, cfg, px, py)
     if cfg.adaptation.steps > 0:
         t = time.perf_counter()
         model = adapt_features(model, px, py, cfg)
@@ -167,7 +175,7 @@ def _register(source: Any, target: Any, max_correspondence_distance: float | Non
         x, y, plan, rotation, translation = warm_start_plan(px, py, init_correspondence, cfg, model)
         timings["warm_start"] = time.perf_counter() - t
         run = _Run(None, x, y, _refine_from_plan(x, y, plan, cfg, _refinement_schedule(cfg), timings), timings, {})
-        return _finish(px, py, run, [], cfg, rotation, translation, max_correspondence_distance)
+        return _finish(px, py, run, [], cfg, rotation, translation, max_correspondence_distance, extra_figures=weights_figures)
     t = time.perf_counter()
     fx, fy = shape_features(px, cfg, model), shape_features(py, cfg, model)
     timings["features"] = time.perf_counter() - t
@@ -230,7 +238,7 @@ def _register(source: Any, target: Any, max_correspondence_distance: float | Non
         winner = _prefer_reanchored(winner, repaired, cfg, figures)
         winner.timings["reanchor"] += landmark_seconds
     return _finish(px, py, winner, schedule[len(low):], cfg, winner.start.rotation @ rotation, winner.start.translation,
-                   max_correspondence_distance, choice, (fx, fy), figures)
+                   max_correspondence_distance, choice, (fx, fy), figures | weights_figures)
 
 
 def _refinement_schedule(cfg: Config) -> list[int]:

@@ -14,7 +14,7 @@ import torch
 from ds_registration.matching.features import SpectralConvFeatures
 
 __all__ = ["WeightsError", "WEIGHTS_FORMAT", "SHIPPED_WEIGHTS", "SHIPPED", "save_weights", "load_weights", "shipped_weights",
-           "resolve_weights", "DEFAULT_WEIGHTS"]
+           "resolve_weights", "weights_option", "weights_fingerprint", "DEFAULT_WEIGHTS"]
 
 WEIGHTS_FORMAT = 1
 SHIPPED_WEIGHTS = Path(__file__).resolve().parents[1] / "assets" / "weights" / "faust_r.pt"  # model card beside it
@@ -111,10 +111,8 @@ def resolve_weights(value: "str | os.PathLike | None", base: "str | os.PathLike 
     untrained features, anything else a file (relative to ``base`` if given).
     A missing file is a :class:`WeightsError`.
 
-    ``auto`` is the best measured choice on humans (docs/benchmarks.md): the shipped weights, trained on human bodies,
-    beat the untrained features there (FAUST_r 1.70 vs 2.93). On SMAL_r animals, 12 validation pairs (issue 13), the
-    shipped animal set does best on average (``"animals"``: 14.0 mean ×100, untrained 18.3, human weights 30.6;
-    MODEL_CARD_animals.md); pass it by name, ``auto`` does not guess the category.
+    Here ``auto`` is the human set, the default without inputs to look at; the registration's ``weights="auto"`` picks
+    by its inputs (:func:`weights_option` keeps it for the registration, :mod:`ds_registration.matching.domains`).
     """
     if value is None or str(value).strip().lower() in ("", "none"):
         return None
@@ -128,3 +126,32 @@ def resolve_weights(value: "str | os.PathLike | None", base: "str | os.PathLike 
     if not path.is_file():
         raise WeightsError(f"{path}: weights file not found")
     return path.resolve()
+
+
+def _is_auto(value) -> bool:
+    return isinstance(value, str) and value.strip().lower() == "auto"
+
+
+def weights_option(value: "str | os.PathLike | None", base: "str | os.PathLike | None" = None) -> "str | Path | None":
+    """A weights option checked now and passed to the registration: ``"auto"`` stays ``"auto"`` (chosen per pair by
+    the inputs' spectra, :mod:`ds_registration.matching.domains`), anything else as :func:`resolve_weights` (a missing
+    file fails here, before any work)."""
+    return "auto" if _is_auto(value) else resolve_weights(value, base)
+
+
+def weights_fingerprint(value: "str | os.PathLike | None") -> "str | None":
+    """SHA-256 of what a weights option reads: the file, or for ``"auto"`` every shipped set and the domains file."""
+    import hashlib
+
+    if value is None:
+        return None
+    if _is_auto(value):
+        from ds_registration.matching.domains import DOMAINS_FILE
+
+        files = [DOMAINS_FILE] + [SHIPPED[name] for name in sorted(SHIPPED)]
+    else:
+        files = [Path(value)]
+    digest = hashlib.sha256()
+    for path in files:
+        digest.update(Path(path).read_bytes())
+    return digest.hexdigest()

@@ -1,0 +1,79 @@
+"""weights="auto": the shipped set is picked by the shapes' Laplacian spectra (matching.domains)."""
+
+import numpy as np
+import pytest
+
+from ds_registration.matching.domains import (SIGNATURE_SIZE, WeightsDomain, choose_weights, load_domains,
+                                              mesh_signature, spectral_signature)
+
+
+def _domain(name, centre, limit=1.5):
+    return WeightsDomain(name, np.full(SIGNATURE_SIZE, float(centre)), np.eye(SIGNATURE_SIZE) * 0.01, limit)
+
+
+def test_the_rule_takes_the_common_domain_else_the_person_else_untrained():
+    domains = (_domain("human", 0.0), _domain("animals", 1.0))
+    human, animal, neither = np.full(SIGNATURE_SIZE, 0.05), np.full(SIGNATURE_SIZE, 0.95), np.full(SIGNATURE_SIZE, 5.0)
+    assert choose_weights(animal, animal, domains).weights == "animals"
+    assert choose_weights(human, human, domains).weights == "human"
+    assert choose_weights(animal, human, domains).weights == "human"  # e.g. a person's template: keep the human set
+    assert choose_weights(neither, human, domains).weights == "human"
+    assert choose_weights(neither, animal, domains).weights == "none"
+    choice = choose_weights(neither, neither, domains)
+    assert choice.weights == "none" and choice.belongs == (None, None)
+    assert choice.figures()["weights_domain"]["distances"]["source"]["human"] > 1.5
+
+
+def test_a_signature_needs_enough_eigenvalues_and_ignores_scale():
+    with pytest.raises(ValueError, match="needs 21 eigenvalues"):
+        spectral_signature(np.arange(10.0), 1.0)
+    evals = np.r_[0.0, np.arange(1.0, 30.0)]
+    assert np.allclose(spectral_signature(evals, 2.0), spectral_signature(evals * 4.0, 0.5))
+
+
+def test_the_shipped_body_is_a_person_in_any_pose_scale_and_meshing():
+    from ds_registration.assets.template import load_human_template, pose_template
+    from ds_registration.evaluation.synthetic import blob, random_rotation
+    from ds_registration.geometry.remesh import remesh
+
+    body = load_human_template()
+    human = {d.name: d for d in load_domains()}["human"]
+    rest = mesh_signature(body.vertices, body.faces)
+    moved = mesh_signature(3.7 * body.vertices @ random_rotation(1).T + 1.0, body.faces)
+    assert np.allclose(rest, moved, atol=1e-8)  # rigid motion and scale do not change it
+    posed = [mesh_signature(pose_template(body, seed=s), body.faces) for s in (1, 2)]
+    remeshed = mesh_signature(*remesh(pose_template(body, seed=5), body.faces, 2500))
+    for signature in posed + [remeshed]:
+        assert human.distance(signature) < human.limit
+        assert choose_weights(signature, signature).weights == "human"
+    lump = mesh_signature(*blob(4, seed=0))  # a generated blob belongs to no category: untrained features
+    assert choose_weights(lump, lump).weights == "none"
+
+
+@pytest.mark.data
+def test_people_and_quadrupeds_of_the_benchmarks_get_their_own_weights(shared_data):
+    from ds_registration.evaluation.datasets import FaustR, FolderCollection
+
+    faust, smal = FaustR(shared_data), FolderCollection(shared_data / "SMAL_r_train" / "off_gz")
+    people = [mesh_signature(*map(np.asarray, faust.shape(i))) for i in (80, 91, 99)]  # test shapes: not in the domain
+    animals = [mesh_signature(*smal.shape(smal.index(n))) for n in ("lion3", "hippo5", "dog_alph", "muybridge_014_01")]
+    assert all(choose_weights(p, q).weights == "human" for p in people for q in people)
+    assert all(choose_weights(a, b).weights == "animals" for a in animals for b in animals)
+
+
+@pytest.mark.data
+@pytest.mark.slow
+def test_auto_registers_an_animal_pair_with_the_animal_weights(shared_data):
+    import ds_registration as dsr
+    from ds_registration.evaluation import metrics
+    from ds_registration.evaluation.datasets import FolderCollection
+    from ds_registration.evaluation.synthetic import random_rotation
+
+    smal = FolderCollection(shared_data / "SMAL_r_train" / "off_gz")
+    a, b = smal.index("cow_alph"), smal.index("Davis_cow_00000")
+    (va, fa), (vb, fb) = smal.shape(a), smal.shape(b)
+    result = dsr.registration_deep_shells((va @ random_rotation(3).T, fa), (vb, fb))
+    assert result.quality.figures["weights"] == "animals"
+    assert result.quality.figures["weights_domain"]["source"] == "animals"
+    error = 100 * metrics.geodesic_error(vb, fb, np.asarray(result.source_to_target)[smal.gt(a)], smal.gt(b)).mean()
+    assert error < 3.0 and result.quality.ok  # measured 1.6 unrotated (MODEL_CARD_animals.md)
