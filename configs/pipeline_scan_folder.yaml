@@ -20,7 +20,7 @@ nodes:
     type: deep_shells
     input: aligned
     output: results
-    params: {template: embedded}   # weights: auto (the shipped human weights), as registration_deep_shells
+    params: {template: embedded}   # weights: auto (chosen by the shapes' spectra: the human set for people), as registration_deep_shells
     on_error: skip                # a scan that fails is logged and left out; the others go on
   - name: save
     type: frame_sink

@@ -14,7 +14,7 @@ nodes:
     type: tracking                # point clouds in: frame 0 from scratch, then the warm path; re-initialises on bad quality
     input: clouds
     output: results
-    params: {template: embedded}   # weights: auto (the shipped human weights) for frame 0 and re-initialisations
+    params: {template: embedded}   # weights: auto (by the shapes' spectra: the human set for people) for frame 0 and re-initialisations
   - name: save
     type: frame_sink              # runs/tracking/frames/<frame>/...
     input: results

@@ -17,7 +17,7 @@ nodes:
     type: tracking                # frame 0 from scratch, then warm starts; re-initialises on bad quality
     input: meshes
     output: results
-    params: {template: embedded}   # weights: auto (the shipped human weights) for frame 0 and re-initialisations
+    params: {template: embedded}   # weights: auto (by the shapes' spectra: the human set for people) for frame 0 and re-initialisations
   - name: save
     type: frame_sink              # runs/tracking/frames/<frame>/...
     input: results

@@ -321,7 +321,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("template", help="template mesh")
     p.add_argument("-o", "--output", required=True, help="output folder")
     p.add_argument("--config")
-    p.add_argument("--weights", default="auto", help="feature weights: a file, 'auto'/'shipped' (the package's trained human weights; default), 'animals' (trained on SMAL_r animals) or 'none' (untrained features)")
+    p.add_argument("--weights", default="auto", help="feature weights: 'auto' (default: the animal set when both shapes' spectra are a quadruped's, else the human set), 'shipped' (the trained human weights), 'animals' (trained on SMAL_r animals), 'none' (untrained features) or a file")
     p.add_argument("--overwrite", action="store_true")
     p.add_argument("--partial", choices=["auto", "always", "never"], default="auto",
                    help="partial scans (one or two views): 'auto' detects them (default), 'always' forces the partial path")
@@ -347,7 +347,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("template", help="template mesh")
     p.add_argument("-o", "--output", required=True, help="output folder: OUT/<scan stem>/ per scan, OUT/summary.json")
     p.add_argument("--config")
-    p.add_argument("--weights", default="auto", help="as for register: a file, 'auto'/'shipped' (default) or 'none'")
+    p.add_argument("--weights", default="auto", help="as for register: 'auto' (default), 'shipped', 'animals', 'none' or a file")
     _add_executor_arguments(p, threads=True)
     p.set_defaults(func=_cmd_batch)
 

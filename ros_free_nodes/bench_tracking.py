@@ -166,7 +166,7 @@ def main(argv=None) -> int:
     p.add_argument("--recording", help="an existing recording folder (frames/, ground_truth/)")
     p.add_argument("--out", default="results/tracking")
     p.add_argument("--skip-end-to-end", action="store_true")
-    p.add_argument("--weights", default="auto", help="features for frame 0 and re-initialisations: auto (shipped), none, a file")
+    p.add_argument("--weights", default="auto", help="features for frame 0 and re-initialisations: auto (by the shapes), shipped, animals, none, a file")
     args = p.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
     out = Path(args.out)

@@ -11,16 +11,15 @@ def _domain(name, centre, limit=1.5):
     return WeightsDomain(name, np.full(SIGNATURE_SIZE, float(centre)), np.eye(SIGNATURE_SIZE) * 0.01, limit)
 
 
-def test_the_rule_takes_the_common_domain_else_the_person_else_untrained():
+def test_the_rule_takes_the_domain_of_both_shapes_else_the_human_set():
     domains = (_domain("human", 0.0), _domain("animals", 1.0))
     human, animal, neither = np.full(SIGNATURE_SIZE, 0.05), np.full(SIGNATURE_SIZE, 0.95), np.full(SIGNATURE_SIZE, 5.0)
     assert choose_weights(animal, animal, domains).weights == "animals"
     assert choose_weights(human, human, domains).weights == "human"
-    assert choose_weights(animal, human, domains).weights == "human"  # e.g. a person's template: keep the human set
-    assert choose_weights(neither, human, domains).weights == "human"
-    assert choose_weights(neither, animal, domains).weights == "none"
+    assert choose_weights(animal, human, domains).weights == "human"
+    assert choose_weights(neither, animal, domains).weights == "human"  # e.g. a partial scan of an animal
     choice = choose_weights(neither, neither, domains)
-    assert choice.weights == "none" and choice.belongs == (None, None)
+    assert choice.weights == "human" and choice.belongs == (None, None)
     assert choice.figures()["weights_domain"]["distances"]["source"]["human"] > 1.5
 
 
@@ -46,8 +45,9 @@ def test_the_shipped_body_is_a_person_in_any_pose_scale_and_meshing():
     for signature in posed + [remeshed]:
         assert human.distance(signature) < human.limit
         assert choose_weights(signature, signature).weights == "human"
-    lump = mesh_signature(*blob(4, seed=0))  # a generated blob belongs to no category: untrained features
-    assert choose_weights(lump, lump).weights == "none"
+    lump = mesh_signature(*blob(4, seed=0))  # a generated blob belongs to no domain
+    choice = choose_weights(lump, lump)
+    assert choice.belongs == (None, None) and choice.weights == "human"
 
 
 @pytest.mark.data

@@ -47,7 +47,7 @@ __all__ = ["BatchTemplate", "MeshedScan", "prepare_template", "mesh_job", "regis
 STAGING = ".batch-staging"
 # The verdict's headline figures copied into summary.json (the full verdict is in each result.json).
 _QUALITY_KEYS = ("ok", "verdict_ok", "warnings", "fitness", "inlier_rmse", "residual_median", "residual_p95",
-                 "stretched_edge_fraction", "cycle_error_mean_over_sqrt_area", "partial", "observed_fraction")
+                 "stretched_edge_fraction", "cycle_error_mean_over_sqrt_area", "partial", "observed_fraction", "weights")
 
 
 @dataclasses.dataclass(frozen=True, eq=False, repr=False)

@@ -20,10 +20,10 @@ distance to it is the Mahalanobis distance per dimension,
 .. math:: d(X, D) = \sqrt{(s(X) - \mu)^\top \Sigma^{-1} (s(X) - \mu) / K}.
 
 A shape belongs to the nearest domain (relative to the limits) when :math:`d \le` that domain's ``limit``. A pair
-takes the weight set whose domain holds both shapes; else the human set when either shape is a person (a person
-scanned onto a person's template keeps it when the scan's spectrum strays, as a partial scan's does); else the
-untrained features, which do not depend on a category (measured on the SMAL_r pairs within a species: 2.9 untrained,
-2.9 with the animal set, 6.1 with the human set).
+takes the weight set whose domain holds both shapes, else the human set: the measured default elsewhere (a person
+scanned onto a person's template keeps it when the scan's spectrum strays, as a partial scan's does; on shapes of no
+domain the human set measured equal to the untrained features or better: the camel gallop 1.46 against 1.51,
+generated blobs scanned one pair torn untrained, none with the human set).
 """
 
 from __future__ import annotations
@@ -42,10 +42,8 @@ __all__ = ["SIGNATURE_SIZE", "WeightsDomain", "DomainChoice", "spectral_signatur
 
 SIGNATURE_SIZE = 20
 DOMAINS_FILE = Path(__file__).resolve().parents[1] / "assets" / "weights" / "domains.json"
-#: The set a pair gets when one of its shapes belongs to it and no domain holds both.
-PERSON = "human"
-#: ``DomainChoice.weights`` when no shipped set fits: the untrained features.
-UNTRAINED = "none"
+#: The set a pair gets when no domain holds both of its shapes.
+FALLBACK = "human"
 
 
 def spectral_signature(evals: np.ndarray, area: float, size: int = SIGNATURE_SIZE) -> np.ndarray:
@@ -119,10 +117,10 @@ def _belongs(signature: np.ndarray, domains: tuple[WeightsDomain, ...]) -> tuple
 
 def choose_weights(source_signature: np.ndarray, target_signature: np.ndarray,
                    domains: "tuple[WeightsDomain, ...] | None" = None) -> DomainChoice:
-    """The shipped weight set for a pair (a name of :data:`~ds_registration.matching.weights.SHIPPED`, or
-    :data:`UNTRAINED`), by the rule of the module notes."""
+    """The shipped weight set for a pair (a name of :data:`~ds_registration.matching.weights.SHIPPED`): the one whose
+    domain holds both shapes, else :data:`FALLBACK`."""
     domains = load_domains() if domains is None else domains
     (a, da), (b, db) = _belongs(source_signature, domains), _belongs(target_signature, domains)
-    chosen = a if a is not None and a == b else PERSON if PERSON in (a, b) else UNTRAINED
+    chosen = a if a is not None and a == b else FALLBACK
     rounded = {side: {k: round(v, 3) for k, v in d.items()} for side, d in (("source", da), ("target", db))}
     return DomainChoice(chosen, rounded, (a, b))
