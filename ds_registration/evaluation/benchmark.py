@@ -3,7 +3,7 @@ r"""Evaluation of :func:`ds_registration.matching.registration.registration_deep
 ::
 
     ds-registration evaluate --dataset {faust_r,scape,faust_r_anisotropic,scape_anisotropic}
-                             [--pairs N|all] [--weights PATH|none] [--config YAML] [--adapt-steps K]
+                             [--pairs N|all] [--weights auto|shipped|animals|none|PATH] [--config YAML] [--adapt-steps K]
                              [--data-root DIR] [--out DIR] [--method deep_shells|xyz_nn]
     python -m ds_registration.evaluation.benchmark [--dataset NAME] [the same options]
 
@@ -424,7 +424,7 @@ class BenchSettings:
     data_root: "str | None" = None
     pairs: "int | str | None" = None  # None = the 24 fixed pairs, "all" = 380
     config: "str | None" = None
-    weights: "str | None" = None
+    weights: "str | None" = "auto"  # as the registration's default; None = untrained features
     adapt_steps: "int | None" = None  # sets adaptation.steps in the config
     out: "str | None" = None  # None = default_out(dataset, weights)
     method: str = "deep_shells"
@@ -724,8 +724,9 @@ def add_arguments(p: argparse.ArgumentParser, dataset_required: bool = False) ->
     p.add_argument("--pairs", type=_pairs_arg, default=None, metavar="N|all|FILE",
                    help="first N pairs of the dataset's fixed list (default: its 24), 'all' (380), or for --dataset folder "
                         "a file of 'SOURCE TARGET [KIND]' shape names")
-    p.add_argument("--weights", metavar="PATH|shipped|animals|auto|none", help="trained feature weights: a file, 'shipped' (the package's human set), 'animals', 'auto' (chosen per pair by "
-                   "the shapes, as the registration's default), or 'none' (default: untrained features)")
+    p.add_argument("--weights", metavar="PATH|auto|shipped|animals|none", default="auto",
+                   help="feature weights: 'auto' (default, as the registration's: chosen per pair by the shapes), "
+                        "'shipped' (the package's human set), 'animals', 'none' (untrained features) or a file")
     p.add_argument("--config", metavar="YAML", help="YAML configuration (default: the package defaults)")
     p.add_argument("--adapt-steps", type=int, metavar="K", help="set adaptation.steps = K (test-time adaptation)")
     p.add_argument("--data-root", metavar="DIR", help="folder holding FAUST_r/ and SCAPE_original/ "
