@@ -77,3 +77,12 @@ def test_auto_registers_an_animal_pair_with_the_animal_weights(shared_data):
     assert result.quality.figures["weights_domain"]["source"] == "animals"
     error = 100 * metrics.geodesic_error(vb, fb, np.asarray(result.source_to_target)[smal.gt(a)], smal.gt(b)).mean()
     assert error < 3.0 and result.quality.ok  # measured 1.6 unrotated (MODEL_CARD_animals.md)
+
+
+def test_a_broken_domains_file_is_named(tmp_path):
+    (tmp_path / "bad.json").write_text("{not json")
+    with pytest.raises(ValueError, match="bad.json: not a readable weights-domains file"):
+        load_domains(tmp_path / "bad.json")
+    (tmp_path / "old.json").write_text('{"signature_size": 12, "domains": {}}')
+    with pytest.raises(ValueError, match="signature size 12"):
+        load_domains(tmp_path / "old.json")

@@ -102,9 +102,19 @@ class DomainChoice(CompactRepr):
 
 @functools.lru_cache(maxsize=4)
 def load_domains(path: "str | Path" = DOMAINS_FILE) -> tuple[WeightsDomain, ...]:
-    """The shipped weight sets' domains (``assets/weights/domains.json``)."""
-    with open(path, encoding="utf-8") as fh:
-        blob = json.load(fh)
+    """The shipped weight sets' domains (``assets/weights/domains.json``). A missing or malformed file, or one written
+    for another signature size, is a :class:`ValueError` that names it."""
+    try:
+        with open(path, encoding="utf-8") as fh:
+            blob = json.load(fh)
+        size = blob["signature_size"]
+        blob["domains"].items()
+    except (OSError, ValueError, KeyError, TypeError, AttributeError) as exc:
+        raise ValueError(f"{path}: not a readable weights-domains file ({exc}); weights='auto' needs it: reinstall the "
+                         f"package, or pass the weights by name") from exc
+    if size != SIGNATURE_SIZE:
+        raise ValueError(f"{path}: domains of signature size {size}, this version uses {SIGNATURE_SIZE}: rewrite it with "
+                         f"tools/weight_domains.py")
     return tuple(WeightsDomain(name, np.asarray(d["mean"], dtype=np.float64), np.asarray(d["covariance"], dtype=np.float64),
                                float(d["limit"])) for name, d in blob["domains"].items())
 
