@@ -46,6 +46,7 @@ matching:
   reanchor_landmarks: 64 # farthest-point landmarks of the re-anchoring
   reanchor_points: 1000  # the re-anchored races' plan and OT level run on this many farthest points (refinement: all)
   reanchor_margin: 0.0 # a re-anchored map replaces the winner when its feature cost is lower by this (relative)
+  upright_rescue_weight: 60.0 # no finalist keeps orientation (features that confuse left and right): the feature-guided pose races again with this weight on the coarse geometry; 0 = off
   sigma: 0.1                 # log K = -D / (2 sigma^2), D normalised by its mean (reference)
   sinkhorn_iterations: 3     # row/column projections per OT level (reference; paper: 10)
   feature_sinkhorn_iterations: 10  # projections for the initial feature matching
@@ -71,6 +72,7 @@ quality:                     # the verdict on every result (matching/quality.py)
   max_stretched_edges: 0.1   # above this fraction of source edges stretched > 2x: torn (wrong parts matched)
   max_cycle_error: 0.1       # above this mean source -> target -> source distance / sqrt(area): inconsistent maps
   max_feature_cost: 1.0      # above: weak agreement with the descriptors (off; 0.2 suits humans with the shipped weights, docs/global_matching.md)
+  min_rescue_margin: 0.05    # a map of the upright rescue (every start ended mirrored) must agree better with the features than the mirrored runner-up by this (relative)
   min_global_margin: 0.0     # below this relative feature-cost margin of the run-off's winner over the runner-up: ambiguous pose
   min_partial_margin: 0.05   # partial scans: the winning fit's score must beat another basin's by this fraction (else: ambiguous pose)
   min_explained_fraction: 0.84  # partial scans: fraction of the scan's points the deformed template must explain

@@ -110,6 +110,7 @@ class MatchingConfig:
     reanchor_landmarks: int = 64  # farthest-point landmarks of the re-anchoring
     reanchor_points: int = 1000  # the re-anchored races' plan and OT level run on this many farthest points (refinement: all)
     reanchor_margin: float = 0.0  # the re-anchored map replaces the winner when its feature cost is lower by this (relative)
+    upright_rescue_weight: float = 60.0  # no finalist keeps orientation: the feature-guided pose races again, its coarse geometry weighted this much; 0 = off
     sigma: float = 0.1  # reference: log K = -D / (2 sigma^2) with D normalised by its mean
     sinkhorn_iterations: int = 3  # reference: 3 row/column projections (paper: 10)
     feature_sinkhorn_iterations: int = 10  # initial feature matching
@@ -129,6 +130,8 @@ class MatchingConfig:
             raise ConfigError(f"matching.fusion_agreement must lie in [0, 1], matching.fusion_margin in [0, 1) and "
                               f"matching.fusion_runoff_margin be >= 0, got {self.fusion_agreement}, {self.fusion_margin} "
                               f"and {self.fusion_runoff_margin}")
+        if self.upright_rescue_weight < 0.0:
+            raise ConfigError(f"matching.upright_rescue_weight must be >= 0 (0 = off), got {self.upright_rescue_weight}")
         if self.reanchor_points < 100:
             raise ConfigError(f"matching.reanchor_points must be at least 100, got {self.reanchor_points}")
         if any(not 0.0 < keep <= 1.0 for keep in self.reanchor_keep) or self.reanchor_margin < 0.0 or self.reanchor_landmarks < 4:
@@ -150,6 +153,7 @@ class QualityConfig:
     max_cycle_error: float = 0.1  # above this mean source -> target -> source distance / sqrt(area): inconsistent maps
     max_feature_cost: float = 1.0  # above: weak agreement with the descriptors (off by default; 0.2 separates human failures with the shipped weights, see docs/global_matching.md)
     min_global_margin: float = 0.0  # below this relative feature-cost margin of the run-off's winner over the runner-up: ambiguous pose
+    min_rescue_margin: float = 0.05  # a map of the upright rescue (every start mirrored) must beat the mirrored runner-up by this
     # Partial scans (scan/partial.py): the winning fit's score must beat another basin's by this fraction, and the
     # deformed template must explain this fraction of the scan's points.
     min_partial_margin: float = 0.05

@@ -145,3 +145,40 @@ def _assess(source, target, faces, mapping):
     back = scipy.spatial.cKDTree(py.vertices[mapping]).query(py.vertices)[1]
     return assess_map(px.vertices, px.shape.faces, px.mass, py.vertices, py.shape.faces, mapping, back, py.vertices[mapping],
                       cfg)
+
+
+def test_a_rescued_orientation_must_beat_the_mirrored_map_clearly():
+    from ds_registration.matching.quality import assess_figures
+
+    cfg = load_config(None)
+    right = {"chirality": 0.9, "stretched_edge_fraction": 0.01, "cycle_error": 0.01, "runoff_runner_up": "as_given"}
+    close = assess_figures({**right, "upright_rescue": True, "runoff_margin": 0.01}, cfg)
+    assert not close.ok and "orientation rescued" in close.reasons[0] and "'as_given'" in close.reasons[0]
+    assert len(close.reasons) == 1  # not reported twice as an ambiguous pose
+    assert assess_figures({**right, "upright_rescue": True, "runoff_margin": 0.2}, cfg).ok
+    assert assess_figures({**right, "upright_rescue": False, "runoff_margin": 0.01}, cfg).ok
+    with pytest.raises(Exception, match="upright_rescue_weight"):
+        load_config({"matching": {"upright_rescue_weight": -1.0}})
+
+
+@pytest.mark.data
+@pytest.mark.slow
+def test_a_pair_whose_features_mirror_every_start_is_rescued(shared_data):
+    """SMAL_r lion6 -> dog_alph with the animal weights: every start ends mirrored (34 ×100 without the rescue); the
+    feature-guided pose led by the geometry keeps orientation (3.3)."""
+    from ds_registration.evaluation import metrics
+    from ds_registration.evaluation.datasets import FolderCollection
+
+    smal = FolderCollection(shared_data / "SMAL_r_train" / "off_gz")
+    a, b = smal.index("lion6"), smal.index("dog_alph")
+    (va, fa), (vb, fb) = smal.shape(a), smal.shape(b)
+
+    def error(config):
+        result = registration_deep_shells((va, fa), (vb, fb), config=config, weights="animals")
+        mapped = np.asarray(result.source_to_target)[smal.gt(a)]
+        return 100 * metrics.geodesic_error(vb, fb, mapped, smal.gt(b)).mean(), result.quality
+
+    rescued, quality = error(None)
+    assert quality.figures["upright_rescue"] and quality.figures["chirality"] > 0.75 and rescued < 6.0
+    without, old = error({"matching": {"upright_rescue_weight": 0.0}})
+    assert without > 20.0 and not old.ok and not old.figures["upright_rescue"]

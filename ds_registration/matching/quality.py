@@ -185,7 +185,11 @@ def assess_figures(figures: dict, config: Config) -> RegistrationQuality:
         reasons.append(f"the map agrees weakly with the shape descriptors (feature cost {feature_cost:.3f} > {qc.max_feature_cost}): "
                        "probably parts matched to symmetric or similar parts (a body turned around, swapped limbs)")
     margin = figures.get("runoff_margin")
-    if margin is not None and margin < qc.min_global_margin:
+    if margin is not None and figures.get("upright_rescue") and margin < qc.min_rescue_margin:
+        reasons.append(f"orientation rescued: every start ended mirrored (descriptors that confuse left and right), and the "
+                       f"upright map agrees only {100 * margin:.1f} % better with them than the mirrored "
+                       f"{figures.get('runoff_runner_up')!r} (need {100 * qc.min_rescue_margin:.1f} %)")
+    elif margin is not None and margin < qc.min_global_margin:
         reasons.append(f"ambiguous global pose: the start {figures.get('runoff_runner_up')!r} ends almost as close to the "
                        f"features ({100 * margin:.1f} % worse, need {100 * qc.min_global_margin:.1f} %)")
     return RegistrationQuality(ok=not reasons, reasons=reasons, figures=figures)

@@ -211,7 +211,11 @@ def _register(source: Any, target: Any, max_correspondence_distance: float | Non
         _rotate((x,), rotation)
     normals = (vertex_normals(px.vertices, px.shape.faces), vertex_normals(py.vertices, py.shape.faces))
     runs = _races(px, py, x, y, finalists, cfg, fx, fy, normals, low, timings)
+    rescue = _upright_rescue(choice, runs, cfg)
+    if rescue is not None:
+        runs += _races(px, py, x, y, [rescue], cfg, fx, fy, normals, low, timings)
     winner, figures = _run_off(runs, cfg)
+    figures["upright_rescue"] = rescue is not None
     # Near-tied basins may each hold half of the truth (measured: the three repaired pairs led by 0.4 %, 1.1 % and 3.6 %);
     # a limb may sit on the target's nearest limb instead of its own (the re-anchoring). The two repairs start from
     # the run-off's winner and run side by side.
@@ -305,6 +309,24 @@ def _map_figures(px, py, fx, fy, normals, map_xy) -> dict:
     """What the run-off compares: the map's agreement with the features and its orientation."""
     return {"feature_cost": map_feature_cost(fx, fy, map_xy, px.mass),
             "chirality": map_chirality(px.vertices, normals[0], py.vertices[map_xy], normals[1][map_xy], px.mass)}
+
+
+def _upright_rescue(choice, runs: list[_Run], cfg: Config):
+    """When every finalist ended mirrored (chirality below :data:`UPRIGHT_CHIRALITY`), the feature-guided pose once
+    more, with the coarse geometry dominating its initial plan (``matching.upright_rescue_weight``); else None.
+
+    Features that confuse left and right (measured: the animal set across species) can pull every start into a
+    mirrored map, even from the right pose; a rigid pose cannot mirror, so a plan led by the posed geometry keeps
+    orientation, and the run-off (upright maps first) takes it. A mirrored target stays flagged: the rescued map then
+    agrees worse with the features than the mirrored one, which the run-off margin reports (docs/global_matching.md,
+    "Session 12")."""
+    weight = cfg.matching.upright_rescue_weight
+    if weight <= 0 or len(runs) < 2 or any(r.figures["chirality"] >= UPRIGHT_CHIRALITY for r in runs):
+        return None
+    posed = next((c for c in choice.candidates if c.name == "features"), None)
+    if posed is None:
+        return None
+    return Start("features+geometry", posed.rotation, posed.translation, weight)
 
 
 def _run_off(runs: list[_Run], cfg: Config) -> tuple[_Run, dict]:
