@@ -317,9 +317,9 @@ def _upright_rescue(choice, runs: list[_Run], cfg: Config):
 
     Features that confuse left and right (measured: the animal set across species) can pull every start into a
     mirrored map, even from the right pose; a rigid pose cannot mirror, so a plan led by the posed geometry keeps
-    orientation, and the run-off (upright maps first) takes it. A mirrored target stays flagged: the rescued map then
-    agrees worse with the features than the mirrored one, which the run-off margin reports (docs/global_matching.md,
-    "Session 12")."""
+    orientation, and the run-off (upright maps first) takes it. The verdict flags a rescued map that does not agree
+    clearly better with the features than the mirrored runner-up (``quality.min_rescue_margin``; measured on SMAL_r,
+    docs/global_matching.md, "Session 12")."""
     weight = cfg.matching.upright_rescue_weight
     if weight <= 0 or len(runs) < 2 or any(r.figures["chirality"] >= UPRIGHT_CHIRALITY for r in runs):
         return None
