@@ -340,7 +340,8 @@ def _worker(spec_path: str) -> int:
         peak_mb = _peak_rss_mb()
         s2t = np.asarray(result.source_to_target, dtype=np.int64)
         timings = {k: float(v) for k, v in dict(result.timings).items()}
-        verdict = {"ok": bool(result.quality.ok), "reasons": list(result.quality.reasons)}
+        verdict = {"ok": bool(result.quality.ok), "reasons": list(result.quality.reasons),
+                   "weights": result.quality.figures.get("weights")}  # the set "auto" chose (absent otherwise)
     else:  # xyz_nn: the stand-in map, to exercise this code path cheaply
         baseline_mb = _peak_rss_mb()
         t = time.perf_counter()
