@@ -89,6 +89,8 @@ def _cmd_register(args) -> int:
         for stage, seconds in result.timings.items():
             if "." not in stage:
                 _stage(f"  {stage:<16s} {seconds:7.2f} s")
+        if args.weights == "auto" and "weights" in result.quality:
+            _stage(f"  features: the {result.quality['weights']} weights (auto: chosen by the shapes' spectra)")
         points = scan[0] if isinstance(scan, tuple) else scan
         write_scan_registration(out, result, np.asarray(points), np.asarray(template[0]), config=config,
                                 extra={"scan": str(args.scan), "template": str(args.template)})
