@@ -15,8 +15,10 @@ from __future__ import annotations
 
 import concurrent.futures
 import dataclasses
+import functools
 import logging
 import time
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -41,7 +43,7 @@ from ds_registration.matching.shells import (SpectralShape, hard_maps_from_ot, o
                                              shape_neighbours)
 from ds_registration.matching.sinkhorn import flush_denormals, sinkhorn
 from ds_registration.matching.warm import prior_plan, warm_start_plan
-from ds_registration.matching.weights import DEFAULT_WEIGHTS, load_weights, resolve_weights
+from ds_registration.matching.weights import DEFAULT_WEIGHTS, is_auto, load_weights, resolve_weights
 
 logger = logging.getLogger(__name__)
 
@@ -126,14 +128,24 @@ def _feature_model(weights: Any, cfg: Config, px: PreparedShape, py: PreparedSha
     if weights is None or isinstance(weights, SpectralConvFeatures):
         return weights, {}
     figures = {}
-    if isinstance(weights, str) and weights.strip().lower() == "auto":
+    if is_auto(weights):
         choice = choose_weights(spectral_signature(px.evals, px.mass.sum()), spectral_signature(py.evals, py.mass.sum()))
         weights, figures = choice.weights, choice.figures()
     if isinstance(weights, str):  # "shipped", a shipped set's name ("animals"), "none" or a file
         weights = resolve_weights(weights)
         if weights is None:
             return None, figures
-    return load_weights(weights, expected={"in_channels": 352, "out_channels": cfg.features.out_channels}), figures
+    path = Path(weights).resolve()
+    stamp = path.stat().st_mtime_ns if path.is_file() else -1  # a missing file: load_weights names it (not cached)
+    return _loaded_weights(str(path), stamp, cfg.features.out_channels), figures
+
+
+@functools.lru_cache(maxsize=4)
+def _loaded_weights(path: str, mtime_ns: int, out_channels: int) -> SpectralConvFeatures:
+    """A weights file read once per process (a rewritten file, with a new mtime, is read again): a batch, a tracker or
+    ``auto`` names the same file for every registration. Shared read-only: nothing here trains it, and the test-time
+    adaptation trains a copy."""
+    return load_weights(path, expected={"in_channels": 352, "out_channels": out_channels})
 
 
 def _check_eigenpairs(px: PreparedShape, py: PreparedShape, cfg: Config) -> int:

@@ -14,7 +14,7 @@ import torch
 from ds_registration.matching.features import SpectralConvFeatures
 
 __all__ = ["WeightsError", "WEIGHTS_FORMAT", "SHIPPED_WEIGHTS", "SHIPPED", "save_weights", "load_weights", "shipped_weights",
-           "resolve_weights", "weights_option", "weights_fingerprint", "DEFAULT_WEIGHTS"]
+           "resolve_weights", "is_auto", "weights_option", "weights_fingerprint", "DEFAULT_WEIGHTS"]
 
 WEIGHTS_FORMAT = 1
 SHIPPED_WEIGHTS = Path(__file__).resolve().parents[1] / "assets" / "weights" / "faust_r.pt"  # model card beside it
@@ -116,7 +116,7 @@ def resolve_weights(value: "str | os.PathLike | None", base: "str | os.PathLike 
     """
     if value is None or str(value).strip().lower() in ("", "none"):
         return None
-    if str(value).strip().lower() in ("shipped", "auto"):
+    if str(value).strip().lower() == "shipped" or is_auto(value):
         return shipped_weights()
     if str(value).strip().lower() in SHIPPED or str(value).strip().lower() in _ALIASES:
         return shipped_weights(str(value))
@@ -128,7 +128,8 @@ def resolve_weights(value: "str | os.PathLike | None", base: "str | os.PathLike 
     return path.resolve()
 
 
-def _is_auto(value) -> bool:
+def is_auto(value) -> bool:
+    """Whether a weights option is ``"auto"`` (any case and surrounding spaces)."""
     return isinstance(value, str) and value.strip().lower() == "auto"
 
 
@@ -136,7 +137,7 @@ def weights_option(value: "str | os.PathLike | None", base: "str | os.PathLike |
     """A weights option checked now and passed to the registration: ``"auto"`` stays ``"auto"`` (chosen per pair by
     the inputs' spectra, :mod:`ds_registration.matching.domains`), anything else as :func:`resolve_weights` (a missing
     file fails here, before any work)."""
-    return "auto" if _is_auto(value) else resolve_weights(value, base)
+    return "auto" if is_auto(value) else resolve_weights(value, base)
 
 
 def weights_fingerprint(value: "str | os.PathLike | None") -> "str | None":
@@ -145,7 +146,7 @@ def weights_fingerprint(value: "str | os.PathLike | None") -> "str | None":
 
     if value is None:
         return None
-    if _is_auto(value):
+    if is_auto(value):
         from ds_registration.matching.domains import DOMAINS_FILE
 
         files = [DOMAINS_FILE] + [SHIPPED[name] for name in sorted(SHIPPED)]
