@@ -19,8 +19,24 @@ def test_the_rule_takes_the_domain_of_both_shapes_else_the_human_set():
     assert choose_weights(animal, human, domains).weights == "human"
     assert choose_weights(neither, animal, domains).weights == "human"  # e.g. a partial scan of an animal
     choice = choose_weights(neither, neither, domains)
-    assert choice.weights == "human" and choice.belongs == (None, None)
+    assert choice.weights == "human" and choice.belongs == (None, None) and choice.placement == ("none", "none")
     assert choice.figures()["weights_domain"]["distances"]["source"]["human"] > 1.5
+
+
+def test_a_shape_just_outside_one_domain_and_far_from_the_others_leans_to_it():
+    # relative distances (d / limit): "leaning" lies 1.5x outside the animal domain and 8x outside the human one
+    domains = (_domain("human", 0.0), _domain("animals", 1.0))
+    leaning, animal = np.full(SIGNATURE_SIZE, 1.225), np.full(SIGNATURE_SIZE, 0.95)
+    choice = choose_weights(leaning, animal, domains)
+    assert choice.weights == "animals" and choice.placement == ("leaning", "inside")
+    assert choice.figures()["weights_domain"]["placement"] == {"source": "leaning", "target": "inside"}
+    assert choose_weights(leaning, leaning, domains).weights == "animals"
+    # with a wider human domain, "between" lies 1.25x outside it and 1.67x outside the animal one: no lean
+    between, wide = np.full(SIGNATURE_SIZE, 0.75), (_domain("human", 0.0, limit=6.0), _domain("animals", 1.0))
+    assert choose_weights(between, between, wide).placement == ("none", "none")
+    assert choose_weights(leaning, leaning, wide).weights == "human"  # 2.04 vs 1.5: not nearer by the factor
+    too_far = np.full(SIGNATURE_SIZE, 1.4)  # 2.7x outside the animal domain: beyond the reach
+    assert choose_weights(too_far, too_far, domains).weights == "human"
 
 
 def test_a_signature_needs_enough_eigenvalues_and_ignores_scale():
@@ -59,6 +75,36 @@ def test_people_and_quadrupeds_of_the_benchmarks_get_their_own_weights(shared_da
     animals = [mesh_signature(*smal.shape(smal.index(n))) for n in ("lion3", "hippo5", "dog_alph", "muybridge_014_01")]
     assert all(choose_weights(p, q).weights == "human" for p in people for q in people)
     assert all(choose_weights(a, b).weights == "animals" for a in animals for b in animals)
+
+
+def _spot(shared_data):
+    from ds_registration.geometry.io import read_mesh
+
+    path = shared_data / "misc_meshes" / "spot.obj"
+    if not path.exists():
+        pytest.skip(f"{path} is absent")
+    return read_mesh(path)
+
+
+@pytest.mark.data
+@pytest.mark.slow
+def test_a_cartoon_cow_leans_to_the_animal_weights_and_registers_with_them(shared_data):
+    """Spot (Keenan Crane, CC0) lies just outside the animal domain; bent, remeshed and turned onto itself, `auto` takes
+    the animal set (measured 2.0 x100 on this pair; the human set turns the body: 43.9, flagged)."""
+    import ds_registration as dsr
+    from ds_registration.evaluation.synthetic import bend, random_rotation
+    from ds_registration.geometry.remesh import remesh, transfer_map
+
+    v, f = _spot(shared_data)
+    sv, sf = remesh(v, f, 5000, seed=0)
+    bent = bend(v, 0.5, 0)
+    tv, tf = remesh(bent, f, 5000, seed=100)
+    result = dsr.registration_deep_shells((sv @ random_rotation(0).T, sf), (tv, tf))
+    assert result.quality.figures["weights"] == "animals"
+    assert result.quality.figures["weights_domain"]["placement"]["source"] == "leaning"
+    truth, found = tv[transfer_map(bent, tv, tf)], tv[np.asarray(result.source_to_target)[transfer_map(v, sv, sf)]]
+    error = 100 * np.linalg.norm(found - truth, axis=1).mean() / np.sqrt(dsr.Shape(tv, tf).area)
+    assert error < 4.0 and result.quality.ok
 
 
 @pytest.mark.data

@@ -19,11 +19,20 @@ distance to it is the Mahalanobis distance per dimension,
 
 .. math:: d(X, D) = \sqrt{(s(X) - \mu)^\top \Sigma^{-1} (s(X) - \mu) / K}.
 
-A shape belongs to the nearest domain (relative to the limits) when :math:`d \le` that domain's ``limit``. A pair
-takes the weight set whose domain holds both shapes, else the human set: the measured default elsewhere (a person
-scanned onto a person's template keeps it when the scan's spectrum strays, as a partial scan's does; on shapes of no
-domain the human set measured equal to the untrained features or better: the camel gallop 1.46 against 1.51,
-generated blobs scanned one pair torn untrained, none with the human set).
+A shape belongs to the nearest domain (relative to the limits) when :math:`d \le` that domain's ``limit``. A shape
+outside every domain still *leans* to the nearest one when it is clearly nearer to it than to any other: its relative
+distance :math:`r_D = d(X, D) / \mathrm{limit}_D` at most :data:`LEAN_REACH` and every other domain's at least
+:data:`LEAN_FACTOR` times larger. A pair takes the weight set whose domain holds both shapes or to which both lean, else
+the human set.
+
+Why the lean (session 13): quadrupeds of another make than SMAL fall just outside the animal domain — Keenan Crane's
+cartoon cow Spot at 1.54–1.82, against the limit 1.5, and 5.7–5.9 from the human domain — and on them the animal set is
+the matcher (six bent, remeshed, rotated Spot pairs: 2.33 ×100, all right, against 9.59 with the human set and 9.70
+untrained, one body turned each). Shapes that stray from a person's spectrum (a body cut in half by a plane: relative
+distances to the two domains within 1.53× of each other) and the generated blobs (1.69×) do not lean, and keep the
+human set: the measured default elsewhere (a person scanned onto a person's template keeps it when the scan's spectrum
+strays, as a partial scan's does; on the blobs the human set measured better than the animal set, 2.5–4.9 against
+3.1–6.7 on their right pairs; on the camel gallop the sets tie, 1.46 against 1.47).
 """
 
 from __future__ import annotations
@@ -44,6 +53,10 @@ SIGNATURE_SIZE = 20
 DOMAINS_FILE = Path(__file__).resolve().parents[1] / "assets" / "weights" / "domains.json"
 #: The set a pair gets when no domain holds both of its shapes.
 FALLBACK = "human"
+#: Outside every domain, how much nearer (relative to the limits) the nearest domain must be than any other to lean to it.
+LEAN_FACTOR = 1.8
+#: ... and how far outside (relative distance ``d / limit``) a shape may lie and still lean.
+LEAN_REACH = 2.0
 
 
 def spectral_signature(evals: np.ndarray, area: float, size: int = SIGNATURE_SIZE) -> np.ndarray:
@@ -88,15 +101,17 @@ class WeightsDomain(CompactRepr):
 
 @dataclasses.dataclass(frozen=True, repr=False)
 class DomainChoice(CompactRepr):
-    """What ``auto`` picked (``weights``: a shipped set's name) and why: each shape's distance to each domain and
-    the domain it belongs to (None: none)."""
+    """What ``auto`` picked (``weights``: a shipped set's name) and why: each shape's distance to each domain, the
+    domain it counts for (None: none) and how (``placement``: "inside", "leaning" or "none")."""
 
     weights: str
     distances: dict
     belongs: tuple
+    placement: tuple
 
     def figures(self) -> dict:
         return {"weights": self.weights, "weights_domain": {"source": self.belongs[0], "target": self.belongs[1],
+                                                           "placement": dict(zip(("source", "target"), self.placement)),
                                                            "distances": self.distances}}
 
 
@@ -119,18 +134,24 @@ def load_domains(path: "str | Path" = DOMAINS_FILE) -> tuple[WeightsDomain, ...]
                                float(d["limit"])) for name, d in blob["domains"].items())
 
 
-def _belongs(signature: np.ndarray, domains: tuple[WeightsDomain, ...]) -> tuple["str | None", dict]:
+def _placement(signature: np.ndarray, domains: tuple[WeightsDomain, ...]) -> tuple["str | None", str, dict]:
+    """The domain a shape counts for (None: none), how ("inside", "leaning" or "none"), and its distances."""
     distances = {d.name: d.distance(signature) for d in domains}
-    nearest = min(domains, key=lambda d: distances[d.name] / d.limit)
-    return (nearest.name if distances[nearest.name] <= nearest.limit else None), distances
+    relative = sorted((distances[d.name] / d.limit, d.name) for d in domains)
+    (nearest, name), others = relative[0], relative[1:]
+    if nearest <= 1.0:
+        return name, "inside", distances
+    if nearest <= LEAN_REACH and all(r >= LEAN_FACTOR * nearest for r, _ in others):
+        return name, "leaning", distances
+    return None, "none", distances
 
 
 def choose_weights(source_signature: np.ndarray, target_signature: np.ndarray,
                    domains: "tuple[WeightsDomain, ...] | None" = None) -> DomainChoice:
     """The shipped weight set for a pair (a name of :data:`~ds_registration.matching.weights.SHIPPED`): the one whose
-    domain holds both shapes, else :data:`FALLBACK`."""
+    domain holds both shapes or to which both lean (see the module notes), else :data:`FALLBACK`."""
     domains = load_domains() if domains is None else domains
-    (a, da), (b, db) = _belongs(source_signature, domains), _belongs(target_signature, domains)
+    (a, how_a, da), (b, how_b, db) = _placement(source_signature, domains), _placement(target_signature, domains)
     chosen = a if a is not None and a == b else FALLBACK
     rounded = {side: {k: round(v, 3) for k, v in d.items()} for side, d in (("source", da), ("target", db))}
-    return DomainChoice(chosen, rounded, (a, b))
+    return DomainChoice(chosen, rounded, (a, b), (how_a, how_b))
