@@ -114,7 +114,7 @@ def test_local_cluster_writes_every_scan_and_records_the_failure(local_run, case
     assert broken["status"] == "failed" and "broken.xyz" in broken["reason"] and broken["output"] is None
     assert summary["counts"]["failed"] == 1 and summary["counts"]["ok"] + summary["counts"]["not_ok"] == 3
     assert summary["template_seconds"] > 0 and summary["weights"] == "auto"  # each registration picks by the shapes
-    assert {summary["scans"][stem]["quality"]["weights"] for stem in SCANS} == {"human"}  # blobs: no domain
+    assert {summary["scans"][stem]["quality"]["weights"] for stem in SCANS} == {"animals"}  # blobs lean to the animal domain
 
 
 def test_batch_outputs_equal_register(local_run, case, tmp_path):

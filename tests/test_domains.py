@@ -61,9 +61,10 @@ def test_the_shipped_body_is_a_person_in_any_pose_scale_and_meshing():
     for signature in posed + [remeshed]:
         assert human.distance(signature) < human.limit
         assert choose_weights(signature, signature).weights == "human"
-    lump = mesh_signature(*blob(4, seed=0))  # a generated blob belongs to no domain
+    lump = mesh_signature(*blob(4, seed=0))  # a generated blob: in no domain, 1.7x nearer to the animal one
     choice = choose_weights(lump, lump)
-    assert choice.belongs == (None, None) and choice.weights == "human"
+    assert choice.placement == ("leaning", "leaning") and choice.weights == "animals"
+    assert choose_weights(lump, rest).weights == "human"  # a lump scanned onto the person: no shared domain
 
 
 @pytest.mark.data

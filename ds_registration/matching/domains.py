@@ -25,14 +25,17 @@ distance :math:`r_D = d(X, D) / \mathrm{limit}_D` at most :data:`LEAN_REACH` and
 :data:`LEAN_FACTOR` times larger. A pair takes the weight set whose domain holds both shapes or to which both lean, else
 the human set.
 
-Why the lean (session 13): quadrupeds of another make than SMAL fall just outside the animal domain — Keenan Crane's
-cartoon cow Spot at 1.54–1.82, against the limit 1.5, and 5.7–5.9 from the human domain — and on them the animal set is
-the matcher (six bent, remeshed, rotated Spot pairs: 2.33 ×100, all right, against 9.59 with the human set and 9.70
-untrained, one body turned each). Shapes that stray from a person's spectrum (a body cut in half by a plane: relative
-distances to the two domains within 1.53× of each other) and the generated blobs (1.69×) do not lean, and keep the
-human set: the measured default elsewhere (a person scanned onto a person's template keeps it when the scan's spectrum
-strays, as a partial scan's does; on the blobs the human set measured better than the animal set, 2.5–4.9 against
-3.1–6.7 on their right pairs; on the camel gallop the sets tie, 1.46 against 1.47).
+Why the lean (session 13): quadrupeds unlike the training animals fall just outside the animal domain, and on them the
+animal set is still the matcher. Keenan Crane's cartoon cow Spot lies at 1.54–1.82 from it (limit 1.5) and 5.7–5.9 from
+the human domain (relative distances 1.94–2.3× apart); six bent, remeshed, rotated Spot pairs measure 2.33 ×100 with the
+animal set, all right, against 9.59 with the human set and 9.70 untrained (one body turned each). A species held out of
+the domain (the hippos, domain refitted without them) lies 1.47–1.57 relative outside it, 1.51–1.54× nearer than to the
+human domain: hence the factor 1.4. Shapes nearer to neither by the factor keep the human set (the camel gallop, 1.21×,
+where the sets tie: 1.46 human, 1.47 animals). A person cut in half by a plane leans to the animal domain as well (up to
+1.53×), but its pair's other shape — the template it is registered onto — is a person, so the pair keeps the human set;
+the measured default where the shapes disagree (a person scanned onto a person's template keeps it when the scan's
+spectrum strays, as a partial scan's does). The generated blobs lean too (1.69×): on their right pairs the animal set
+measured 3.1–6.7 against 2.5–4.9 with the human set, a cost taken for the quadrupeds' sake.
 """
 
 from __future__ import annotations
@@ -54,7 +57,7 @@ DOMAINS_FILE = Path(__file__).resolve().parents[1] / "assets" / "weights" / "dom
 #: The set a pair gets when no domain holds both of its shapes.
 FALLBACK = "human"
 #: Outside every domain, how much nearer (relative to the limits) the nearest domain must be than any other to lean to it.
-LEAN_FACTOR = 1.8
+LEAN_FACTOR = 1.4
 #: ... and how far outside (relative distance ``d / limit``) a shape may lie and still lean.
 LEAN_REACH = 2.0
 
