@@ -71,7 +71,7 @@ quality:                     # the verdict on every result (matching/quality.py)
   min_chirality: 0.75        # below: the map reverses orientation on over 12 % of the surface (mirrored body or limbs)
   max_stretched_edges: 0.1   # above this fraction of source edges stretched > 2x: torn (wrong parts matched)
   max_cycle_error: 0.1       # above this mean source -> target -> source distance / sqrt(area): inconsistent maps
-  max_feature_cost: 1.0      # above: weak agreement with the descriptors (off; 0.2 suits humans with the shipped weights, docs/global_matching.md)
+  max_feature_cost: 0.6      # above this fraction of chance: the descriptors barely tell the parts apart, the global pose is a guess (right maps: people <= 0.27, animals <= 0.45)
   min_rescue_margin: 0.05    # a map of the upright rescue (every start ended mirrored) must agree better with the features than the mirrored runner-up by this (relative)
   min_global_margin: 0.0     # below this relative feature-cost margin of the run-off's winner over the runner-up: ambiguous pose
   min_partial_margin: 0.05   # partial scans: the winning fit's score must beat another basin's by this fraction (else: ambiguous pose)

@@ -151,7 +151,7 @@ class QualityConfig:
     min_chirality: float = 0.75  # below: the map reverses orientation on over 12 % of the surface (mirrored body or limbs)
     max_stretched_edges: float = 0.1  # above this fraction of source edges stretched > 2x: torn (wrong parts matched)
     max_cycle_error: float = 0.1  # above this mean source -> target -> source distance / sqrt(area): inconsistent maps
-    max_feature_cost: float = 1.0  # above: weak agreement with the descriptors (off by default; 0.2 separates human failures with the shipped weights, see docs/global_matching.md)
+    max_feature_cost: float = 0.6  # above this fraction of chance: the descriptors barely tell the parts apart, the global pose is a guess (right maps: people <= 0.27, animals <= 0.45)
     min_global_margin: float = 0.0  # below this relative feature-cost margin of the run-off's winner over the runner-up: ambiguous pose
     min_rescue_margin: float = 0.05  # a map of the upright rescue (every start mirrored) must beat the mirrored runner-up by this
     # Partial scans (scan/partial.py): the winning fit's score must beat another basin's by this fraction, and the

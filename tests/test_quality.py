@@ -182,3 +182,31 @@ def test_a_pair_whose_features_mirror_every_start_is_rescued(shared_data):
     assert quality.figures["upright_rescue"] and quality.figures["chirality"] > 0.75 and rescued < 6.0
     without, old = error({"matching": {"upright_rescue_weight": 0.0}})
     assert without > 20.0 and not old.ok and not old.figures["upright_rescue"]
+
+
+def test_a_map_the_descriptors_cannot_decide_is_flagged():
+    from ds_registration.matching.quality import assess_figures
+
+    cfg = load_config(None)
+    right = {"chirality": 0.95, "stretched_edge_fraction": 0.01, "cycle_error": 0.01}
+    assert assess_figures({**right, "feature_cost": 0.45}, cfg).ok  # right animal maps reach 0.45
+    guess = assess_figures({**right, "feature_cost": 0.7}, cfg)
+    assert not guess.ok and "descriptors barely tell the parts apart" in guess.reasons[0] and "0.70 of chance" in guess.reasons[0]
+
+
+@pytest.mark.slow
+def test_a_bent_near_symmetric_blob_is_matched_right_or_flagged():
+    """A bumpy near-ellipsoid bent and remeshed onto itself: the descriptors give the global stage almost nothing, and
+    before the feature-cost limit this pair ended turned by 180 degrees (30.8 x100) with the verdict ok."""
+    from ds_registration.evaluation.synthetic import bend, random_rotation
+    from ds_registration.geometry.remesh import remesh, transfer_map
+    from ds_registration.geometry.shape import Shape
+
+    v, f = synthetic.blob(5, seed=3)
+    sv, sf = remesh(v, f, 5000, seed=3)
+    bent = bend(v, 0.9, 2)
+    tv, tf = remesh(bent, f, 5000, seed=103)
+    result = registration_deep_shells((sv @ random_rotation(3).T, sf), (tv, tf), weights="shipped")
+    truth, found = tv[transfer_map(bent, tv, tf)], tv[np.asarray(result.source_to_target)[transfer_map(v, sv, sf)]]
+    error = 100 * np.linalg.norm(found - truth, axis=1).mean() / np.sqrt(Shape(tv, tf).area)
+    assert error < 10.0 or not result.quality.ok, (error, result.quality.figures["feature_cost"])

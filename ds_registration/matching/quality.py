@@ -186,8 +186,8 @@ def assess_figures(figures: dict, config: Config) -> RegistrationQuality:
                        "parts slide or fold")
     feature_cost = figures.get("feature_cost")
     if feature_cost is not None and feature_cost > qc.max_feature_cost:
-        reasons.append(f"the map agrees weakly with the shape descriptors (feature cost {feature_cost:.3f} > {qc.max_feature_cost}): "
-                       "probably parts matched to symmetric or similar parts (a body turned around, swapped limbs)")
+        reasons.append(f"the descriptors barely tell the parts apart (the map's feature cost is {feature_cost:.2f} of chance, "
+                       f"limit {qc.max_feature_cost}): the global pose is a guess among near-symmetric readings of the shape")
     margin = figures.get("runoff_margin")
     if margin is not None and figures.get("upright_rescue") and margin < qc.min_rescue_margin:
         reasons.append(f"orientation rescued: every start ended mirrored (descriptors that confuse left and right), and the "

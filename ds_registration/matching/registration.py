@@ -87,9 +87,10 @@ def registration_deep_shells(
     weights : "auto", "shipped", "animals", path, SpectralConvFeatures or None
         Feature weights (files are read with ``torch.load(..., weights_only=True)``). ``"auto"`` (default): the
         shipped set whose training shapes the two inputs resemble, by their Laplacian spectra
-        (:mod:`~ds_registration.matching.domains`: quadrupeds → the animal set, people and anything else → the human
-        set; ``result.quality.figures["weights"]`` says which); ``"shipped"``: the trained human
-        weights; ``"animals"``: the shipped animal set; ``None`` (or ``"none"``): the untrained features.
+        (:mod:`~ds_registration.matching.domains`: quadrupeds, and shapes just outside the animal domain and far from the
+        human one → the animal set; people and anything else → the human set; ``result.quality.figures["weights"]``
+        says which); ``"shipped"``: the trained human weights; ``"animals"``: the shipped animal set; ``None`` (or
+        ``"none"``): the untrained features.
     init : (4, 4) array, optional
         Rigid pose of the source relative to the target (source units → target units), as Open3D's
         ``init``: the matching sees the source in this pose. Because preprocessing is invariant to rigid
