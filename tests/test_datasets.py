@@ -149,3 +149,32 @@ def test_scape_remeshed_carries_ground_truth(shared_data, tmp_path):
     np.testing.assert_array_equal(again.shape(52)[0], v)
     with pytest.raises(IndexError):
         ds.original(51)
+
+
+def test_graded_variant_retriangulates_every_shape_and_carries_the_ground_truth(tmp_path):
+    """``*_graded``: each shape re-sampled on its own with a density graded along a seeded direction; ``gt`` follows."""
+    from ds_registration.evaluation.datasets import FaustR, evaluation_dataset
+    from ds_registration.evaluation.synthetic import graded_remesh
+    from ds_registration.geometry.shape import Shape
+
+    _fake_faust(tmp_path / "data")
+    plain, graded = FaustR(tmp_path / "data"), evaluation_dataset("faust_r_graded_rotated", tmp_path / "data")
+    v, f = (np.asarray(a) for a in plain.shape(80))
+    gv, gf = graded.shape(80)
+    assert graded.name == "faust_r_graded_rotated" and 5000 <= len(gv) <= 7000 and not np.array_equal(gv, v)
+    assert len(graded.shape(84)[0]) != len(gv)  # every shape on its own
+    # the carried ground truth lands where the original did (within a few edges of the new mesh)
+    assert np.linalg.norm(gv[graded.gt(80)] - v[plain.gt(80)], axis=1).max() < 0.05 * np.sqrt(Shape(v, f).area)
+    sv, _ = graded.source_shape(80)  # the graded shape, turned
+    assert np.allclose(np.linalg.norm(sv - sv.mean(0), axis=1), np.linalg.norm(gv - gv.mean(0), axis=1))
+    again, _ = graded_remesh(v, f, seed=8080)
+    assert np.array_equal(again, gv)  # seeded by the shape id
+    # density graded along the seeded direction (the stretch changes the area only where the surface runs along it,
+    # so on a sphere's end caps the contrast is mild: 1.37 measured)
+    d = np.random.default_rng(8080).normal(size=3)
+    t = (gv - v.mean(0)) @ (d / np.linalg.norm(d))
+    areas = Shape(gv, gf).vertex_areas
+    low, high = np.quantile(t, [0.15, 0.85])
+    assert areas[t < low].mean() > 1.25 * areas[t > high].mean()
+    with pytest.raises(ValueError, match="either anisotropic"):
+        type(graded)(tmp_path / "data", anisotropic=True, graded=True)

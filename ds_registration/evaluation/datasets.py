@@ -7,7 +7,8 @@ run time by :func:`data_root`, and code that needs it should test :func:`faust_r
 
 The evaluation command (``ds-registration evaluate``, :mod:`ds_registration.evaluation.benchmark`) sees
 them through :class:`EvaluationDataset` (:func:`evaluation_dataset`): ``faust_r``, ``scape`` and the
-``*_anisotropic`` variants whose pair sources are unevenly re-sampled; each has a documented fixed list
+``*_anisotropic`` variants whose pair sources are unevenly re-sampled, and the ``*_graded`` variants whose every shape
+is re-triangulated with a density graded across the body; each has a documented fixed list
 of 24 test pairs (:func:`faust_r_test_pairs`, :func:`scape_test_pairs`). Everything derived from this
 data (remeshed shapes, maps, errors, figures) is research-only: keep it out of the repository.
 
@@ -389,12 +390,15 @@ class EvaluationDataset:
     r"""Base of the evaluation datasets: the protocol :mod:`ds_registration.evaluation.benchmark` uses.
 
     ``name``
-        The dataset's name (``faust_r``, ``scape``, ``faust_r_anisotropic``, ``scape_anisotropic``, and each of
+        The dataset's name (``faust_r``, ``scape``, ``faust_r_anisotropic``, ``scape_anisotropic``, ``faust_r_graded``,
+        ``scape_graded``, and each of
         them with ``_rotated``: every source turned by a uniformly random rotation, seeded by its id).
     ``shape(i) -> (V, F)``
-        Shape ``i`` as a target (the plain shape).
+        Shape ``i`` as a target: the plain shape, or for the ``*_graded`` variants another triangulation of it whose
+        density varies smoothly across the body (:func:`ds_registration.evaluation.synthetic.graded_remesh`, seeded by
+        ``i``; 5000–7000 vertices): every shape, source or target, is re-sampled on its own, and :meth:`gt` follows it.
     ``source_shape(i) -> (V, F)``
-        Shape ``i`` as a source: the plain shape, or for the ``*_anisotropic`` variants
+        Shape ``i`` as a source: the target shape, or for the ``*_anisotropic`` variants
         ``refine_region(V, F, rounds=1)`` (:func:`ds_registration.evaluation.synthetic.refine_region`: the faces on
         the +x half subdivided 1→4, same surface, ~2.5× the vertices). Original vertices keep their
         indices, so :meth:`gt` holds for both.
@@ -419,15 +423,22 @@ class EvaluationDataset:
     test_ids: tuple[int, ...] = ()
     has_gt_sym: bool = False
 
-    def __init__(self, root: "str | os.PathLike | None" = None, anisotropic: bool = False, rotated: bool = False):
+    def __init__(self, root: "str | os.PathLike | None" = None, anisotropic: bool = False, rotated: bool = False,
+                 graded: bool = False):
+        if anisotropic and graded:
+            raise ValueError("a dataset is either anisotropic (sources refined on one half) or graded (every shape re-sampled)")
         self._root = root
         self.anisotropic = bool(anisotropic)
         self.rotated = bool(rotated)
-        self.name = self.base_name + ("_anisotropic" if self.anisotropic else "") + ("_rotated" if self.rotated else "")
+        self.graded = bool(graded)
+        self.name = (self.base_name + ("_anisotropic" if self.anisotropic else "") + ("_graded" if self.graded else "")
+                     + ("_rotated" if self.rotated else ""))
         self._sources: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+        self._graded: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
 
     def __repr__(self) -> str:
-        return f"{type(self).__name__}(root={self._root!r}, anisotropic={self.anisotropic}, rotated={self.rotated})"
+        return (f"{type(self).__name__}(root={self._root!r}, anisotropic={self.anisotropic}, rotated={self.rotated}, "
+                f"graded={self.graded})")
 
     def _open(self):
         raise NotImplementedError
@@ -443,7 +454,27 @@ class EvaluationDataset:
         return Path(self.base.root)
 
     def shape(self, i: int) -> tuple[np.ndarray, np.ndarray]:
+        if self.graded:
+            return self._graded_shape(int(i))[:2]
         return self.base.shape(int(i))
+
+    def _graded_shape(self, i: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Shape ``i`` re-sampled by :func:`~ds_registration.evaluation.synthetic.graded_remesh` (seeded by ``i``) and the
+        graded vertex standing for each original vertex."""
+        if i not in self._graded:
+            from ds_registration.evaluation.synthetic import graded_remesh
+            from ds_registration.geometry.remesh import transfer_map
+
+            v, f = (np.asarray(a) for a in self.base.shape(i))
+            gv, gf = graded_remesh(v, f, seed=GRADED_SEED + i)
+            for a in (gv, gf):
+                a.setflags(write=False)
+            self._graded[i] = (gv, gf, transfer_map(v, gv, gf))
+        return self._graded[i]
+
+    def _carry(self, i: int, original_ids: np.ndarray) -> np.ndarray:
+        """Vertex ids of the original shape ``i`` as ids of the shape this dataset serves."""
+        return self._graded_shape(int(i))[2][original_ids] if self.graded else original_ids
 
     def source_shape(self, i: int) -> tuple[np.ndarray, np.ndarray]:
         if not (self.anisotropic or self.rotated):
@@ -465,7 +496,7 @@ class EvaluationDataset:
         return self._sources[int(i)]
 
     def gt(self, i: int) -> np.ndarray:
-        return self.base.gt(int(i))
+        return self._carry(i, self.base.gt(int(i)))
 
     def fixed_pairs(self) -> list[tuple[int, int]]:
         raise NotImplementedError
@@ -512,7 +543,7 @@ class FaustREvaluation(EvaluationDataset):
         return faust_r_pair_kind(source, target)
 
     def gt_sym(self, i: int) -> np.ndarray:
-        return self.base.gt_sym(int(i))
+        return self._carry(i, self.base.gt_sym(int(i)))
 
 
 class ScapeEvaluation(EvaluationDataset):
@@ -595,10 +626,13 @@ class FolderEvaluation(EvaluationDataset):
 
 # Seeds of the uniformly random rotation (synthetic.random_rotation) applied to source shape i of a *_rotated variant.
 ROTATION_SEED = 7000
+# Seeds of the graded re-sampling (synthetic.graded_remesh) of shape i of a *_graded variant.
+GRADED_SEED = 8000
 
 EVALUATION_DATASETS: tuple[str, ...] = (
-    "faust_r", "scape", "faust_r_anisotropic", "scape_anisotropic",
+    "faust_r", "scape", "faust_r_anisotropic", "scape_anisotropic", "faust_r_graded", "scape_graded",
     "faust_r_rotated", "scape_rotated", "faust_r_anisotropic_rotated", "scape_anisotropic_rotated",
+    "faust_r_graded_rotated", "scape_graded_rotated",
     "folder",
 )
 
@@ -611,9 +645,9 @@ def evaluation_dataset(name: str, root: "str | os.PathLike | None" = None) -> Ev
         return FolderEvaluation(root)
     rotated = name.endswith("_rotated")
     plain = name.removesuffix("_rotated")
-    base = plain.removesuffix("_anisotropic")
+    base = plain.removesuffix("_anisotropic").removesuffix("_graded")
     kind = {"faust_r": FaustREvaluation, "scape": ScapeEvaluation}[base]
-    return kind(root, anisotropic=base != plain, rotated=rotated)
+    return kind(root, anisotropic=plain.endswith("_anisotropic"), rotated=rotated, graded=plain.endswith("_graded"))
 
 
 #: (subject, template) FAUST_r pairs of the scan benchmarks (``tools/scan_bench.py``, ``tools/partial_bench.py``):

@@ -126,6 +126,36 @@ def _refine_once(v: np.ndarray, f: np.ndarray, selected: np.ndarray) -> tuple[np
     return np.vstack([v, midpoints]), np.asarray(new_faces, dtype=np.int64)
 
 
+def graded_remesh(vertices: np.ndarray, faces: np.ndarray, *, seed: int, ratio: float = 4.0,
+                  vertex_range: tuple[int, int] = (5000, 7000)) -> tuple[np.ndarray, np.ndarray]:
+    r"""Another triangulation of the same surface whose density varies smoothly across it: ``(V, F)``.
+
+    The project's own remesher (:func:`ds_registration.geometry.remesh.remesh`) makes even triangles; this one makes
+    them on a copy stretched along a random direction :math:`d` (seeded) and moves the vertices back. With
+    :math:`t = (x - c)\cdot d` over :math:`[-T, T]` and :math:`g(t) = (e^{eta t} - 1)/eta`,
+    :math:`eta = \ln(\mathrm{ratio}) / 2T`, the copy is :math:`x + (g(t) - t)\,d`: it is stretched by
+    :math:`g'(t) = e^{eta t}`, from :math:`1/\sqrt{\mathrm{ratio}}` to :math:`\sqrt{\mathrm{ratio}}`, so back on the
+    surface the triangles' extent along :math:`d` varies ``ratio``-fold from one end to the other — dense and
+    elongated across :math:`d` at one end, coarse at the other, graded in between (an anisotropic remeshing that is
+    neither the uniform remesh nor a 1→4 refinement of the original). The vertex count is drawn from ``vertex_range``.
+    Carry ground truth with :func:`ds_registration.geometry.remesh.transfer_map`.
+    """
+    from ds_registration.geometry.remesh import remesh
+
+    v = np.asarray(vertices, dtype=np.float64)
+    rng = np.random.default_rng(seed)
+    d = rng.normal(size=3)
+    d /= np.linalg.norm(d)
+    centre = v.mean(axis=0)
+    t = (v - centre) @ d
+    beta = np.log(ratio) / (2.0 * np.abs(t).max())
+    warped = v + ((np.expm1(beta * t) / beta) - t)[:, None] * d
+    rv, rf = remesh(warped, faces, int(rng.integers(vertex_range[0], vertex_range[1] + 1)), seed=seed)
+    s = (rv - centre) @ d
+    back = rv + ((np.log1p(np.clip(beta * s, -1 + 1e-9, None)) / beta) - s)[:, None] * d
+    return back, rf
+
+
 def nearest_vertex_map(from_vertices: np.ndarray, to_vertices: np.ndarray) -> np.ndarray:
     """For each vertex of ``from_vertices``, the index of the nearest vertex of ``to_vertices``."""
     return scipy.spatial.cKDTree(to_vertices).query(from_vertices)[1].astype(np.int64)
