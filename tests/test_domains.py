@@ -76,6 +76,12 @@ def test_people_and_quadrupeds_of_the_benchmarks_get_their_own_weights(shared_da
     animals = [mesh_signature(*smal.shape(smal.index(n))) for n in ("lion3", "hippo5", "dog_alph", "muybridge_014_01")]
     assert all(choose_weights(p, q).weights == "human" for p in people for q in people)
     assert all(choose_weights(a, b).weights == "animals" for a in animals for b in animals)
+    from ds_registration.evaluation.synthetic import graded_remesh
+    from ds_registration.geometry.remesh import remesh
+
+    lion = smal.shape(smal.index("lion3"))  # other meshings of an animal stay inside (measured 0.65-0.87)
+    for other in (graded_remesh(*lion, seed=1), remesh(*lion, 1500)):
+        assert choose_weights(mesh_signature(*other), animals[0]).placement == ("inside", "inside")
 
 
 def _spot(shared_data):
