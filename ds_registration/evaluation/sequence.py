@@ -15,8 +15,8 @@ Body shape of the subject. With :math:`b` a bone (head :math:`h_b`, tail :math:`
 girth change blends per-bone radial scalings with the skinning weights :math:`w_{ik}`
 
 .. math::
-    x_i' = \sum_k w_{ik}\,igl(p_{j_{ik}}(x_i) + s_{j_{ik}}\,(x_i - p_{j_{ik}}(x_i))igr)
-           + eta\, w^{belly}_i\, \max(0, \hat z_i)^2\, e_z ,
+    x_i' = \sum_k w_{ik}\,\bigl(p_{j_{ik}}(x_i) + s_{j_{ik}}\,(x_i - p_{j_{ik}}(x_i))\bigr)
+           + \beta\, w^{belly}_i\, \max(0, \hat z_i)^2\, e_z ,
 
 then a global scaling :math:`\mathrm{diag}(g, \eta, g)` about the soles (height factor
 :math:`\eta`, width factor :math:`g`) moves vertices and joints alike, so the skeleton stays inside

@@ -132,9 +132,9 @@ def graded_remesh(vertices: np.ndarray, faces: np.ndarray, *, seed: int, ratio: 
 
     The project's own remesher (:func:`ds_registration.geometry.remesh.remesh`) makes even triangles; this one makes
     them on a copy stretched along a random direction :math:`d` (seeded) and moves the vertices back. With
-    :math:`t = (x - c)\cdot d` over :math:`[-T, T]` and :math:`g(t) = (e^{eta t} - 1)/eta`,
-    :math:`eta = \ln(\mathrm{ratio}) / 2T`, the copy is :math:`x + (g(t) - t)\,d`: it is stretched by
-    :math:`g'(t) = e^{eta t}`, from :math:`1/\sqrt{\mathrm{ratio}}` to :math:`\sqrt{\mathrm{ratio}}`, so back on the
+    :math:`t = (x - c)\cdot d` over :math:`[-T, T]` and :math:`g(t) = (e^{\beta t} - 1)/\beta`,
+    :math:`\beta = \ln(\mathrm{ratio}) / 2T`, the copy is :math:`x + (g(t) - t)\,d`: it is stretched by
+    :math:`g'(t) = e^{\beta t}`, from :math:`1/\sqrt{\mathrm{ratio}}` to :math:`\sqrt{\mathrm{ratio}}`, so back on the
     surface the triangles' extent along :math:`d` varies ``ratio``-fold from one end to the other — dense and
     elongated across :math:`d` at one end, coarse at the other, graded in between (an anisotropic remeshing that is
     neither the uniform remesh nor a 1→4 refinement of the original). The vertex count is drawn from ``vertex_range``.
