@@ -3,6 +3,11 @@
 FAUST_r shape as the template.
 
     python tools/scan_bench.py [--scans 4] [--views 8] [--weights auto|none|PATH] [--out rows.json]
+    python tools/scan_bench.py --data-root ../shared/data/SMAL_r_train/off_gz --pairs configs/smal_r_val_pairs.txt
+
+With ``--pairs`` the subjects and templates are the pairs of a folder with ``.vts`` ground truth (the evaluation's
+``--dataset folder``): each pair's source, turned and moved as the FAUST_r subjects are, is scanned and registered
+onto the pair's target as the template.
 
 Per scan: the mean distance ×100 (over sqrt(subject area)) between the scan point each template ground-truth
 vertex was matched to and where that vertex's counterpart really lies on the posed subject, the seconds, and
@@ -22,7 +27,17 @@ import numpy as np
 import ds_registration as dsr
 from ds_registration.evaluation.datasets import evaluation_dataset, posed_scan_pairs
 from ds_registration.evaluation.scan_simulation import simulate_scan
+from ds_registration.evaluation.synthetic import random_rotation
 
+
+
+def folder_scan_pairs(ds, pairs, first: int):
+    """Like :func:`~ds_registration.evaluation.datasets.posed_scan_pairs`, for the pairs of a folder dataset."""
+    for n, (subject, template) in enumerate(pairs, start=first):
+        rotation = random_rotation(9000 + n)
+        vs, fs = (np.asarray(a) for a in ds.shape(subject))
+        posed = vs @ rotation.T + np.array([0.3, -0.2, 0.5])
+        yield n, subject, template, posed, fs, tuple(np.asarray(a) for a in ds.shape(template)), rotation
 
 
 def main() -> None:
@@ -31,12 +46,19 @@ def main() -> None:
     p.add_argument("--first", type=int, default=0)
     p.add_argument("--views", type=int, default=8)
     p.add_argument("--weights", default="auto")
+    p.add_argument("--data-root", default=None, help="with --pairs: the folder of shapes with .vts ground truth")
+    p.add_argument("--pairs", default=None, help="a pairs file of that folder (SOURCE TARGET per line) instead of FAUST_r")
     p.add_argument("--out", default=None)
     args = p.parse_args()
     logging.basicConfig(level=logging.ERROR)
-    ds = evaluation_dataset("faust_r")
+    if args.pairs:
+        ds = evaluation_dataset("folder", args.data_root)
+        scans = folder_scan_pairs(ds, ds.test_pairs(args.pairs)[args.first: args.first + args.scans], args.first)
+    else:
+        ds = evaluation_dataset("faust_r")
+        scans = posed_scan_pairs(args.first, args.scans)
     rows = []
-    for n, subject, template, posed, fs, (vt, ft), rotation in posed_scan_pairs(args.first, args.scans):
+    for n, subject, template, posed, fs, (vt, ft), rotation in scans:
         scan = simulate_scan(posed, fs, n_cameras=args.views, seed=n, up=tuple(rotation[:, 1]))
         t = time.perf_counter()
         result = dsr.register_scan_to_template(scan.points, (vt, ft), weights=None if args.weights == "none" else args.weights)
@@ -44,7 +66,8 @@ def main() -> None:
         matched = scan.points[result.template_to_scan_point[ds.gt(template)]]
         truth = posed[ds.gt(subject)]
         error = 100 * np.linalg.norm(matched - truth, axis=1).mean() / np.sqrt(dsr.Shape(posed, fs).area)
-        row = {"subject": subject, "template": template, "error_x100": round(float(error), 2), "seconds": round(seconds, 1),
+        name = ds.shape_name if args.pairs else (lambda i: i)
+        row = {"subject": name(subject), "template": name(template), "error_x100": round(float(error), 2), "seconds": round(seconds, 1),
                "ok": bool(result.quality["ok"]), "reasons": result.quality["warnings"],
                "figures": {k: round(v, 4) for k, v in result.quality.items() if isinstance(v, float)},
                "global_start": result.quality.get("global_start")}
