@@ -27,17 +27,7 @@ import numpy as np
 import ds_registration as dsr
 from ds_registration.evaluation.datasets import evaluation_dataset, posed_scan_pairs
 from ds_registration.evaluation.scan_simulation import simulate_scan
-from ds_registration.evaluation.synthetic import random_rotation
 
-
-
-def folder_scan_pairs(ds, pairs, first: int):
-    """Like :func:`~ds_registration.evaluation.datasets.posed_scan_pairs`, for the pairs of a folder dataset."""
-    for n, (subject, template) in enumerate(pairs, start=first):
-        rotation = random_rotation(9000 + n)
-        vs, fs = (np.asarray(a) for a in ds.shape(subject))
-        posed = vs @ rotation.T + np.array([0.3, -0.2, 0.5])
-        yield n, subject, template, posed, fs, tuple(np.asarray(a) for a in ds.shape(template)), rotation
 
 
 def main() -> None:
@@ -53,7 +43,7 @@ def main() -> None:
     logging.basicConfig(level=logging.ERROR)
     if args.pairs:
         ds = evaluation_dataset("folder", args.data_root)
-        scans = folder_scan_pairs(ds, ds.test_pairs(args.pairs)[args.first: args.first + args.scans], args.first)
+        scans = posed_scan_pairs(args.first, args.scans, dataset=ds, pairs=ds.test_pairs(args.pairs))
     else:
         ds = evaluation_dataset("faust_r")
         scans = posed_scan_pairs(args.first, args.scans)

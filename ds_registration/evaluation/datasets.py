@@ -655,13 +655,15 @@ def evaluation_dataset(name: str, root: "str | os.PathLike | None" = None) -> Ev
 SCAN_PAIRS = [(80, 84), (81, 98), (90, 96), (82, 97), (93, 86), (85, 91), (88, 95), (99, 83)]
 
 
-def posed_scan_pairs(first: int = 0, count: int = len(SCAN_PAIRS), root: "str | os.PathLike | None" = None):
-    """Yield ``(n, subject, template, posed, subject_faces, template_mesh, rotation)`` for ``SCAN_PAIRS[first:first+count]``:
+def posed_scan_pairs(first: int = 0, count: int = len(SCAN_PAIRS), root: "str | os.PathLike | None" = None, *,
+                     dataset: "EvaluationDataset | None" = None, pairs: "list[tuple[int, int]] | None" = None):
+    """Yield ``(n, subject, template, posed, subject_faces, template_mesh, rotation)`` for ``pairs[first:first+count]``
+    (default :data:`SCAN_PAIRS` of FAUST_r; ``dataset`` another evaluation dataset, e.g. a folder, with its own pairs):
     the subject turned by ``random_rotation(9000 + n)`` and moved by (0.3, -0.2, 0.5) — the scan benchmarks' poses."""
     from ds_registration.evaluation.synthetic import random_rotation
 
-    ds = evaluation_dataset("faust_r", root)
-    for n, (subject, template) in enumerate(SCAN_PAIRS[first: first + count], start=first):
+    ds = evaluation_dataset("faust_r", root) if dataset is None else dataset
+    for n, (subject, template) in enumerate((SCAN_PAIRS if pairs is None else pairs)[first: first + count], start=first):
         vs, fs = (np.asarray(a) for a in ds.shape(subject))
         vt, ft = (np.asarray(a) for a in ds.shape(template))
         rotation = random_rotation(9000 + n)
