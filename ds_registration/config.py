@@ -153,6 +153,7 @@ class QualityConfig:
     max_cycle_error: float = 0.1  # above this mean source -> target -> source distance / sqrt(area): inconsistent maps
     max_feature_cost: float = 0.6  # above this fraction of chance: the descriptors barely tell the parts apart, the global pose is a guess (right maps: people <= 0.27, animals <= 0.45)
     min_global_margin: float = 0.0  # below this relative feature-cost margin of the run-off's winner over the runner-up: ambiguous pose
+    min_basin_margin: float = 0.15  # the best start of another basin must end this much worse by the features (relative)
     min_rescue_margin: float = 0.05  # a map of the upright rescue (every start mirrored) must beat the mirrored runner-up by this
     # Partial scans (scan/partial.py): the winning fit's score must beat another basin's by this fraction, and the
     # deformed template must explain this fraction of the scan's points.
@@ -175,9 +176,12 @@ class RefinementConfig:
     fac_norm: float = 0.04  # normal channel weight in the refinement (reference)
     exact_search_max_k: int = 6  # exact nearest neighbours up to this k; above, search the partner's neighbourhood
     local_candidates: int = 24  # surface neighbours searched per point above exact_search_max_k
+    final_transport: float = 0.5  # the last level's pairs by transport over the candidates at this temperature (0: nearest)
 
     def validate(self):
         _positive(self, "levels", "k_min", "k_max", "exact_search_max_k", "local_candidates")
+        if self.final_transport < 0:
+            raise ConfigError(f"refinement.final_transport must be >= 0 (0: nearest neighbours), got {self.final_transport}")
         if self.k_min > self.k_max:
             raise ConfigError(f"refinement.k_min ({self.k_min}) must not exceed refinement.k_max ({self.k_max})")
 

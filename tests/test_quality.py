@@ -194,6 +194,36 @@ def test_a_map_the_descriptors_cannot_decide_is_flagged():
     assert not guess.ok and "descriptors barely tell the parts apart" in guess.reasons[0] and "0.70 of chance" in guess.reasons[0]
 
 
+def test_two_readings_of_the_pose_are_flagged():
+    from ds_registration.matching.quality import assess_figures
+
+    cfg = load_config(None)
+    right = {"chirality": 0.95, "stretched_edge_fraction": 0.01, "cycle_error": 0.01, "basin_runner_up": "features+turn_major",
+             "runoff_agreement": {"features": 1.0, "features+turn_major": 0.42}}
+    assert assess_figures({**right, "basin_margin": 0.2}, cfg).ok  # right maps of people lead other basins by 13 % and more
+    assert assess_figures({**right, "basin_margin": None}, cfg).ok  # every start ended in the winner's basin
+    tie = assess_figures({**right, "basin_margin": 0.12}, cfg)
+    assert not tie.ok and "two readings of the pose" in tie.reasons[0] and "'features+turn_major'" in tie.reasons[0]
+    assert "sends 58 % of the surface elsewhere" in tie.reasons[0] and "12.0 % worse" in tie.reasons[0]
+
+
+@pytest.mark.data
+@pytest.mark.slow
+def test_an_upper_body_matched_turned_round_is_flagged(shared_data):
+    """SCAPE 69 -> 56 on graded meshings, source rotated: the features prefer a map with the upper body turned round
+    (20 ×100) by 4 % over the right map's basin; the verdict says so instead of "ok"."""
+    from ds_registration.evaluation import metrics
+    from ds_registration.evaluation.datasets import evaluation_dataset
+
+    ds = evaluation_dataset("scape_graded_rotated", shared_data)  # sources come rotated
+    (va, fa), (vb, fb) = ds.source_shape(69), ds.shape(56)
+    result = registration_deep_shells((va, fa), (vb, fb))
+    vb = np.asarray(vb)
+    mapped = vb[np.asarray(result.source_to_target)[ds.gt(69)]]
+    error = 100 * np.linalg.norm(mapped - vb[ds.gt(56)], axis=1).mean() / np.sqrt(metrics.mesh_area(vb, fb))
+    assert error < 10.0 or not result.quality.ok, (error, result.quality.figures.get("basin_margin"))
+
+
 @pytest.mark.slow
 def test_a_bent_near_symmetric_blob_is_matched_right_or_flagged():
     """A bumpy near-ellipsoid bent and remeshed onto itself: the descriptors give the global stage almost nothing, and

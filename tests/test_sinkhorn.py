@@ -70,3 +70,19 @@ def test_errors():
         sinkhorn(cost, 0.0, 3)
     with pytest.raises(ValueError, match="marginals"):
         sinkhorn(cost, 0.1, 3, a[:-1], b)
+
+
+def test_candidate_assignment_spreads_points_that_share_a_nearest_vertex():
+    from ds_registration.matching.shells import candidate_assignment
+
+    # Two query points of equal area nearest to database point 0 (at 0.40 and 0.45; database at 0 and 1): nearest
+    # neighbours pile both on 0 and leave 1 unclaimed; the transport sends the farther one to 1, the cheaper of
+    # the two one-to-one assignments (0.16 + 0.3025 against 0.36 + 0.2025).
+    queries, database = torch.tensor([0.40, 0.45], dtype=torch.float64), torch.tensor([0.0, 1.0], dtype=torch.float64)
+    candidates = torch.tensor([[0, 1], [0, 1]])
+    cost = (queries[:, None] - database[candidates]) ** 2
+    assert cost.argmin(dim=1).tolist() == [0, 0]
+    equal = torch.ones(2, dtype=torch.float64)
+    assert candidate_assignment(cost, candidates, equal, equal).tolist() == [0, 1]
+    # The database point's area is what it takes: with database point 0 three times as large as 1, both fit there.
+    assert candidate_assignment(cost, candidates, equal, torch.tensor([3.0, 1.0], dtype=torch.float64)).tolist() == [0, 0]

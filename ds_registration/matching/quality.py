@@ -16,7 +16,9 @@ at the map itself:
   initial transport plan of the global stage) — reported; no threshold separates right maps from arms
   swapped and twisted so that orientation is kept (docs/global_matching.md);
 * **global ambiguity**: how close the runner-up start of the global stage came (reported, see
-  :mod:`ds_registration.matching.global_stage`).
+  :mod:`ds_registration.matching.global_stage`), and how close the best start that ended in *another basin*
+  came (``basin_margin``: its map agrees with the winner's on less than 80 % of the area). Right maps of people
+  lead the other basins by 13–100 % and more; the near-ties are the failures (docs/global_matching.md, "Session 14").
 
 Each figure has a threshold in ``config.quality``; :class:`RegistrationQuality` lists every one that
 fails, in words, so a caller (the CLI, the pipeline nodes, the tracker) can refuse or redo the result.
@@ -196,4 +198,12 @@ def assess_figures(figures: dict, config: Config) -> RegistrationQuality:
     elif margin is not None and margin < qc.min_global_margin:
         reasons.append(f"ambiguous global pose: the start {figures.get('runoff_runner_up')!r} ends almost as close to the "
                        f"features ({100 * margin:.1f} % worse, need {100 * qc.min_global_margin:.1f} %)")
+    basin = figures.get("basin_margin")
+    if basin is not None and basin < qc.min_basin_margin:
+        rival = figures.get("basin_runner_up")
+        agreement = figures.get("runoff_agreement", {}).get(rival)
+        where = f" (its map sends {100 * (1 - agreement):.0f} % of the surface elsewhere)" if agreement is not None else ""
+        reasons.append(f"two readings of the pose: the start {rival!r} ends in another basin{where} and agrees with the "
+                       f"descriptors only {100 * basin:.1f} % worse (need {100 * qc.min_basin_margin:.0f} %): a part may be "
+                       "matched turned round")
     return RegistrationQuality(ok=not reasons, reasons=reasons, figures=figures)

@@ -38,7 +38,7 @@ from ds_registration.matching.quality import assess_figures, assess_map, map_chi
 from ds_registration.matching.domains import choose_weights, spectral_signature
 from ds_registration.matching.reanchor import landmark_signatures, reanchored_map
 from ds_registration.matching.result import DeepShellsResult, assemble_result
-from ds_registration.matching.fusion import fuse_halves
+from ds_registration.matching.fusion import fuse_halves, map_agreement
 from ds_registration.matching.shells import (SpectralShape, hard_maps_from_ot, ot_shells, refine_hard, refinement_schedule,
                                              shape_neighbours)
 from ds_registration.matching.sinkhorn import flush_denormals, sinkhorn
@@ -254,6 +254,8 @@ def _register(source: Any, target: Any, max_correspondence_distance: float | Non
     if repaired:
         winner = _prefer_reanchored(winner, repaired, cfg, figures)
         winner.timings["reanchor"] += landmark_seconds
+    if len(runs) > 1:
+        figures.update(_basin_figures(runs, winner, py.vertices, float(np.sqrt(py.mass.sum())), cfg))
     return _finish(px, py, winner, schedule[len(low):], cfg, winner.start.rotation @ rotation, winner.start.translation,
                    max_correspondence_distance, choice, (fx, fy), figures | weights_figures)
 
@@ -357,6 +359,25 @@ def _run_off(runs: list[_Run], cfg: Config) -> tuple[_Run, dict]:
                   "runoff_candidates": [{"start": r.start.name, **r.figures} for r in runs if r.start is not None]}
 
 
+def _basin_figures(runs: list[_Run], winner: _Run, target_vertices: np.ndarray, scale: float, cfg: Config) -> dict:
+    """How close the best run of *another basin* came: the run-off's margin counts runners-up that end on the
+    winner's own map (most near-ties are two starts converging to one basin), this one only runs whose map agrees
+    with the (repaired) winner's on less than ``matching.fusion_agreement`` of the area, among those that keep
+    orientation when the winner does. ``basin_margin`` is None when every run ended in the winner's basin."""
+    upright = winner.figures["chirality"] >= UPRIGHT_CHIRALITY
+    weights = winner.x.mass.double().numpy()
+    cost = winner.figures["feature_cost"]
+    agreement = {r.start.name: map_agreement(r.refined.map_xy, winner.refined.map_xy, target_vertices, weights, 0.1 * scale)
+                 for r in runs if r.start is not None}
+    rivals = [r for r in runs if r.start is not None and r.start.name != winner.start.name
+              and agreement[r.start.name] < cfg.matching.fusion_agreement
+              and (r.figures["chirality"] >= UPRIGHT_CHIRALITY or not upright)]
+    rival = min(rivals, key=lambda r: r.figures["feature_cost"], default=None)
+    return {"runoff_agreement": {name: round(a, 4) for name, a in agreement.items()},
+            "basin_margin": None if rival is None else float((rival.figures["feature_cost"] - cost) / max(cost, 1e-30)),
+            "basin_runner_up": None if rival is None else rival.start.name}
+
+
 def _fuse(px, py, runs: list[_Run], winner: _Run, cfg: Config, fx, fy, normals, schedule: list[int]) -> tuple[_Run, dict]:
     """The winner, or a map with half of it from a runner-up that agrees better with the features (:mod:`.fusion`)."""
     t = time.perf_counter()
@@ -440,6 +461,8 @@ def _refine_from_plan(x: SpectralShape, y: SpectralShape, plan, cfg: Config, sch
     refined = refine_hard(
         x, y, maps[0], maps[1], schedule, fac_spec=rc.fac_spec, fac_norm=rc.fac_norm, ridge=mc.ridge,
         area_weights=area, exact_search_max_k=rc.exact_search_max_k, local_candidates=rc.local_candidates,
+        # Only the map that is returned spreads by area; the run-off's races compare nearest-neighbour maps.
+        final_transport=rc.final_transport if rc.final_transport > 0 and schedule[-1] >= rc.k_max else None,
     )
     timings["refinement"] = timings.get("refinement", 0.0) + time.perf_counter() - t
     return refined

@@ -51,6 +51,7 @@ __all__ = [
     "RefinementResult",
     "refinement_schedule",
     "hard_maps_from_ot",
+    "candidate_assignment",
     "surface_neighbours",
     "shape_neighbours",
 ]
@@ -413,6 +414,7 @@ def refine_hard(
     area_weights: bool = True,
     exact_search_max_k: int = 64,
     local_candidates: int = 32,
+    final_transport: float | None = None,
 ) -> RefinementResult:
     r"""Hard-assignment smooth shells up to the last k of ``schedule`` (Deep Shells test time, METHOD §5).
 
@@ -422,6 +424,10 @@ def refine_hard(
     above it, where the embedding has hundreds of dimensions and pairs move little between levels, it
     is restricted to the ``local_candidates`` surface neighbours of the previous partner, which is what
     keeps the refinement to about a second at 5k vertices.
+
+    ``final_transport`` (a temperature, e.g. 0.5): the last level's pairs are taken from a transport plan over
+    the candidates instead of the nearest neighbours (:func:`candidate_assignment`), so that the map spreads
+    over the target by area instead of piling several points on one vertex.
     """
     dtype = x.vertices.dtype
     rw = None
@@ -446,8 +452,12 @@ def refine_hard(
         else:
             map_xy, cand_d, cand_i = _nearest_local(e_x, e_y, map_xy, neighbours_y, e_x_sq, e_y_sq)
             map_yx, _, _ = _nearest_local(e_y, e_x, map_yx, neighbours_x, e_y_sq, e_x_sq)
-    if cand_d is None:  # the last level was exact: score the final pairs among their neighbourhoods
+    if cand_d is None or final_transport is not None:  # score the final pairs among their neighbourhoods
         _, cand_d, cand_i = _nearest_local(e_x, e_y, map_xy, neighbours_y, e_x_sq, e_y_sq)
+    if final_transport is not None:
+        _, cand_d_yx, cand_i_yx = _nearest_local(e_y, e_x, map_yx, neighbours_x, e_y_sq, e_x_sq)
+        map_xy = candidate_assignment(cand_d, cand_i, x.mass, y.mass, final_transport)
+        map_yx = candidate_assignment(cand_d_yx, cand_i_yx, y.mass, x.mass, final_transport)
     slot = (cand_i == map_xy[:, None]).float().argmax(dim=1, keepdim=True)
     chosen = cand_d.gather(1, slot)[:, 0]
     # Softmax over the partner's surface neighbourhood at the temperature of a typical matched pair:
@@ -463,6 +473,44 @@ def refine_hard(
         confidence=confidence.double().numpy(),
         distance=chosen.clamp_min(0).sqrt().double().numpy(),
     )
+
+
+def candidate_assignment(cost: torch.Tensor, candidates: torch.Tensor, mass_q: torch.Tensor, mass_db: torch.Tensor,
+                         temperature: float = 0.5, iterations: int = 100) -> torch.Tensor:
+    r"""For each query point, its partner among ``candidates`` by entropic optimal transport restricted to them.
+
+    With :math:`c_{ij}` the squared embedding distance from query :math:`i` to its candidate :math:`j \in N(i)`
+    (``cost``, (n, c); ``candidates``, (n, c) database indices) and the area masses :math:`a`, :math:`b`
+    (normalised to one), Sinkhorn's scaling [1]_ on the sparse kernel :math:`K_{ij} = e^{-c_{ij}/\varepsilon}`
+    approximates
+
+    .. math::
+        \min_{P \ge 0,\ \mathrm{supp}\,P \subseteq N}\ \langle P, c\rangle - \varepsilon H(P)
+        \quad \text{s.t.}\quad P\mathbf{1} = a,\ P^\top\mathbf{1} = b,
+
+    and each point takes :math:`\arg\max_j P_{ij}`. :math:`\varepsilon` = ``temperature`` × the median of the
+    nearest candidates' costs, so the rule is free of the embedding's scale. Nearest neighbours let several points
+    of a finely sampled region share one target vertex while a neighbour stays unclaimed; the column marginal
+    spreads them by area. Database points in no candidate list keep a unit scaling (the constraint cannot hold
+    there). Measured after the k = 499 level (8 FAUST_r pairs, 8 rotated SCAPE pairs, 8 graded FAUST_r pairs):
+    Euclidean error 1.52 → 1.50, 1.77 → 1.75, 1.88 → 1.85 (docs/global_matching.md, "Session 14").
+
+    .. [1] M. Cuturi, "Sinkhorn Distances: Lightspeed Computation of Optimal Transport", NeurIPS 2013.
+    """
+    cost = cost.double().clamp_min(0)
+    shifted = cost - cost.min(dim=1, keepdim=True).values
+    eps = temperature * float(cost.min(dim=1).values.median().clamp_min(1e-30))
+    kernel = torch.exp(-shifted / eps)
+    a = mass_q.double() / mass_q.double().sum()
+    b = mass_db.double() / mass_db.double().sum()
+    flat = candidates.reshape(-1)
+    v = torch.ones_like(b)
+    for _ in range(iterations):
+        u = a / (kernel * v[candidates]).sum(dim=1).clamp_min(1e-300)
+        column = torch.zeros_like(b).index_add_(0, flat, (kernel * u[:, None]).reshape(-1))
+        v = torch.where(column > 0, b / column.clamp_min(1e-300), torch.ones_like(b))
+    plan = kernel * v[candidates]  # the row scaling u does not change a row's argmax
+    return candidates.gather(1, plan.argmax(dim=1, keepdim=True))[:, 0]
 
 
 def hard_maps_from_ot(x: SpectralShape, y: SpectralShape, ot: OTShellsResult, fac_spec: float, fac_norm: float) -> tuple[torch.Tensor, torch.Tensor]:
