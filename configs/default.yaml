@@ -66,7 +66,7 @@ refinement:
   fac_norm: 0.04             # normal channel weight, refinement (reference)
   exact_search_max_k: 6      # exact nearest neighbours up to this k; above, search the partner's neighbourhood
   local_candidates: 24       # surface neighbours searched per point above exact_search_max_k
-  final_transport: 0.5       # last level: pairs from a transport plan over the candidates at this temperature (0: nearest)
+  final_transport: 0.25      # last level: pairs from a transport plan over the candidates at this temperature (0: nearest)
 
 quality:                     # the verdict on every result (matching/quality.py)
   min_chirality: 0.75        # below: the map reverses orientation on over 12 % of the surface (mirrored body or limbs)

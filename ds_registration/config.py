@@ -176,7 +176,7 @@ class RefinementConfig:
     fac_norm: float = 0.04  # normal channel weight in the refinement (reference)
     exact_search_max_k: int = 6  # exact nearest neighbours up to this k; above, search the partner's neighbourhood
     local_candidates: int = 24  # surface neighbours searched per point above exact_search_max_k
-    final_transport: float = 0.5  # the last level's pairs by transport over the candidates at this temperature (0: nearest)
+    final_transport: float = 0.25  # the last level's pairs by transport over the candidates at this temperature (0: nearest)
 
     def validate(self):
         _positive(self, "levels", "k_min", "k_max", "exact_search_max_k", "local_candidates")

@@ -425,7 +425,7 @@ def refine_hard(
     is restricted to the ``local_candidates`` surface neighbours of the previous partner, which is what
     keeps the refinement to about a second at 5k vertices.
 
-    ``final_transport`` (a temperature, e.g. 0.5): the last level's pairs are taken from a transport plan over
+    ``final_transport`` (a temperature, e.g. 0.25): the last level's pairs are taken from a transport plan over
     the candidates instead of the nearest neighbours (:func:`candidate_assignment`), so that the map spreads
     over the target by area instead of piling several points on one vertex.
     """
@@ -476,7 +476,7 @@ def refine_hard(
 
 
 def candidate_assignment(cost: torch.Tensor, candidates: torch.Tensor, mass_q: torch.Tensor, mass_db: torch.Tensor,
-                         temperature: float = 0.5, iterations: int = 100) -> torch.Tensor:
+                         temperature: float = 0.25, iterations: int = 100) -> torch.Tensor:
     r"""For each query point, its partner among ``candidates`` by entropic optimal transport restricted to them.
 
     With :math:`c_{ij}` the squared embedding distance from query :math:`i` to its candidate :math:`j \in N(i)`
@@ -492,8 +492,8 @@ def candidate_assignment(cost: torch.Tensor, candidates: torch.Tensor, mass_q: t
     nearest candidates' costs, so the rule is free of the embedding's scale. Nearest neighbours let several points
     of a finely sampled region share one target vertex while a neighbour stays unclaimed; the column marginal
     spreads them by area. Database points in no candidate list keep a unit scaling (the constraint cannot hold
-    there). Measured after the k = 499 level (8 FAUST_r pairs, 8 rotated SCAPE pairs, 8 graded FAUST_r pairs):
-    Euclidean error 1.52 → 1.50, 1.77 → 1.75, 1.88 → 1.85 (docs/global_matching.md, "Session 14").
+    there). Measured after the k = 499 level, default call, Euclidean proxy ×100: FAUST_r 20 pairs 1.628 → 1.608,
+    graded FAUST_r 20 rotated pairs 2.060 → 2.027 (18 of 20 better, none worse; docs/global_matching.md, "Session 14").
 
     .. [1] M. Cuturi, "Sinkhorn Distances: Lightspeed Computation of Optimal Transport", NeurIPS 2013.
     """
