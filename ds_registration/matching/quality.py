@@ -18,7 +18,8 @@ at the map itself:
 * **global ambiguity**: how close the runner-up start of the global stage came (reported, see
   :mod:`ds_registration.matching.global_stage`), and how close the best start that ended in *another basin*
   came (``basin_margin``: its map agrees with the winner's on less than 80 % of the area). Right maps of people
-  lead the other basins by 13–100 % and more; the near-ties are the failures (docs/global_matching.md, "Session 14").
+  mostly lead the other basins by 15 % and more (8 of 274 measured did not); a turned upper body often ends
+  within 12 % of its rival basin, but not always (docs/global_matching.md, "Session 14").
 
 Each figure has a threshold in ``config.quality``; :class:`RegistrationQuality` lists every one that
 fails, in words, so a caller (the CLI, the pipeline nodes, the tracker) can refuse or redo the result.

@@ -493,7 +493,7 @@ def candidate_assignment(cost: torch.Tensor, candidates: torch.Tensor, mass_q: t
     of a finely sampled region share one target vertex while a neighbour stays unclaimed; the column marginal
     spreads them by area. Database points in no candidate list keep a unit scaling (the constraint cannot hold
     there). Measured after the k = 499 level, default call, Euclidean proxy ×100: FAUST_r 20 pairs 1.628 → 1.608,
-    graded FAUST_r 20 rotated pairs 2.060 → 2.027 (18 of 20 better, none worse; docs/global_matching.md, "Session 14").
+    graded FAUST_r 20 rotated pairs 2.060 → 2.027 (19 of 20 better, none worse; docs/global_matching.md, "Session 14").
 
     .. [1] M. Cuturi, "Sinkhorn Distances: Lightspeed Computation of Optimal Transport", NeurIPS 2013.
     """
