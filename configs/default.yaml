@@ -73,7 +73,8 @@ quality:                     # the verdict on every result (matching/quality.py)
   max_stretched_edges: 0.1   # above this fraction of source edges stretched > 2x: torn (wrong parts matched)
   max_cycle_error: 0.1       # above this mean source -> target -> source distance / sqrt(area): inconsistent maps
   max_feature_cost: 0.6      # above this fraction of chance: the descriptors barely tell the parts apart, the global pose is a guess (right maps: people <= 0.27, animals <= 0.45)
-  min_basin_margin: 0.15     # the best start that ended in another basin must agree this much worse with the features (relative)
+  max_feature_cost_ratio: 1.65  # human set chosen by auto: the map's feature cost over the best initial plan's (right maps <= 1.61)
+  min_basin_margin: 0.0      # > 0: the best start that ended in another basin must agree this much worse with the features (reported; off)
   min_rescue_margin: 0.05    # a map of the upright rescue (every start ended mirrored) must agree better with the features than the mirrored runner-up by this (relative)
   min_global_margin: 0.0     # below this relative feature-cost margin of the run-off's winner over the runner-up: ambiguous pose
   min_partial_margin: 0.05   # partial scans: the winning fit's score must beat another basin's by this fraction (else: ambiguous pose)

@@ -153,7 +153,8 @@ class QualityConfig:
     max_cycle_error: float = 0.1  # above this mean source -> target -> source distance / sqrt(area): inconsistent maps
     max_feature_cost: float = 0.6  # above this fraction of chance: the descriptors barely tell the parts apart, the global pose is a guess (right maps: people <= 0.27, animals <= 0.45)
     min_global_margin: float = 0.0  # below this relative feature-cost margin of the run-off's winner over the runner-up: ambiguous pose
-    min_basin_margin: float = 0.15  # the best start of another basin must end this much worse by the features (relative)
+    max_feature_cost_ratio: float = 1.65  # with the human set chosen by ``auto``: above, the map agrees with the features far worse than the best initial plan (right maps <= 1.61)
+    min_basin_margin: float = 0.0  # > 0: the best start of another basin must end this much worse by the features (relative; off: 12 % false alarms at 2500 vertices)
     min_rescue_margin: float = 0.05  # a map of the upright rescue (every start mirrored) must beat the mirrored runner-up by this
     # Partial scans (scan/partial.py): the winning fit's score must beat another basin's by this fraction, and the
     # deformed template must explain this fraction of the scan's points.
@@ -161,7 +162,7 @@ class QualityConfig:
     min_explained_fraction: float = 0.84
 
     def validate(self):
-        _positive(self, "max_stretched_edges", "max_cycle_error", "max_feature_cost")
+        _positive(self, "max_stretched_edges", "max_cycle_error", "max_feature_cost", "max_feature_cost_ratio")
         if not -1.0 <= self.min_chirality <= 1.0:
             raise ConfigError(f"quality.min_chirality must lie in [-1, 1], got {self.min_chirality}")
 

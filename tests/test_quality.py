@@ -194,10 +194,24 @@ def test_a_map_the_descriptors_cannot_decide_is_flagged():
     assert not guess.ok and "descriptors barely tell the parts apart" in guess.reasons[0] and "0.70 of chance" in guess.reasons[0]
 
 
-def test_two_readings_of_the_pose_are_flagged():
+def test_a_map_the_human_descriptors_do_not_support_is_flagged():
     from ds_registration.matching.quality import assess_figures
 
     cfg = load_config(None)
+    right = {"chirality": 0.95, "stretched_edge_fraction": 0.01, "cycle_error": 0.01, "weights": "human"}
+    assert assess_figures({**right, "feature_cost_ratio": 1.55}, cfg).ok  # right maps of people reach 1.61
+    turned = assess_figures({**right, "feature_cost_ratio": 1.78}, cfg)  # SCAPE 63 -> 70, upper body turned round
+    assert not turned.ok and "1.78x worse than the global stage's best initial plan" in turned.reasons[0]
+    # Measured with the human set only: the animal set's right maps reach 2.4, and a weights file is not judged.
+    assert assess_figures({**right, "feature_cost_ratio": 2.4, "weights": "animals"}, cfg).ok
+    assert assess_figures({k: v for k, v in right.items() if k != "weights"} | {"feature_cost_ratio": 2.4}, cfg).ok
+
+
+def test_two_readings_of_the_pose_are_flagged():
+    from ds_registration.matching.quality import assess_figures
+
+    cfg = load_config({"quality": {"min_basin_margin": 0.15}})
+    assert load_config(None).quality.min_basin_margin == 0.0  # off by default: a reported figure
     right = {"chirality": 0.95, "stretched_edge_fraction": 0.01, "cycle_error": 0.01, "basin_runner_up": "features+turn_major",
              "runoff_agreement": {"features": 1.0, "features+turn_major": 0.42}}
     assert assess_figures({**right, "basin_margin": 0.2}, cfg).ok  # right maps of people lead other basins by 13 % and more
@@ -211,7 +225,8 @@ def test_two_readings_of_the_pose_are_flagged():
 @pytest.mark.slow
 def test_an_upper_body_matched_turned_round_is_flagged(shared_data):
     """SCAPE 69 -> 56 on graded meshings, source rotated: the features prefer a map with the upper body turned round
-    (20 ×100) by 4 % over the right map's basin; the verdict says so instead of "ok"."""
+    (20 ×100) by 4 % over the right map's basin, but it agrees with them 1.68x worse than the best initial plan; the
+    verdict says so instead of "ok"."""
     from ds_registration.evaluation import metrics
     from ds_registration.evaluation.datasets import evaluation_dataset
 
@@ -221,7 +236,7 @@ def test_an_upper_body_matched_turned_round_is_flagged(shared_data):
     vb = np.asarray(vb)
     mapped = vb[np.asarray(result.source_to_target)[ds.gt(69)]]
     error = 100 * np.linalg.norm(mapped - vb[ds.gt(56)], axis=1).mean() / np.sqrt(metrics.mesh_area(vb, fb))
-    assert error < 10.0 or not result.quality.ok, (error, result.quality.figures.get("basin_margin"))
+    assert error < 10.0 or not result.quality.ok, (error, result.quality.figures.get("feature_cost_ratio"))
 
 
 @pytest.mark.slow

@@ -47,7 +47,8 @@ for ref_file in sorted((root / "maps_noisy").iterdir()):
     d = 100 * np.linalg.norm(vb[r.source_to_target] - vb[reference], axis=1) / np.sqrt(dsr.Shape(vb, fb).area)
     row = {"pair": [i, j], "disagreement": round(float(np.median(d[near], axis=1).mean()), 2), "ok": r.quality.ok,
            "reasons": r.quality.reasons, "reanchored": r.quality.figures.get("reanchor", {}).get("taken"), "sec": round(seconds, 2),
-           "reanchor": r.quality.figures.get("reanchor"), "basin_margin": r.quality.figures.get("basin_margin")}
+           "reanchor": r.quality.figures.get("reanchor"), "basin_margin": r.quality.figures.get("basin_margin"),
+           "feature_cost_ratio": r.quality.figures.get("feature_cost_ratio"), "weights": r.quality.figures.get("weights")}
     rows.append(row)
     print(json.dumps(row), flush=True)
 d = np.array([r["disagreement"] for r in rows])

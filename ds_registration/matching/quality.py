@@ -13,13 +13,14 @@ at the map itself:
   than 2× jumps (scans, walk recording: about 1 % when right, 3–12 % when wrong);
 * **consistency** (:func:`cycle_error`): source → target → source should come back near where it started;
 * **descriptor agreement** (``feature_cost``, ``feature_cost_ratio``: the map's over the expected one of the best
-  initial transport plan of the global stage) — reported; no threshold separates right maps from arms
-  swapped and twisted so that orientation is kept (docs/global_matching.md);
+  initial transport plan of the global stage): a cost above 0.6 of chance means the descriptors cannot decide;
+  with the human set (chosen by ``auto``) a ratio above 1.65 means the refinement left what they support (right maps
+  of people measured ≤ 1.61 in 224, turned upper bodies 1.61–1.78; docs/global_matching.md, "Session 14");
 * **global ambiguity**: how close the runner-up start of the global stage came (reported, see
   :mod:`ds_registration.matching.global_stage`), and how close the best start that ended in *another basin*
-  came (``basin_margin``: its map agrees with the winner's on less than 80 % of the area). Right maps of people
-  mostly lead the other basins by 15 % and more (8 of 274 measured did not); a turned upper body often ends
-  within 12 % of its rival basin, but not always (docs/global_matching.md, "Session 14").
+  came (``basin_margin``: its map agrees with the winner's on less than 80 % of the area) — reported;
+  ``quality.min_basin_margin`` can make it a reason (off: at lower resolutions right maps of people come within
+  5–15 % of another basin, docs/global_matching.md, "Session 14").
 
 Each figure has a threshold in ``config.quality``; :class:`RegistrationQuality` lists every one that
 fails, in words, so a caller (the CLI, the pipeline nodes, the tracker) can refuse or redo the result.
@@ -191,6 +192,12 @@ def assess_figures(figures: dict, config: Config) -> RegistrationQuality:
     if feature_cost is not None and feature_cost > qc.max_feature_cost:
         reasons.append(f"the descriptors barely tell the parts apart (the map's feature cost is {feature_cost:.2f} of chance, "
                        f"limit {qc.max_feature_cost}): the global pose is a guess among near-symmetric readings of the shape")
+    ratio = figures.get("feature_cost_ratio")
+    if ratio is not None and figures.get("weights") == "human" and ratio > qc.max_feature_cost_ratio:
+        # Measured with the human set only: the animal set's right maps reach 2.4 (the descriptors differ more across species).
+        reasons.append(f"the map agrees with the descriptors {ratio:.2f}x worse than the global stage's best initial plan "
+                       f"(limit {qc.max_feature_cost_ratio} with the human set): the refinement ended in a basin the "
+                       "descriptors do not support, such as a part turned round")
     margin = figures.get("runoff_margin")
     if margin is not None and figures.get("upright_rescue") and margin < qc.min_rescue_margin:
         reasons.append(f"orientation rescued: every start ended mirrored (descriptors that confuse left and right), and the "
