@@ -153,7 +153,7 @@ class QualityConfig:
     max_cycle_error: float = 0.1  # above this mean source -> target -> source distance / sqrt(area): inconsistent maps
     max_feature_cost: float = 0.6  # above this fraction of chance: the descriptors barely tell the parts apart, the global pose is a guess (right maps: people <= 0.27, animals <= 0.45)
     min_global_margin: float = 0.0  # below this relative feature-cost margin of the run-off's winner over the runner-up: ambiguous pose
-    max_feature_cost_ratio: float = 1.65  # with the human set chosen by ``auto``: above, the map agrees with the features far worse than the best initial plan (right maps <= 1.61)
+    max_feature_cost_ratio: float = 1.65  # with the shipped human set: above, the map agrees with the features far worse than the best initial plan (right maps <= 1.61)
     min_basin_margin: float = 0.0  # > 0: the best start of another basin must end this much worse by the features (relative; off: 12 % false alarms at 2500 vertices)
     min_rescue_margin: float = 0.05  # a map of the upright rescue (every start mirrored) must beat the mirrored runner-up by this
     # Partial scans (scan/partial.py): the winning fit's score must beat another basin's by this fraction, and the

@@ -255,3 +255,14 @@ def test_a_bent_near_symmetric_blob_is_matched_right_or_flagged():
     truth, found = tv[transfer_map(bent, tv, tf)], tv[np.asarray(result.source_to_target)[transfer_map(v, sv, sf)]]
     error = 100 * np.linalg.norm(found - truth, axis=1).mean() / np.sqrt(Shape(tv, tf).area)
     assert error < 10.0 or not result.quality.ok, (error, result.quality.figures["feature_cost"])
+
+
+def test_a_shipped_set_named_by_hand_is_judged_as_that_set():
+    # The ratio limit is measured on the human set: naming it ("shipped", its file) must not switch the check off.
+    from ds_registration.matching.registration import _feature_model
+    from ds_registration.matching.weights import shipped_weights
+
+    cfg = load_config(None)
+    assert _feature_model("shipped", cfg, None, None)[1] == {"weights": "human"}
+    assert _feature_model(str(shipped_weights("animals")), cfg, None, None)[1] == {"weights": "animals"}
+    assert _feature_model(None, cfg, None, None)[1] == {}

@@ -14,7 +14,7 @@ at the map itself:
 * **consistency** (:func:`cycle_error`): source → target → source should come back near where it started;
 * **descriptor agreement** (``feature_cost``, ``feature_cost_ratio``: the map's over the expected one of the best
   initial transport plan of the global stage): a cost above 0.6 of chance means the descriptors cannot decide;
-  with the human set (chosen by ``auto``) a ratio above 1.65 means the refinement left what they support (right maps
+  with the human set (``auto``'s choice or the shipped file named) a ratio above 1.65 means the refinement left what they support (right maps
   of people measured ≤ 1.61 in 224, turned upper bodies 1.61–1.78; docs/global_matching.md, "Session 14");
 * **global ambiguity**: how close the runner-up start of the global stage came (reported, see
   :mod:`ds_registration.matching.global_stage`), and how close the best start that ended in *another basin*

@@ -43,7 +43,7 @@ from ds_registration.matching.shells import (SpectralShape, hard_maps_from_ot, o
                                              shape_neighbours)
 from ds_registration.matching.sinkhorn import flush_denormals, sinkhorn
 from ds_registration.matching.warm import prior_plan, warm_start_plan
-from ds_registration.matching.weights import DEFAULT_WEIGHTS, is_auto, load_weights, resolve_weights
+from ds_registration.matching.weights import DEFAULT_WEIGHTS, SHIPPED, is_auto, load_weights, resolve_weights
 
 logger = logging.getLogger(__name__)
 
@@ -137,6 +137,10 @@ def _feature_model(weights: Any, cfg: Config, px: PreparedShape, py: PreparedSha
         if weights is None:
             return None, figures
     path = Path(weights).resolve()
+    # A shipped set named by its file: the verdict's limits measured on that set apply (quality.max_feature_cost_ratio).
+    shipped = next((name for name, file in SHIPPED.items() if file.resolve() == path), None)
+    if shipped is not None:
+        figures.setdefault("weights", shipped)
     stamp = path.stat().st_mtime_ns if path.is_file() else -1  # a missing file: load_weights names it (not cached)
     return _loaded_weights(str(path), stamp, cfg.features.out_channels), figures
 
