@@ -55,6 +55,10 @@ def principal_halves(vertices: np.ndarray, weights: np.ndarray) -> np.ndarray:
     return height >= median
 
 
+#: Images of one source point under two maps closer than this (× √target area) are one place: the maps agree there.
+AGREEMENT_TOLERANCE = 0.1
+
+
 def map_agreement(map_a: np.ndarray, map_b: np.ndarray, target_vertices: np.ndarray, weights: np.ndarray,
                   tolerance: float) -> float:
     """Share of the source's weight whose images under the two maps lie within ``tolerance`` of each other."""
@@ -87,7 +91,7 @@ def fuse_halves(winner, runs, features, refine, score, agreement: float, margin:
     fx, fy = features
     weights = x.mass.double().numpy()
     target = y.vertices.double().numpy()
-    tolerance = 0.1 * np.sqrt(float(y.mass.double().sum()))
+    tolerance = AGREEMENT_TOLERANCE * np.sqrt(float(y.mass.double().sum()))
     halves = principal_halves(x.vertices.double().numpy(), weights)
     w_xy, w_yx = winner.refined.map_xy, winner.refined.map_yx
     w_cost = np.sum((fx - fy[w_xy]) ** 2, axis=1)

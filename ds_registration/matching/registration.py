@@ -38,7 +38,7 @@ from ds_registration.matching.quality import assess_figures, assess_map, map_chi
 from ds_registration.matching.domains import choose_weights, spectral_signature
 from ds_registration.matching.reanchor import landmark_signatures, reanchored_map
 from ds_registration.matching.result import DeepShellsResult, assemble_result
-from ds_registration.matching.fusion import fuse_halves, map_agreement
+from ds_registration.matching.fusion import AGREEMENT_TOLERANCE, fuse_halves, map_agreement
 from ds_registration.matching.shells import (SpectralShape, hard_maps_from_ot, ot_shells, refine_hard, refinement_schedule,
                                              shape_neighbours)
 from ds_registration.matching.sinkhorn import flush_denormals, sinkhorn
@@ -371,7 +371,8 @@ def _basin_figures(runs: list[_Run], winner: _Run, target_vertices: np.ndarray, 
     upright = winner.figures["chirality"] >= UPRIGHT_CHIRALITY
     weights = winner.x.mass.double().numpy()
     cost = winner.figures["feature_cost"]
-    agreement = {r.start.name: map_agreement(r.refined.map_xy, winner.refined.map_xy, target_vertices, weights, 0.1 * scale)
+    agreement = {r.start.name: map_agreement(r.refined.map_xy, winner.refined.map_xy, target_vertices, weights,
+                                               AGREEMENT_TOLERANCE * scale)
                  for r in runs if r.start is not None}
     rivals = [r for r in runs if r.start is not None and r.start.name != winner.start.name
               and agreement[r.start.name] < cfg.matching.fusion_agreement
