@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 import ds_registration as dsr
-from ds_registration.matching.fusion import fuse_halves, map_agreement, principal_halves
+from ds_registration.matching.fusion import fuse_halves, map_agreement, principal_halves, turned_half_maps
 
 
 def test_principal_halves_cut_the_area_in_two_along_the_long_axis():
@@ -24,6 +24,33 @@ def test_map_agreement_counts_the_weight_of_close_images():
     b = a.copy()
     b[:3] = 9  # three images moved far away
     assert map_agreement(a, b, target, np.ones(10), 0.5) == pytest.approx(0.7)
+
+
+def test_a_half_matched_turned_round_is_turned_back_by_one_of_the_six_starts():
+    """An elongated cloud matched to itself, the upper half's images turned by 180 degrees about their middle axis:
+    one start (that half turned about that axis) gives the identity back there and keeps the lower half's pairs."""
+    from ds_registration.matching.global_stage import half_turns
+
+    rng = np.random.default_rng(1)
+    points = rng.normal(size=(3000, 3)) * np.array([0.3, 1.0, 0.15])
+    weights = rng.uniform(0.5, 1.5, 3000)
+    upper = principal_halves(points, weights)
+    _, turn, centre = half_turns(points[upper], weights[upper])[1]
+    turned = (points[upper] - centre) @ turn.T + centre
+    wrong = np.arange(3000)
+    wrong[upper] = np.flatnonzero(upper)[np.argmin(((turned[:, None] - points[upper][None]) ** 2).sum(-1), axis=1)]
+    starts = {name: (xy, yx) for name, xy, yx in turned_half_maps(points, weights, points, wrong, wrong)}
+    assert len(starts) == 6
+
+    def offset(map_xy):  # how far the upper half's images lie from the truth (the identity), median
+        return np.median(np.linalg.norm(points[map_xy[upper]] - points[upper], axis=1))
+
+    map_xy, map_yx = starts["upper+turn_middle"]
+    assert offset(wrong) > 0.5 and offset(map_xy) < 0.1
+    assert np.array_equal(map_xy[~upper], wrong[~upper])
+    assert offset(map_yx) < 0.1  # the target's points on the upper half come back as well
+    # The other turns of that half leave it wrong.
+    assert offset(starts["upper+turn_major"][0]) > 0.5 and offset(starts["lower+turn_middle"][0]) > 0.5
 
 
 class _Shape:

@@ -27,6 +27,20 @@ well as the other (the three repaired pairs led by 0.4 %, 1.1 % and 3.6 %), and 
 The principal axis is the body's length for people and animals; the cut is where the run-off's whole-body starts
 disagree about a twist between the two ends. A body turned at more than one joint is not repaired (SCAPE 63→70 stays
 wrong: no runner-up holds the other half).
+
+**Turned halves** (:func:`turned_half_maps`, the registration's repair of a map the verdict flags by its feature-cost
+ratio): when no run holds the other half, the winner's own half is turned. Each half :math:`H` is placed on its images by
+the weighted Kabsch fit :math:`(R, t)` of :math:`x_i \mapsto y_{\pi(i)}`, turned by 180° about each principal axis
+:math:`a` of those images (:math:`T = 2aa^\top - I` about their centre :math:`c`), and sent to the nearest target points:
+
+.. math::
+    \pi(i) = \arg\min_j \lVert c + T(R x_i + t - c) - y_j \rVert \quad (i \in H),
+
+the other half keeping the winner's pairs (the target side takes, for each :math:`j` with :math:`\pi'_W(j) \in H`, the
+nearest turned source point of :math:`H`). Six starts (two halves, three axes), each refined to the end; the features
+decide. Measured: graded, rotated SCAPE 69→56 (20.1 ×100, flagged) → 2.6 from its upper half turned about the middle
+axis, the only one of the six cheaper by the features; on 63→70 the turned lower half lands at 2.9–5 but costs more
+than the wrong map (docs/global_matching.md, "Session 15").
 """
 
 from __future__ import annotations
@@ -35,11 +49,15 @@ import dataclasses
 import logging
 
 import numpy as np
+import scipy.spatial
 import torch
+
+from ds_registration.geometry.rigid import weighted_kabsch
+from ds_registration.matching.global_stage import half_turns
 
 logger = logging.getLogger(__name__)
 
-__all__ = ["principal_halves", "map_agreement", "fuse_halves"]
+__all__ = ["principal_halves", "map_agreement", "fuse_halves", "turned_half_maps"]
 
 
 def principal_halves(vertices: np.ndarray, weights: np.ndarray) -> np.ndarray:
@@ -115,3 +133,25 @@ def fuse_halves(winner, runs, features, refine, score, agreement: float, margin:
         logger.info("half fusion with the %s run: feature cost %.3f against the winner's %.3f", best.partner,
                     best.feature_cost, winner.figures["feature_cost"])
     return best
+
+
+def turned_half_maps(source_vertices: np.ndarray, weights: np.ndarray, target_vertices: np.ndarray, map_xy: np.ndarray,
+                     map_yx: np.ndarray) -> list[tuple[str, np.ndarray, np.ndarray]]:
+    """``(name, map_xy, map_yx)`` for each principal half of the source turned by 180° about each principal axis of its
+    images under ``map_xy`` (six starts; see the module notes). Positions in one frame (the source as posed)."""
+    halves = principal_halves(source_vertices, weights)
+    target_tree = scipy.spatial.cKDTree(target_vertices)
+    starts = []
+    for half_name, half in (("upper", halves), ("lower", ~halves)):
+        images = target_vertices[map_xy[half]]
+        rotation, translation = weighted_kabsch(source_vertices[half], images, weights[half])
+        placed = source_vertices[half] @ rotation.T + translation
+        members = np.flatnonzero(half)
+        from_half = half[map_yx]
+        for turn_name, turn, centre in half_turns(images, weights[half]):
+            turned = (placed - centre) @ turn.T + centre
+            new_xy, new_yx = map_xy.copy(), map_yx.copy()
+            new_xy[half] = target_tree.query(turned)[1]
+            new_yx[from_half] = members[scipy.spatial.cKDTree(turned).query(target_vertices[from_half])[1]]
+            starts.append((f"{half_name}+{turn_name}", new_xy, new_yx))
+    return starts

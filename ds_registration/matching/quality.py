@@ -172,6 +172,13 @@ def assess_map(source_vertices: np.ndarray, source_faces: np.ndarray, source_wei
     return assess_figures(figures, config)
 
 
+def feature_cost_ratio_exceeded(figures: dict, config: Config) -> bool:
+    """Whether the map's feature-cost ratio is above ``quality.max_feature_cost_ratio`` with the human set."""
+    ratio = figures.get("feature_cost_ratio")
+    # Measured with the human set only: the animal set's right maps reach 2.4 (the descriptors differ more across species).
+    return ratio is not None and figures.get("weights") == "human" and ratio > config.quality.max_feature_cost_ratio
+
+
 def assess_figures(figures: dict, config: Config) -> RegistrationQuality:
     """The verdict from the figures of :func:`assess_map` (plus ``runoff_margin`` when several starts were
     run to the end): every check of ``config.quality`` that fails becomes a reason in words."""
@@ -192,9 +199,8 @@ def assess_figures(figures: dict, config: Config) -> RegistrationQuality:
     if feature_cost is not None and feature_cost > qc.max_feature_cost:
         reasons.append(f"the descriptors barely tell the parts apart (the map's feature cost is {feature_cost:.2f} of chance, "
                        f"limit {qc.max_feature_cost}): the global pose is a guess among near-symmetric readings of the shape")
-    ratio = figures.get("feature_cost_ratio")
-    if ratio is not None and figures.get("weights") == "human" and ratio > qc.max_feature_cost_ratio:
-        # Measured with the human set only: the animal set's right maps reach 2.4 (the descriptors differ more across species).
+    if feature_cost_ratio_exceeded(figures, config):
+        ratio = figures["feature_cost_ratio"]
         reasons.append(f"the map agrees with the descriptors {ratio:.2f}x worse than the global stage's best initial plan "
                        f"(limit {qc.max_feature_cost_ratio} with the human set): the refinement ended in a basin the "
                        "descriptors do not support, such as a part turned round")

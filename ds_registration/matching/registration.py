@@ -34,11 +34,12 @@ from ds_registration.matching.global_stage import Start, choose_start, initial_c
 from ds_registration.matching.inputs import eigenpairs_needed, prepared_input, resampled_shape, shape_features, spectral_shape
 from ds_registration.matching.remeshed_inputs import carry_back, regularise_input
 from ds_registration.geometry.shape import vertex_normals
-from ds_registration.matching.quality import assess_figures, assess_map, map_chirality, map_feature_cost
+from ds_registration.matching.quality import (assess_figures, assess_map, feature_cost_ratio_exceeded, map_chirality,
+                                              map_feature_cost)
 from ds_registration.matching.domains import choose_weights, spectral_signature
 from ds_registration.matching.reanchor import landmark_signatures, reanchored_map
 from ds_registration.matching.result import DeepShellsResult, assemble_result
-from ds_registration.matching.fusion import AGREEMENT_TOLERANCE, fuse_halves, map_agreement
+from ds_registration.matching.fusion import AGREEMENT_TOLERANCE, fuse_halves, map_agreement, turned_half_maps
 from ds_registration.matching.shells import (SpectralShape, hard_maps_from_ot, ot_shells, refine_hard, refinement_schedule,
                                              shape_neighbours)
 from ds_registration.matching.sinkhorn import flush_denormals, sinkhorn
@@ -475,24 +476,63 @@ def _refine_from_plan(x: SpectralShape, y: SpectralShape, plan, cfg: Config, sch
 
 def _finish(px, py, run: _Run, rest: list[int], cfg: Config, rotation, translation, max_distance, choice=None, features=None,
             extra_figures=None) -> DeepShellsResult:
-    """The winner's remaining refinement levels, the result in the caller's vertices, its verdict."""
+    """The winner's remaining refinement levels, its verdict (and the repair of a map the verdict finds turned), the
+    result in the caller's vertices."""
     timings = run.timings
     refined = run.refined
     if rest:
         maps = (torch.as_tensor(refined.map_xy), torch.as_tensor(refined.map_yx))
         refined = _refine_from_plan(run.x, run.y, None, cfg, rest, timings, maps)
-    start = run.start
+
+    def verdict(refined, figures=None):
+        deformed = px.vertices @ rotation.T + translation + px.evecs[:, : refined.tau.shape[0]] @ refined.tau
+        quality = assess_map(px.vertices, px.shape.faces, px.mass, py.vertices, py.shape.faces, refined.map_xy,
+                             refined.map_yx, deformed, cfg, choice, features, run.start)
+        extra = (extra_figures or {}) | (figures or {})
+        return assess_figures(quality.figures | extra, cfg) if extra else quality
+
+    t = time.perf_counter()
+    quality = verdict(refined)
+    timings["quality"] = time.perf_counter() - t
+    if cfg.matching.turned_half_repair and feature_cost_ratio_exceeded(quality.figures, cfg):
+        t = time.perf_counter()
+        refined, repair_figures = _turned_half_repair(px, py, run, refined, quality.figures, cfg, features)
+        quality = verdict(refined, repair_figures)
+        timings["turned_half_repair"] = time.perf_counter() - t
     t = time.perf_counter()
     result = assemble_result(px, py, refined, max_distance, timings, rotation, translation)
     timings["assemble"] = time.perf_counter() - t
-    t = time.perf_counter()
-    deformed = px.vertices @ rotation.T + translation + px.evecs[:, : refined.tau.shape[0]] @ refined.tau
-    quality = assess_map(px.vertices, px.shape.faces, px.mass, py.vertices, py.shape.faces, refined.map_xy,
-                         refined.map_yx, deformed, cfg, choice, features, start)
-    result.quality = assess_figures(quality.figures | (extra_figures or {}), cfg) if extra_figures else quality
-    timings["quality"] = time.perf_counter() - t
+    result.quality = quality
     if result.quality.ok:
         logger.info("%r", result)
     else:
         logger.warning("registration result flagged: %s", "; ".join(result.quality.reasons))
     return result
+
+
+def _turned_half_repair(px, py, run: _Run, refined, figures: dict, cfg: Config, features) -> tuple[Any, dict]:
+    """The final map, or one with a principal half of the source turned round (:func:`.fusion.turned_half_maps`, six
+    starts refined to the end side by side) when that agrees better with the features. Tried only on a map whose
+    feature-cost ratio the verdict flags: a part turned round that no run-off start held the other way (measured: graded,
+    rotated SCAPE 69→56 20.1 → 2.6 ×100; docs/global_matching.md, "Session 15")."""
+    fx, fy = features
+    normals = (vertex_normals(px.vertices, px.shape.faces), vertex_normals(py.vertices, py.shape.faces))
+    starts = turned_half_maps(run.x.vertices.double().numpy(), np.asarray(px.mass, dtype=np.float64),
+                              run.y.vertices.double().numpy(), np.asarray(refined.map_xy), np.asarray(refined.map_yx))
+    schedule = _refinement_schedule(cfg)
+    candidates = _side_by_side([
+        lambda m=(map_xy, map_yx): _refine_from_plan(run.x, run.y, None, cfg, schedule, {}, tuple(map(torch.as_tensor, m)))
+        for _, map_xy, map_yx in starts])
+    scored = [(name, candidate, _map_figures(px, py, fx, fy, normals, candidate.map_xy))
+              for (name, _, _), candidate in zip(starts, candidates)]
+    upright = figures["chirality"] >= UPRIGHT_CHIRALITY
+    allowed = [entry for entry in scored if entry[2]["chirality"] >= UPRIGHT_CHIRALITY or not upright]
+    best = min(allowed, key=lambda entry: entry[2]["feature_cost"], default=None)
+    taken = best is not None and best[2]["feature_cost"] < figures["feature_cost"]
+    summary = {"turned_half": {"taken": best[0] if taken else None, "winner_feature_cost": figures["feature_cost"],
+                               "candidates": [{"start": name, **found} for name, _, found in scored]}}
+    if taken:
+        logger.info("turned-half repair (%s): feature cost %.3f against %.3f", best[0], best[2]["feature_cost"],
+                    figures["feature_cost"])
+        return best[1], summary
+    return refined, summary
