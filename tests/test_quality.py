@@ -226,8 +226,8 @@ def test_two_readings_of_the_pose_are_flagged():
 def test_an_upper_body_matched_turned_round_is_turned_back(shared_data):
     """SCAPE 69 -> 56 on graded meshings, source rotated: the features prefer a map with the upper body turned round
     (20 ×100) by 4 % over the right map's basin, but it agrees with them 1.67x worse than the best initial plan; the
-    verdict flags it, and the turned-half repair (its upper half turned about the middle axis, refined) brings it back
-    to 2.6. Whatever else changes, the result must be right or flagged."""
+    verdict flags it, and the turned-half repair (its upper half turned round, re-anchored, refined) brings it back to
+    2.7. Whatever else changes, the result must be right or flagged."""
     from ds_registration.evaluation import metrics
     from ds_registration.evaluation.datasets import evaluation_dataset
 
@@ -238,7 +238,7 @@ def test_an_upper_body_matched_turned_round_is_turned_back(shared_data):
     mapped = vb[np.asarray(result.source_to_target)[ds.gt(69)]]
     error = 100 * np.linalg.norm(mapped - vb[ds.gt(56)], axis=1).mean() / np.sqrt(metrics.mesh_area(vb, fb))
     assert error < 10.0 or not result.quality.ok, (error, result.quality.figures.get("feature_cost_ratio"))
-    assert error < 4.0 and result.quality.figures["turned_half"]["taken"] == "upper+turn_middle", error
+    assert error < 4.0 and result.quality.figures["turned_half"]["taken"] is not None, error
 
 
 @pytest.mark.slow

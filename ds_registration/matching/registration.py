@@ -53,6 +53,8 @@ __all__ = ["DeepShellsResult", "registration_deep_shells"]
 # The run-off's finalists are compared at k = runoff_k, where right maps keep orientation on 0.77-0.93 of the
 # surface (rotated SCAPE) and mirrored ones reverse it; the verdict's stricter limit applies to the final map.
 UPRIGHT_CHIRALITY = 0.5
+# The turned-half repair's candidates refined on to k_max: how they rank at the run-off's k is not how they end.
+TURNED_HALF_LEADERS = 3
 
 
 def registration_deep_shells(
@@ -193,7 +195,8 @@ def _register(source: Any, target: Any, max_correspondence_distance: float | Non
         x, y, plan, rotation, translation = warm_start_plan(px, py, init_correspondence, cfg, model)
         timings["warm_start"] = time.perf_counter() - t
         run = _Run(None, x, y, _refine_from_plan(x, y, plan, cfg, _refinement_schedule(cfg), timings), timings, {})
-        return _finish(px, py, run, [], cfg, rotation, translation, max_correspondence_distance, extra_figures=weights_figures)
+        run.start = Start("warm", rotation, translation, 0.0)
+        return _finish(px, py, run, [], cfg, np.eye(3), max_correspondence_distance, extra_figures=weights_figures)
     t = time.perf_counter()
     fx, fy = shape_features(px, cfg, model), shape_features(py, cfg, model)
     timings["features"] = time.perf_counter() - t
@@ -228,6 +231,17 @@ def _register(source: Any, target: Any, max_correspondence_distance: float | Non
         y = spectral_shape(py, k_needed, mc.runoff_points, cfg.seed + 1)
         _rotate((x,), rotation)
     normals = (vertex_normals(px.vertices, px.shape.faces), vertex_normals(py.vertices, py.shape.faces))
+
+    @functools.cache
+    def reanchor_shapes():
+        # The re-anchored races' plan and OT level on a coarser sample than the run-off's (measured: the same repairs,
+        # 0.3 s less a pair); their refinement is at full resolution, with the run-off's surface neighbourhoods.
+        xr = spectral_shape(px, k_needed, mc.reanchor_points, cfg.seed)
+        yr = resampled_shape(y, py, mc.reanchor_points, cfg.seed + 1)
+        _rotate((xr,), rotation)
+        xr._derived.update(x.rigid_derived())
+        return xr, yr
+
     runs = _races(px, py, x, y, finalists, cfg, fx, fy, normals, low, timings)
     rescue = _upright_rescue(choice, runs, cfg)
     if rescue is not None:
@@ -244,12 +258,7 @@ def _register(source: Any, target: Any, max_correspondence_distance: float | Non
         signatures = landmark_signatures(px.vertices, px.shape.faces, py.vertices, py.shape.faces, winner.refined.map_xy,
                                          mc.reanchor_landmarks, cfg.seed)
         landmark_seconds = time.perf_counter() - t
-        # The re-anchored races' plan and OT level on a coarser sample than the run-off's (measured: the same repairs,
-        # 0.3 s less a pair); their refinement is at full resolution, with the run-off's surface neighbourhoods.
-        xr = spectral_shape(px, k_needed, mc.reanchor_points, cfg.seed)
-        yr = resampled_shape(y, py, mc.reanchor_points, cfg.seed + 1)
-        _rotate((xr,), rotation)
-        xr._derived.update(x.rigid_derived())
+        xr, yr = reanchor_shapes()
         repairs += [lambda keep=keep: _reanchored_race(px, py, xr, yr, signatures, keep, cfg, fx, fy, normals, low)
                     for keep in mc.reanchor_keep]
     repaired = _side_by_side(repairs)
@@ -261,8 +270,11 @@ def _register(source: Any, target: Any, max_correspondence_distance: float | Non
         winner.timings["reanchor"] += landmark_seconds
     if len(runs) > 1:
         figures.update(_basin_figures(runs, winner, py.vertices, float(np.sqrt(py.mass.sum())), cfg))
-    return _finish(px, py, winner, schedule[len(low):], cfg, winner.start.rotation @ rotation, winner.start.translation,
-                   max_correspondence_distance, choice, (fx, fy), figures | weights_figures)
+    def repair(run: _Run, refined) -> tuple[_Run, Any, dict]:
+        return _turned_half_repair(px, py, run, refined, cfg, fx, fy, normals, low, schedule[len(low):], reanchor_shapes)
+
+    return _finish(px, py, winner, schedule[len(low):], cfg, rotation, max_correspondence_distance, choice, (fx, fy),
+                   figures | weights_figures, repair if mc.turned_half_repair and len(runs) > 1 else None)
 
 
 def _refinement_schedule(cfg: Config) -> list[int]:
@@ -474,33 +486,35 @@ def _refine_from_plan(x: SpectralShape, y: SpectralShape, plan, cfg: Config, sch
     return refined
 
 
-def _finish(px, py, run: _Run, rest: list[int], cfg: Config, rotation, translation, max_distance, choice=None, features=None,
-            extra_figures=None) -> DeepShellsResult:
-    """The winner's remaining refinement levels, its verdict (and the repair of a map the verdict finds turned), the
-    result in the caller's vertices."""
+def _finish(px, py, run: _Run, rest: list[int], cfg: Config, rotation, max_distance, choice=None, features=None,
+            extra_figures=None, repair=None) -> DeepShellsResult:
+    """The run's remaining refinement levels, its verdict, the result in the caller's vertices. ``rotation`` is the
+    caller's ``init`` (the run's start poses the source on top of it); ``repair(run, refined)`` gives another
+    ``(run, refined, figures)`` for a map the verdict flags by its feature-cost ratio."""
     timings = run.timings
     refined = run.refined
     if rest:
         maps = (torch.as_tensor(refined.map_xy), torch.as_tensor(refined.map_yx))
         refined = _refine_from_plan(run.x, run.y, None, cfg, rest, timings, maps)
 
-    def verdict(refined, figures=None):
-        deformed = px.vertices @ rotation.T + translation + px.evecs[:, : refined.tau.shape[0]] @ refined.tau
+    def verdict(run, refined, figures):
+        pose = run.start.rotation @ rotation
+        deformed = px.vertices @ pose.T + run.start.translation + px.evecs[:, : refined.tau.shape[0]] @ refined.tau
         quality = assess_map(px.vertices, px.shape.faces, px.mass, py.vertices, py.shape.faces, refined.map_xy,
                              refined.map_yx, deformed, cfg, choice, features, run.start)
-        extra = (extra_figures or {}) | (figures or {})
+        extra = (extra_figures or {}) | figures
         return assess_figures(quality.figures | extra, cfg) if extra else quality
 
     t = time.perf_counter()
-    quality = verdict(refined)
+    quality = verdict(run, refined, {})
     timings["quality"] = time.perf_counter() - t
-    if cfg.matching.turned_half_repair and feature_cost_ratio_exceeded(quality.figures, cfg):
+    if repair is not None and feature_cost_ratio_exceeded(quality.figures, cfg):
         t = time.perf_counter()
-        refined, repair_figures = _turned_half_repair(px, py, run, refined, quality.figures, cfg, features)
-        quality = verdict(refined, repair_figures)
+        run, refined, repair_figures = repair(run, refined)
+        quality = verdict(run, refined, repair_figures)
         timings["turned_half_repair"] = time.perf_counter() - t
     t = time.perf_counter()
-    result = assemble_result(px, py, refined, max_distance, timings, rotation, translation)
+    result = assemble_result(px, py, refined, max_distance, timings, run.start.rotation @ rotation, run.start.translation)
     timings["assemble"] = time.perf_counter() - t
     result.quality = quality
     if result.quality.ok:
@@ -510,29 +524,58 @@ def _finish(px, py, run: _Run, rest: list[int], cfg: Config, rotation, translati
     return result
 
 
-def _turned_half_repair(px, py, run: _Run, refined, figures: dict, cfg: Config, features) -> tuple[Any, dict]:
-    """The final map, or one with a principal half of the source turned round (:func:`.fusion.turned_half_maps`, six
-    starts refined to the end side by side) when that agrees better with the features. Tried only on a map whose
-    feature-cost ratio the verdict flags: a part turned round that no run-off start held the other way (measured: graded,
-    rotated SCAPE 69→56 20.1 → 2.6 ×100; docs/global_matching.md, "Session 15")."""
-    fx, fy = features
-    normals = (vertex_normals(px.vertices, px.shape.faces), vertex_normals(py.vertices, py.shape.faces))
+def _turned_half_repair(px, py, run: _Run, refined, cfg: Config, fx, fy, normals, low: list[int], rest: list[int],
+                        reanchor_shapes) -> tuple[_Run, Any, dict]:
+    """The final map, or one from a start with a principal half of the source turned round when that agrees better
+    with the features; for a map whose feature-cost ratio the verdict flags (a part turned round that no run-off start
+    held the other way).
+
+    Each of the six turned starts (:func:`.fusion.turned_half_maps`) is refined to the run-off's k and re-anchored on its
+    own landmarks (the first fraction of ``matching.reanchor_keep``: turning a half puts the arms on the wrong side,
+    measured on rotated SCAPE 63→70); the candidate of the twelve that agrees best with the features (upright if the
+    map was) goes on to ``refinement.k_max`` and replaces the map when its feature cost is lower. Measured: rotated
+    SCAPE 63→70 17.7 → 2.3, graded 69→56 20.1 → 2.6 ×100 (docs/global_matching.md, "Session 15")."""
+    figures = _map_figures(px, py, fx, fy, normals, refined.map_xy)
     starts = turned_half_maps(run.x.vertices.double().numpy(), np.asarray(px.mass, dtype=np.float64),
                               run.y.vertices.double().numpy(), np.asarray(refined.map_xy), np.asarray(refined.map_yx))
-    schedule = _refinement_schedule(cfg)
-    candidates = _side_by_side([
-        lambda m=(map_xy, map_yx): _refine_from_plan(run.x, run.y, None, cfg, schedule, {}, tuple(map(torch.as_tensor, m)))
-        for _, map_xy, map_yx in starts])
-    scored = [(name, candidate, _map_figures(px, py, fx, fy, normals, candidate.map_xy))
-              for (name, _, _), candidate in zip(starts, candidates)]
+    mc = cfg.matching
+    keep = mc.reanchor_keep[0] if mc.reanchor_keep else None
+    xr, yr = reanchor_shapes() if keep is not None else (None, None)
+
+    def candidates(name, map_xy, map_yx) -> list[_Run]:
+        start = Start(name, run.start.rotation, run.start.translation, 0.0)
+        turned = _refine_from_plan(run.x, run.y, None, cfg, low, {}, (torch.as_tensor(map_xy), torch.as_tensor(map_yx)))
+        found = [_Run(start, run.x, run.y, turned, {}, _map_figures(px, py, fx, fy, normals, turned.map_xy))]
+        if keep is not None:
+            signatures = landmark_signatures(px.vertices, px.shape.faces, py.vertices, py.shape.faces, turned.map_xy,
+                                             mc.reanchor_landmarks, cfg.seed)
+            reanchored, _ = _reanchored_race(px, py, xr, yr, signatures, keep, cfg, fx, fy, normals, low)
+            reanchored.start = dataclasses.replace(reanchored.start, name=f"{name}+reanchored({keep:g})")
+            found.append(reanchored)
+        return found
+
+    tried = [c for found in _side_by_side([lambda s=s: candidates(*s) for s in starts]) for c in found]
     upright = figures["chirality"] >= UPRIGHT_CHIRALITY
-    allowed = [entry for entry in scored if entry[2]["chirality"] >= UPRIGHT_CHIRALITY or not upright]
-    best = min(allowed, key=lambda entry: entry[2]["feature_cost"], default=None)
+    allowed = [c for c in tried if c.figures["chirality"] >= UPRIGHT_CHIRALITY or not upright]
+    leaders = sorted(allowed, key=lambda c: c.figures["feature_cost"])[:TURNED_HALF_LEADERS]
+
+    def complete(candidate: _Run):
+        maps = (torch.as_tensor(candidate.refined.map_xy), torch.as_tensor(candidate.refined.map_yx))
+        completed = _refine_from_plan(candidate.x, candidate.y, None, cfg, rest, {}, maps) if rest else candidate.refined
+        return candidate, completed, _map_figures(px, py, fx, fy, normals, completed.map_xy)
+
+    finished = [f for f in _side_by_side([lambda c=c: complete(c) for c in leaders])
+                if f[2]["chirality"] >= UPRIGHT_CHIRALITY or not upright]
+    best = min(finished, key=lambda f: f[2]["feature_cost"], default=None)
     taken = best is not None and best[2]["feature_cost"] < figures["feature_cost"]
-    summary = {"turned_half": {"taken": best[0] if taken else None, "winner_feature_cost": figures["feature_cost"],
-                               "candidates": [{"start": name, **found} for name, _, found in scored]}}
-    if taken:
-        logger.info("turned-half repair (%s): feature cost %.3f against %.3f", best[0], best[2]["feature_cost"],
-                    figures["feature_cost"])
-        return best[1], summary
-    return refined, summary
+    summary = {"turned_half": {
+        "taken": best[0].start.name if taken else None, "map_feature_cost": figures["feature_cost"],
+        "completed": [{"start": c.start.name, **found} for c, _, found in finished],
+        "candidates": [{"start": c.start.name, **c.figures} for c in tried]}}
+    if not taken:
+        return run, refined, summary
+    candidate, completed, found = best
+    logger.info("turned-half repair (%s): feature cost %.3f against %.3f", candidate.start.name, found["feature_cost"],
+                figures["feature_cost"])
+    candidate.timings = run.timings
+    return candidate, completed, summary
