@@ -103,7 +103,9 @@ class MatchingConfig:
     runoff_points: int = 2500  # the finalists' initial plan and OT level run on this many farthest points (refinement: all)
     runoff_k: int = 60  # the finalists race through the refinement up to this k; only the winner goes on to refinement.k_max
     half_fusion: bool = True  # try the winner with half of the body from a disagreeing runner-up (matching/fusion.py)
-    turned_half_repair: bool = True  # a map flagged by its feature-cost ratio: try each half of the source turned round (matching/fusion.py)
+    turned_half_repair: bool = True  # a map whose feature-cost ratio exceeds turned_half_ratio (human set): try each half of the source turned round (matching/fusion.py)
+    turned_half_ratio: float = 1.5  # the repair's trigger; right maps of people reach 1.60, turned parts 1.60-1.78 (the verdict's limit: quality.max_feature_cost_ratio)
+    turned_half_margin: float = 0.2  # below the verdict's ratio limit, a repaired map must agree this much better with the features (relative)
     fusion_agreement: float = 0.8  # runners-up whose map agrees with the winner's on more of the area are not tried
     fusion_margin: float = 0.1  # a fused map replaces the winner when its feature cost is lower by this (relative)
     fusion_runoff_margin: float = 0.06  # tried only when the run-off's winner leads by less (near-tied basins); 1 = always
@@ -126,7 +128,9 @@ class MatchingConfig:
         _positive(self, "sigma", "warm_prior_weight", "selection_points", "sinkhorn_iterations", "feature_sinkhorn_iterations", "max_points", "memory_budget_mb")
         _choice(self, "marginals", ("uniform", "area"))
         _choice(self, "rigid_alignment", ("search", "features", "none"))
-        _positive(self, "prune_margin", "finalists", "runoff_k", "runoff_points")
+        _positive(self, "prune_margin", "finalists", "runoff_k", "runoff_points", "turned_half_ratio")
+        if not 0.0 <= self.turned_half_margin < 1.0:
+            raise ConfigError(f"matching.turned_half_margin must lie in [0, 1), got {self.turned_half_margin}")
         if not 0.0 <= self.fusion_agreement <= 1.0 or not 0.0 <= self.fusion_margin < 1.0 or self.fusion_runoff_margin < 0.0:
             raise ConfigError(f"matching.fusion_agreement must lie in [0, 1], matching.fusion_margin in [0, 1) and "
                               f"matching.fusion_runoff_margin be >= 0, got {self.fusion_agreement}, {self.fusion_margin} "

@@ -241,6 +241,34 @@ def test_an_upper_body_matched_turned_round_is_turned_back(shared_data):
     assert error < 4.0 and result.quality.figures["turned_half"]["taken"] is not None, error
 
 
+@pytest.mark.data
+@pytest.mark.slow
+@pytest.mark.parametrize("dataset, pair, rotate, repaired", [
+    # Anisotropic meshing, rotated: the upper body matched turned round (15.5), ratio 1.61, under the verdict's limit;
+    # the turned-half repair finds a map 26 % cheaper by the features, and right.
+    ("scape_anisotropic_rotated", (70, 57), False, True),
+    # Rotated: the right map (2.6) has ratio 1.61 too, and a turned start ends 10 % cheaper and wrong (20 x100): below
+    # the verdict's limit the repair must ask for a clear margin.
+    ("scape", (69, 56), True, False),
+])
+def test_the_turned_half_repair_takes_clear_gains_only(shared_data, dataset, pair, rotate, repaired):
+    from ds_registration.evaluation import metrics
+    from ds_registration.evaluation.datasets import evaluation_dataset
+    from ds_registration.evaluation.synthetic import random_rotation
+
+    ds = evaluation_dataset(dataset, shared_data)
+    (va, fa), (vb, fb) = ds.source_shape(pair[0]), ds.shape(pair[1])
+    if rotate:  # as tools/global_matching_bench.py --rotate
+        va = np.asarray(va) @ random_rotation(1000 * pair[0] + pair[1]).T
+    result = registration_deep_shells((va, fa), (vb, fb))
+    vb = np.asarray(vb)
+    mapped = vb[np.asarray(result.source_to_target)[ds.gt(pair[0])]]
+    error = 100 * np.linalg.norm(mapped - vb[ds.gt(pair[1])], axis=1).mean() / np.sqrt(metrics.mesh_area(vb, fb))
+    turned = result.quality.figures["turned_half"]
+    assert error < 4.0 and result.quality.ok, (error, result.quality.reasons)
+    assert (turned["taken"] is not None) == repaired, turned["completed"]
+
+
 @pytest.mark.slow
 def test_a_bent_near_symmetric_blob_is_matched_right_or_flagged():
     """A bumpy near-ellipsoid bent and remeshed onto itself: the descriptors give the global stage almost nothing, and

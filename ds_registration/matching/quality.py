@@ -172,11 +172,11 @@ def assess_map(source_vertices: np.ndarray, source_faces: np.ndarray, source_wei
     return assess_figures(figures, config)
 
 
-def feature_cost_ratio_exceeded(figures: dict, config: Config) -> bool:
-    """Whether the map's feature-cost ratio is above ``quality.max_feature_cost_ratio`` with the human set."""
+def feature_cost_ratio_exceeded(figures: dict, limit: float) -> bool:
+    """Whether the map's feature-cost ratio is above ``limit`` with the human set (e.g. ``quality.max_feature_cost_ratio``)."""
     ratio = figures.get("feature_cost_ratio")
     # Measured with the human set only: the animal set's right maps reach 2.4 (the descriptors differ more across species).
-    return ratio is not None and figures.get("weights") == "human" and ratio > config.quality.max_feature_cost_ratio
+    return ratio is not None and figures.get("weights") == "human" and ratio > limit
 
 
 def assess_figures(figures: dict, config: Config) -> RegistrationQuality:
@@ -199,7 +199,7 @@ def assess_figures(figures: dict, config: Config) -> RegistrationQuality:
     if feature_cost is not None and feature_cost > qc.max_feature_cost:
         reasons.append(f"the descriptors barely tell the parts apart (the map's feature cost is {feature_cost:.2f} of chance, "
                        f"limit {qc.max_feature_cost}): the global pose is a guess among near-symmetric readings of the shape")
-    if feature_cost_ratio_exceeded(figures, config):
+    if feature_cost_ratio_exceeded(figures, qc.max_feature_cost_ratio):
         ratio = figures["feature_cost_ratio"]
         reasons.append(f"the map agrees with the descriptors {ratio:.2f}x worse than the global stage's best initial plan "
                        f"(limit {qc.max_feature_cost_ratio} with the human set): the refinement ended in a basin the "

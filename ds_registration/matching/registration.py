@@ -270,8 +270,9 @@ def _register(source: Any, target: Any, max_correspondence_distance: float | Non
         winner.timings["reanchor"] += landmark_seconds
     if len(runs) > 1:
         figures.update(_basin_figures(runs, winner, py.vertices, float(np.sqrt(py.mass.sum())), cfg))
-    def repair(run: _Run, refined) -> tuple[_Run, Any, dict]:
-        return _turned_half_repair(px, py, run, refined, cfg, fx, fy, normals, low, schedule[len(low):], reanchor_shapes)
+    def repair(run: _Run, refined, figures: dict) -> tuple[_Run, Any, dict]:
+        return _turned_half_repair(px, py, run, refined, figures, cfg, fx, fy, normals, low, schedule[len(low):],
+                                   reanchor_shapes)
 
     return _finish(px, py, winner, schedule[len(low):], cfg, rotation, max_correspondence_distance, choice, (fx, fy),
                    figures | weights_figures, repair if mc.turned_half_repair and len(runs) > 1 else None)
@@ -490,7 +491,8 @@ def _finish(px, py, run: _Run, rest: list[int], cfg: Config, rotation, max_dista
             extra_figures=None, repair=None) -> DeepShellsResult:
     """The run's remaining refinement levels, its verdict, the result in the caller's vertices. ``rotation`` is the
     caller's ``init`` (the run's start poses the source on top of it); ``repair(run, refined)`` gives another
-    ``(run, refined, figures)`` for a map the verdict flags by its feature-cost ratio."""
+    ``(run, refined, figures)`` for a map whose feature-cost ratio exceeds ``matching.turned_half_ratio``
+    (given the verdict's figures)."""
     timings = run.timings
     refined = run.refined
     if rest:
@@ -508,9 +510,9 @@ def _finish(px, py, run: _Run, rest: list[int], cfg: Config, rotation, max_dista
     t = time.perf_counter()
     quality = verdict(run, refined, {})
     timings["quality"] = time.perf_counter() - t
-    if repair is not None and feature_cost_ratio_exceeded(quality.figures, cfg):
+    if repair is not None and feature_cost_ratio_exceeded(quality.figures, cfg.matching.turned_half_ratio):
         t = time.perf_counter()
-        run, refined, repair_figures = repair(run, refined)
+        run, refined, repair_figures = repair(run, refined, quality.figures)
         quality = verdict(run, refined, repair_figures)
         timings["turned_half_repair"] = time.perf_counter() - t
     t = time.perf_counter()
@@ -524,18 +526,18 @@ def _finish(px, py, run: _Run, rest: list[int], cfg: Config, rotation, max_dista
     return result
 
 
-def _turned_half_repair(px, py, run: _Run, refined, cfg: Config, fx, fy, normals, low: list[int], rest: list[int],
-                        reanchor_shapes) -> tuple[_Run, Any, dict]:
+def _turned_half_repair(px, py, run: _Run, refined, figures: dict, cfg: Config, fx, fy, normals, low: list[int],
+                        rest: list[int], reanchor_shapes) -> tuple[_Run, Any, dict]:
     """The final map, or one from a start with a principal half of the source turned round when that agrees better
-    with the features; for a map whose feature-cost ratio the verdict flags (a part turned round that no run-off start
-    held the other way).
+    with the features; for a map whose feature-cost ratio exceeds ``matching.turned_half_ratio`` (1.5, below the
+    verdict's limit: a part turned round that no run-off start held the other way).
 
     Each of the six turned starts (:func:`.fusion.turned_half_maps`) is refined to the run-off's k and re-anchored on its
     own landmarks (the first fraction of ``matching.reanchor_keep``: turning a half puts the arms on the wrong side,
     measured on rotated SCAPE 63→70); the candidate of the twelve that agrees best with the features (upright if the
     map was) goes on to ``refinement.k_max`` and replaces the map when its feature cost is lower. Measured: rotated
-    SCAPE 63→70 17.7 → 2.3, graded 69→56 20.1 → 2.6 ×100 (docs/global_matching.md, "Session 15")."""
-    figures = _map_figures(px, py, fx, fy, normals, refined.map_xy)
+    SCAPE 63→70 17.7 → 2.3, graded 69→56 20.1 → 2.7, anisotropic 70→57 15.5 (ratio 1.61, unflagged) → 1.7 ×100; right
+    maps above the trigger come back to their own map (docs/global_matching.md, "Session 15")."""
     starts = turned_half_maps(run.x.vertices.double().numpy(), np.asarray(px.mass, dtype=np.float64),
                               run.y.vertices.double().numpy(), np.asarray(refined.map_xy), np.asarray(refined.map_yx))
     mc = cfg.matching
@@ -567,7 +569,10 @@ def _turned_half_repair(px, py, run: _Run, refined, cfg: Config, fx, fy, normals
     finished = [f for f in _side_by_side([lambda c=c: complete(c) for c in leaders])
                 if f[2]["chirality"] >= UPRIGHT_CHIRALITY or not upright]
     best = min(finished, key=lambda f: f[2]["feature_cost"], default=None)
-    taken = best is not None and best[2]["feature_cost"] < figures["feature_cost"]
+    # Below the verdict's limit the map may be right, and a wider search finds cheaper wrong maps too (rotated SCAPE 69→56:
+    # right at ratio 1.61, a turned start ends 10 % cheaper and wrong): there a clear margin is asked for.
+    margin = 0.0 if feature_cost_ratio_exceeded(figures, cfg.quality.max_feature_cost_ratio) else mc.turned_half_margin
+    taken = best is not None and best[2]["feature_cost"] < figures["feature_cost"] * (1.0 - margin)
     summary = {"turned_half": {
         "taken": best[0].start.name if taken else None, "map_feature_cost": figures["feature_cost"],
         "completed": [{"start": c.start.name, **found} for c, _, found in finished],
