@@ -25,22 +25,22 @@ only when the run-off was close (``matching.fusion_runoff_margin``, 6 %): each h
 well as the other (the three repaired pairs led by 0.4 %, 1.1 % and 3.6 %), and a clear winner is left alone.
 
 The principal axis is the body's length for people and animals; the cut is where the run-off's whole-body starts
-disagree about a twist between the two ends. A body turned at more than one joint is not repaired (SCAPE 63→70 stays
-wrong: no runner-up holds the other half).
+disagree about a twist between the two ends. Where no runner-up holds the other half (SCAPE 63→70), the fusion has
+nothing to take; the turned halves below start from the winner alone.
 
-**Turned halves** (:func:`turned_half_maps`, the registration's repair of a map the verdict flags by its feature-cost
-ratio): when no run holds the other half, the winner's own half is turned. Each half :math:`H` is placed on its images by
-the weighted Kabsch fit :math:`(R, t)` of :math:`x_i \mapsto y_{\pi(i)}`, turned by 180° about each principal axis
+**Turned halves** (:func:`turned_half_maps`, the registration's repair of a map whose feature-cost ratio is high):
+when no run holds the other half, the winner's own half is turned. Each half :math:`H` is placed on its images by the
+weighted Kabsch fit :math:`(R, t)` of :math:`x_i \mapsto y_{\pi(i)}`, turned by 180° about each principal axis
 :math:`a` of those images (:math:`T = 2aa^\top - I` about their centre :math:`c`), and sent to the nearest target points:
 
 .. math::
     \pi(i) = \arg\min_j \lVert c + T(R x_i + t - c) - y_j \rVert \quad (i \in H),
 
 the other half keeping the winner's pairs (the target side takes, for each :math:`j` with :math:`\pi'_W(j) \in H`, the
-nearest turned source point of :math:`H`). Six starts (two halves, three axes), each refined to the end; the features
-decide. Measured: graded, rotated SCAPE 69→56 (20.1 ×100, flagged) → 2.6 from its upper half turned about the middle
-axis, the only one of the six cheaper by the features; on 63→70 the turned lower half lands at 2.9–5 but costs more
-than the wrong map (docs/global_matching.md, "Session 15").
+nearest turned source point of :math:`H`). Six starts (two halves, three axes); the registration refines and
+re-anchors each, and the features decide (``registration._turned_half_repair``). Measured on the turned-upper-body pairs
+of SCAPE (63→70 in three meshings, graded 69→56, anisotropic 70→57): one of the starts, once re-anchored, ends right
+(1.7–2.9 ×100) and cheaper by the features than the map it repairs (docs/global_matching.md, "Session 15").
 """
 
 from __future__ import annotations

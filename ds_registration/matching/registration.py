@@ -490,9 +490,8 @@ def _refine_from_plan(x: SpectralShape, y: SpectralShape, plan, cfg: Config, sch
 def _finish(px, py, run: _Run, rest: list[int], cfg: Config, rotation, max_distance, choice=None, features=None,
             extra_figures=None, repair=None) -> DeepShellsResult:
     """The run's remaining refinement levels, its verdict, the result in the caller's vertices. ``rotation`` is the
-    caller's ``init`` (the run's start poses the source on top of it); ``repair(run, refined)`` gives another
-    ``(run, refined, figures)`` for a map whose feature-cost ratio exceeds ``matching.turned_half_ratio``
-    (given the verdict's figures)."""
+    caller's ``init`` (the run's start poses the source on top of it); ``repair(run, refined, figures)`` gives another
+    ``(run, refined, figures)`` for a map whose feature-cost ratio exceeds ``matching.turned_half_ratio``."""
     timings = run.timings
     refined = run.refined
     if rest:
@@ -534,8 +533,10 @@ def _turned_half_repair(px, py, run: _Run, refined, figures: dict, cfg: Config, 
 
     Each of the six turned starts (:func:`.fusion.turned_half_maps`) is refined to the run-off's k and re-anchored on its
     own landmarks (the first fraction of ``matching.reanchor_keep``: turning a half puts the arms on the wrong side,
-    measured on rotated SCAPE 63→70); the candidate of the twelve that agrees best with the features (upright if the
-    map was) goes on to ``refinement.k_max`` and replaces the map when its feature cost is lower. Measured: rotated
+    measured on rotated SCAPE 63→70); the :data:`TURNED_HALF_LEADERS` of the twelve that agree best with the features
+    (upright if the map was) go on to ``refinement.k_max`` (at the run-off's k the right one can rank third: graded
+    SCAPE 69→56), and the best replaces the map when its feature cost is lower — by ``matching.turned_half_margin``
+    when the verdict does not flag the map. Measured: rotated
     SCAPE 63→70 17.7 → 2.3, graded 69→56 20.1 → 2.7, anisotropic 70→57 15.5 (ratio 1.61, unflagged) → 1.7 ×100; right
     maps above the trigger come back to their own map (docs/global_matching.md, "Session 15")."""
     starts = turned_half_maps(run.x.vertices.double().numpy(), np.asarray(px.mass, dtype=np.float64),
