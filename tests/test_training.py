@@ -158,7 +158,7 @@ def test_test_time_adaptation_changes_a_copy_and_lowers_the_loss(shapes):
         assert torch.equal(value, before[key])  # the caller's model is untouched
 
     def loss(m):
-        losses = [float(pair_loss(m, shapes[0], shapes[2], cfg, np.random.default_rng(s), 300)) for s in range(4)]
+        losses = [float(pair_loss(m, shapes[0], shapes[2], cfg, np.random.default_rng(s), 300).detach()) for s in range(4)]
         return np.mean(losses)
 
     assert loss(adapted) < loss(model)
