@@ -221,6 +221,23 @@ def test_two_readings_of_the_pose_are_flagged():
     assert "sends 58 % of the surface elsewhere" in tie.reasons[0] and "12.0 % worse" in tie.reasons[0]
 
 
+def _registered_pair(data_root, dataset: str, pair: tuple[int, int], rotate: bool = False):
+    """The default call on a pair of an evaluation dataset: (mean Euclidean error x100 at the ground truth, result)."""
+    from ds_registration.evaluation import metrics
+    from ds_registration.evaluation.datasets import evaluation_dataset
+    from ds_registration.evaluation.synthetic import random_rotation
+
+    ds = evaluation_dataset(dataset, data_root)
+    (va, fa), (vb, fb) = ds.source_shape(pair[0]), ds.shape(pair[1])
+    if rotate:  # as tools/global_matching_bench.py --rotate
+        va = np.asarray(va) @ random_rotation(1000 * pair[0] + pair[1]).T
+    result = registration_deep_shells((va, fa), (vb, fb))
+    vb = np.asarray(vb)
+    mapped = vb[np.asarray(result.source_to_target)[ds.gt(pair[0])]]
+    error = 100 * np.linalg.norm(mapped - vb[ds.gt(pair[1])], axis=1).mean() / np.sqrt(metrics.mesh_area(vb, fb))
+    return error, result
+
+
 @pytest.mark.data
 @pytest.mark.slow
 def test_an_upper_body_matched_turned_round_is_turned_back(shared_data):
@@ -228,15 +245,7 @@ def test_an_upper_body_matched_turned_round_is_turned_back(shared_data):
     (20 ×100) by 4 % over the right map's basin, but it agrees with them 1.67x worse than the best initial plan; the
     verdict flags it, and the turned-half repair (its upper half turned round, re-anchored, refined) brings it back to
     2.7. Whatever else changes, the result must be right or flagged."""
-    from ds_registration.evaluation import metrics
-    from ds_registration.evaluation.datasets import evaluation_dataset
-
-    ds = evaluation_dataset("scape_graded_rotated", shared_data)  # sources come rotated
-    (va, fa), (vb, fb) = ds.source_shape(69), ds.shape(56)
-    result = registration_deep_shells((va, fa), (vb, fb))
-    vb = np.asarray(vb)
-    mapped = vb[np.asarray(result.source_to_target)[ds.gt(69)]]
-    error = 100 * np.linalg.norm(mapped - vb[ds.gt(56)], axis=1).mean() / np.sqrt(metrics.mesh_area(vb, fb))
+    error, result = _registered_pair(shared_data, "scape_graded_rotated", (69, 56))  # sources come rotated
     assert error < 10.0 or not result.quality.ok, (error, result.quality.figures.get("feature_cost_ratio"))
     assert error < 4.0 and result.quality.figures["turned_half"]["taken"] is not None, error
 
@@ -252,18 +261,7 @@ def test_an_upper_body_matched_turned_round_is_turned_back(shared_data):
     ("scape", (69, 56), True, False),
 ])
 def test_the_turned_half_repair_takes_clear_gains_only(shared_data, dataset, pair, rotate, repaired):
-    from ds_registration.evaluation import metrics
-    from ds_registration.evaluation.datasets import evaluation_dataset
-    from ds_registration.evaluation.synthetic import random_rotation
-
-    ds = evaluation_dataset(dataset, shared_data)
-    (va, fa), (vb, fb) = ds.source_shape(pair[0]), ds.shape(pair[1])
-    if rotate:  # as tools/global_matching_bench.py --rotate
-        va = np.asarray(va) @ random_rotation(1000 * pair[0] + pair[1]).T
-    result = registration_deep_shells((va, fa), (vb, fb))
-    vb = np.asarray(vb)
-    mapped = vb[np.asarray(result.source_to_target)[ds.gt(pair[0])]]
-    error = 100 * np.linalg.norm(mapped - vb[ds.gt(pair[1])], axis=1).mean() / np.sqrt(metrics.mesh_area(vb, fb))
+    error, result = _registered_pair(shared_data, dataset, pair, rotate)
     turned = result.quality.figures["turned_half"]
     assert error < 4.0 and result.quality.ok, (error, result.quality.reasons)
     assert (turned["taken"] is not None) == repaired, turned["completed"]
