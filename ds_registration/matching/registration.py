@@ -57,6 +57,11 @@ UPRIGHT_CHIRALITY = 0.5
 TURNED_HALF_LEADERS = 3
 
 
+def _admissible(chirality: float, reference_upright: bool) -> bool:
+    """A repair or rival may replace (or rival) a map that keeps orientation only if it keeps orientation too."""
+    return chirality >= UPRIGHT_CHIRALITY or not reference_upright
+
+
 def registration_deep_shells(
     source: Any,
     target: Any,
@@ -390,7 +395,7 @@ def _basin_figures(runs: list[_Run], winner: _Run, target_vertices: np.ndarray, 
                  for r in runs if r.start is not None}
     rivals = [r for r in runs if r.start is not None and r.start.name != winner.start.name
               and agreement[r.start.name] < cfg.matching.fusion_agreement
-              and (r.figures["chirality"] >= UPRIGHT_CHIRALITY or not upright)]
+              and _admissible(r.figures["chirality"], upright)]
     rival = min(rivals, key=lambda r: r.figures["feature_cost"], default=None)
     return {"runoff_agreement": {name: round(a, 4) for name, a in agreement.items()},
             "basin_margin": None if rival is None else float((rival.figures["feature_cost"] - cost) / max(cost, 1e-30)),
@@ -441,7 +446,7 @@ def _prefer_reanchored(winner: _Run, reanchored: list[tuple[_Run, dict]], cfg: C
     (docs/global_matching.md, "Session 9: re-anchoring")."""
     cost = winner.figures["feature_cost"]
     upright = winner.figures["chirality"] >= UPRIGHT_CHIRALITY
-    allowed = [(run, found) for run, found in reanchored if run.figures["chirality"] >= UPRIGHT_CHIRALITY or not upright]
+    allowed = [(run, found) for run, found in reanchored if _admissible(run.figures["chirality"], upright)]
     best, _ = min(allowed, key=lambda pair: pair[0].figures["feature_cost"]) if allowed else (None, None)
     taken = best is not None and best.figures["feature_cost"] < cost * (1.0 - cfg.matching.reanchor_margin)
     figures["reanchor"] = {"taken": best.start.name if taken else None, "winner_feature_cost": cost,
@@ -511,8 +516,11 @@ def _finish(px, py, run: _Run, rest: list[int], cfg: Config, rotation, max_dista
     timings["quality"] = time.perf_counter() - t
     if repair is not None and feature_cost_ratio_exceeded(quality.figures, cfg.matching.turned_half_ratio):
         t = time.perf_counter()
-        run, refined, repair_figures = repair(run, refined, quality.figures)
-        quality = verdict(run, refined, repair_figures)
+        repaired, refined, repair_figures = repair(run, refined, quality.figures)
+        # The map is judged again only when it changed; else the figures of the repair are added to the verdict.
+        quality = (verdict(repaired, refined, repair_figures) if repaired is not run
+                   else assess_figures(quality.figures | repair_figures, cfg))
+        run = repaired
         timings["turned_half_repair"] = time.perf_counter() - t
     t = time.perf_counter()
     result = assemble_result(px, py, refined, max_distance, timings, run.start.rotation @ rotation, run.start.translation)
@@ -559,7 +567,7 @@ def _turned_half_repair(px, py, run: _Run, refined, figures: dict, cfg: Config, 
 
     tried = [c for found in _side_by_side([lambda s=s: candidates(*s) for s in starts]) for c in found]
     upright = figures["chirality"] >= UPRIGHT_CHIRALITY
-    allowed = [c for c in tried if c.figures["chirality"] >= UPRIGHT_CHIRALITY or not upright]
+    allowed = [c for c in tried if _admissible(c.figures["chirality"], upright)]
     leaders = sorted(allowed, key=lambda c: c.figures["feature_cost"])[:TURNED_HALF_LEADERS]
 
     def complete(candidate: _Run):
@@ -568,7 +576,7 @@ def _turned_half_repair(px, py, run: _Run, refined, figures: dict, cfg: Config, 
         return candidate, completed, _map_figures(px, py, fx, fy, normals, completed.map_xy)
 
     finished = [f for f in _side_by_side([lambda c=c: complete(c) for c in leaders])
-                if f[2]["chirality"] >= UPRIGHT_CHIRALITY or not upright]
+                if _admissible(f[2]["chirality"], upright)]
     best = min(finished, key=lambda f: f[2]["feature_cost"], default=None)
     # Below the verdict's limit the map may be right, and a wider search finds cheaper wrong maps too (rotated SCAPE 69→56:
     # right at ratio 1.61, a turned start ends 10 % cheaper and wrong): there a clear margin is asked for.
