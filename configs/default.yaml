@@ -82,6 +82,7 @@ quality:                     # the verdict on every result (matching/quality.py)
   min_global_margin: 0.0     # below this relative feature-cost margin of the run-off's winner over the runner-up: ambiguous pose
   min_partial_margin: 0.05   # partial scans: the winning fit's score must beat another basin's by this fraction (else: ambiguous pose)
   min_explained_fraction: 0.84  # partial scans: fraction of the scan's points the deformed template must explain
+  max_partial_feature_cost: 0.20  # partial scans, human set: the deformed template's descriptors against the template's (of chance; right fits 0.05-0.18, wrong 0.21-0.30)
 
 remesh:
   target_vertices: 5000      # the unified resolution scans and templates meet at

@@ -161,10 +161,12 @@ class QualityConfig:
     max_feature_cost_ratio: float = 1.65  # with the shipped human set: above, the map agrees with the features far worse than the best initial plan (right maps <= 1.61)
     min_basin_margin: float = 0.0  # > 0: the best start of another basin must end this much worse by the features (relative; off: 12 % false alarms at 2500 vertices)
     min_rescue_margin: float = 0.05  # a map of the upright rescue (every start mirrored) must beat the mirrored runner-up by this
-    # Partial scans (scan/partial.py): the winning fit's score must beat another basin's by this fraction, and the
-    # deformed template must explain this fraction of the scan's points.
+    # Partial scans (scan/partial.py): the winning fit's score must beat another basin's by this fraction, the
+    # deformed template must explain this fraction of the scan's points, and (human set) its own descriptors must agree
+    # with the template's within this fraction of chance.
     min_partial_margin: float = 0.05
     min_explained_fraction: float = 0.84
+    max_partial_feature_cost: float = 0.20
 
     def validate(self):
         _positive(self, "max_stretched_edges", "max_cycle_error", "max_feature_cost", "max_feature_cost_ratio")

@@ -10,7 +10,7 @@ from ds_registration.evaluation.scan_simulation import simulate_scan
 from ds_registration.evaluation.synthetic import random_rotation
 from ds_registration.geometry.shape import Shape
 from ds_registration.scan.meshing import mesh_point_cloud
-from ds_registration.scan.partial import PARTIAL_RATIO, vector_area_ratio
+from ds_registration.scan.partial import FROM_SCRATCH, PARTIAL_RATIO, deformed_feature_cost, vector_area_ratio
 from ds_registration.scan.pipeline import register_scan_to_template
 
 
@@ -92,6 +92,36 @@ def test_a_body_cut_in_half_by_a_plane_takes_the_partial_path_and_is_right_on_it
     error = 100 * np.linalg.norm(result.scan_mesh.vertices[result.template_to_scan_vertex[used]] - posed[used], axis=1) / scale
     assert result.quality["ok"] and error.mean() < 4.0, (error.mean(), result.quality["warnings"])
     assert result.quality["stretched_edge_fraction"] < 0.03
+
+
+def test_a_fit_turned_round_is_told_by_the_deformed_templates_descriptors(ring_scan):
+    # One camera's view fitted from the body's true pose and from that pose turned by 180 degrees about the vertical
+    # (front onto back): the turned fit still lies on the points, but the template's chest now has the shape of a back.
+    from ds_registration.config import load_config
+    from ds_registration.matching.basis_icp import prepare_frame, warm_fit
+    from ds_registration.matching.inputs import prepared_input
+    from ds_registration.matching.registration import feature_model
+    from ds_registration.matching.template_basis import WarmState, template_basis
+
+    v, f, posed, ring = ring_scan
+    cfg = load_config(None)
+    prepared = prepared_input((v, f), cfg)
+    basis = template_basis(prepared)
+    keep = _views(ring, (0,), 20_000)
+    frame = prepare_frame(basis, ring.points[keep], None, FROM_SCRATCH, camera_locations=ring.camera_locations[[0]])
+    model, _ = feature_model("shipped", cfg, None, None)
+    scale = np.sqrt(Shape(posed, f).area)
+    costs, errors = [], []
+    for turn in (0.0, np.pi):
+        c, s = np.cos(turn), np.sin(turn)
+        rotation = random_rotation(21) @ np.array([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]])  # the fixture's pose, turned
+        start = WarmState(rotation, posed.mean(0) - rotation @ v.mean(0), np.zeros((8, 3)))
+        fit = warm_fit(basis, frame, start, FROM_SCRATCH)
+        costs.append(deformed_feature_cost(prepared, fit.vertices, model, cfg))
+        errors.append(100 * np.median(np.linalg.norm(fit.vertices - posed, axis=1)) / scale)
+    assert errors[0] < 5.0 < 20.0 < errors[1], errors
+    # The turned fit explains 95 % of the points and is not torn: only its descriptors tell (measured 0.08 against 0.21).
+    assert costs[0] < cfg.quality.max_partial_feature_cost < costs[1] and costs[1] > 2 * costs[0], costs
 
 
 def test_register_command_writes_the_observed_vertices_of_a_partial_scan(ring_scan, tmp_path):

@@ -287,10 +287,10 @@ def test_a_bent_near_symmetric_blob_is_matched_right_or_flagged():
 
 def test_a_shipped_set_named_by_hand_is_judged_as_that_set():
     # The ratio limit is measured on the human set: naming it ("shipped", its file) must not switch the check off.
-    from ds_registration.matching.registration import _feature_model
+    from ds_registration.matching.registration import feature_model
     from ds_registration.matching.weights import shipped_weights
 
     cfg = load_config(None)
-    assert _feature_model("shipped", cfg, None, None)[1] == {"weights": "human"}
-    assert _feature_model(str(shipped_weights("animals")), cfg, None, None)[1] == {"weights": "animals"}
-    assert _feature_model(None, cfg, None, None)[1] == {}
+    assert feature_model("shipped", cfg, None, None)[1] == {"weights": "human"}
+    assert feature_model(str(shipped_weights("animals")), cfg, None, None)[1] == {"weights": "animals"}
+    assert feature_model(None, cfg, None, None)[1] == {}

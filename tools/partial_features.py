@@ -22,7 +22,7 @@ from ds_registration.config import load_config
 from ds_registration.evaluation.datasets import evaluation_dataset, posed_scan_pairs
 from ds_registration.evaluation.scan_simulation import simulate_scan
 from ds_registration.matching.inputs import prepared_input, shape_features
-from ds_registration.matching.registration import _feature_model
+from ds_registration.matching.registration import feature_model
 from ds_registration.matching.result import follow_nearest_kept
 from ds_registration.scan.meshing import mesh_point_cloud
 
@@ -35,7 +35,7 @@ def main() -> None:
     args = p.parse_args()
     logging.basicConfig(level=logging.ERROR)
     cfg = load_config(None)
-    model = _feature_model("auto", cfg)
+    model, _ = feature_model("shipped", cfg, None, None)  # the human set: the scans are people
     ds = evaluation_dataset("faust_r")
     for n, subject, template, posed, fs, (vt, ft), rotation in posed_scan_pairs(0, args.scans):
         ring = simulate_scan(posed, fs, n_cameras=8, seed=n, up=tuple(rotation[:, 1]), target_points=None)

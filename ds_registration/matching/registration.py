@@ -48,7 +48,7 @@ from ds_registration.matching.weights import DEFAULT_WEIGHTS, SHIPPED, is_auto, 
 
 logger = logging.getLogger(__name__)
 
-__all__ = ["DeepShellsResult", "registration_deep_shells"]
+__all__ = ["DeepShellsResult", "registration_deep_shells", "feature_model"]
 
 # The run-off's finalists are compared at k = runoff_k, where right maps keep orientation on 0.77-0.93 of the
 # surface (rotated SCAPE) and mirrored ones reverse it; the verdict's stricter limit applies to the final map.
@@ -132,8 +132,9 @@ def _register_regularised(source, target, max_correspondence_distance, cfg: Conf
     return result
 
 
-def _feature_model(weights: Any, cfg: Config, px: PreparedShape, py: PreparedShape) -> tuple[SpectralConvFeatures | None, dict]:
-    """The feature model and, for ``"auto"``, the figures of the choice (:mod:`.domains`: by the shapes' spectra)."""
+def feature_model(weights: Any, cfg: Config, px: PreparedShape, py: PreparedShape) -> tuple[SpectralConvFeatures | None, dict]:
+    """The feature model ``weights`` names (``None`` for the untrained features) and the figures of the choice: the
+    shipped set's name as ``weights``, and for ``"auto"`` the domains (:mod:`.domains`: by the shapes' spectra)."""
     if weights is None or isinstance(weights, SpectralConvFeatures):
         return weights, {}
     figures = {}
@@ -189,7 +190,7 @@ def _register(source: Any, target: Any, max_correspondence_distance: float | Non
     px, py = prepared_input(source, cfg), prepared_input(target, cfg)
     timings["preprocess"] = time.perf_counter() - t
 
-    model, weights_figures = _feature_model(weights, cfg, px, py)
+    model, weights_figures = feature_model(weights, cfg, px, py)
     if cfg.adaptation.steps > 0:
         t = time.perf_counter()
         model = adapt_features(model, px, py, cfg)

@@ -39,6 +39,24 @@ says "ambiguous pose" — two readings of the scan that its geometry cannot tell
 **Outputs.** ``observed``: template vertices within ``explained_distance`` of a scan point whose normal
 agrees (cosine > 0.5) — those that have a partner on the scan; correspondences for them; the complete deformed template.
 
+**Do the descriptors agree?** (:func:`deformed_feature_cost`) The deformed template is a complete surface, so the
+learned descriptors — meaningless on the partial scan itself — can be computed on it, in its own basis. Where the fit
+put the template's parts on the scan's like parts (a hand on the hand), the deformed template is the template in
+another pose and its descriptors are the template's, vertex by vertex; where it put them on the wrong parts (front
+on back, an arm on the other arm), the surface around those vertices is another part's and the descriptors disagree:
+
+.. math::
+    c = \frac{\sum_i a_i \lVert F_X(i) - F_{X'}(i)\rVert^2}{\mathbb{E}_{i,j}\lVert F_X(i) - F_{X'}(j)\rVert^2}
+
+(:func:`~ds_registration.matching.quality.map_feature_cost` of the identity between the template :math:`X` and
+the deformed template :math:`X'`; 1 is chance). Measured with the human set on the 1- and 2-view scans of eight
+FAUST_r subjects (``tools/partial_bench.py``): right fits 0.10–0.18, wrong ones 0.23–0.30 (one at 0.14, flagged by its
+explained fraction); the CC0 body's views 0.05–0.13, its view fitted from the pose turned round 0.21 while explaining
+95 % of the points. Above ``quality.max_partial_feature_cost`` (0.20) the verdict flags the fit — with the human set,
+on surfaces seen from one side (vector-area ratio ≥ 0.35, :data:`DESCRIPTOR_CHECK_MIN_RATIO`):
+halves cut through the body's left-right axis (0.21–0.32) score up to 0.30 when right, the unseen half's limbs following
+no data.
+
 **Detecting a partial scan** (:func:`vector_area_ratio`): the area-weighted normals of a closed surface
 cancel, those of a surface seen from one side do not. On the scan meshes (Poisson, density-trimmed,
 remeshed) of FAUST_r subjects in random poses the ratio measured 0.02–0.061 at 4 and 8 views and 0.56–0.87 at
@@ -64,18 +82,28 @@ import scipy.spatial
 from scipy.spatial.transform import Rotation
 from threadpoolctl import threadpool_limits
 
+from ds_registration.config import Config
 from ds_registration.display import CompactRepr
+from ds_registration.geometry.preprocess import PreparedShape, preprocess
 from ds_registration.geometry.rigid import rotation_angle_deg
+from ds_registration.matching.inputs import shape_features
+from ds_registration.matching.quality import map_feature_cost
+from ds_registration.matching.result import follow_nearest_kept
 from ds_registration.scan.prealign import point_to_plane_icp
 from ds_registration.matching.template_basis import TemplateBasis, WarmState
 from ds_registration.matching.basis_icp import WarmFitParams, prepare_frame, warm_fit
 
 logger = logging.getLogger(__name__)
 
-__all__ = ["PartialFit", "PartialStart", "vector_area_ratio", "partial_starts", "fit_partial", "PARTIAL_RATIO"]
+__all__ = ["PartialFit", "PartialStart", "vector_area_ratio", "partial_starts", "fit_partial", "deformed_feature_cost",
+           "PARTIAL_RATIO", "DESCRIPTOR_CHECK_MIN_RATIO"]
 
 #: ``vector_area_ratio`` of the scan mesh above this: the scan sees the object from one side.
 PARTIAL_RATIO = 0.15
+
+#: Partial scans with a ``vector_area_ratio`` of at least this (seen from one side: camera views measured 0.38–0.87) are
+#: judged by the deformed template's descriptors (:func:`deformed_feature_cost`, ``quality.max_partial_feature_cost``).
+DESCRIPTOR_CHECK_MIN_RATIO = 0.35
 
 # Two finalists' fits are one basin when their deformed templates lie this close (median vertex distance / sqrt(area)).
 SAME_BASIN = 0.05
@@ -218,3 +246,23 @@ def fit_partial(basis: TemplateBasis, points: np.ndarray, normals: np.ndarray | 
                 100 * chosen.figures["explained_fraction"], 100 * margin, 100 * observed.mean())
     return PartialFit(chosen.vertices, observed, chosen.template_to_point, chosen.residuals, chosen.state, start,
                       candidates, figures, timings)
+
+
+def deformed_feature_cost(template: PreparedShape, deformed: np.ndarray, model, config: Config) -> float:
+    """The descriptors' disagreement between ``template`` and its deformation ``deformed`` (one position per input vertex
+    of the template), vertex by vertex, over chance (see the module docstring); ``nan`` when the deformed surface cannot
+    be prepared (a degenerate fit). The deformed template is prepared without the cache and with only the eigenpairs
+    the features use."""
+    k = config.features.num_eigenpairs
+    try:
+        moved = preprocess((np.asarray(deformed, dtype=np.float64), template.input_faces),
+                           dataclasses.replace(config.preprocess, num_eigenpairs=k), cache=False)
+    except ValueError as error:  # ShapeError included
+        logger.warning("the deformed template could not be prepared for its descriptors: %s", error)
+        return float("nan")
+    # Both cleanings see the same faces, but compare input vertex with input vertex whatever either kept.
+    of_template = follow_nearest_kept(template.input_vertices, template.report.vertex_map)
+    of_moved = follow_nearest_kept(moved.input_vertices, moved.report.vertex_map)
+    weights = template.mass[of_template] / np.bincount(of_template, minlength=len(template.mass))[of_template]
+    return map_feature_cost(shape_features(template, config, model)[of_template], shape_features(moved, config, model)[of_moved],
+                            np.arange(len(of_template)), weights)

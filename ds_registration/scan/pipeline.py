@@ -26,9 +26,9 @@ from ds_registration.geometry.rigid import weighted_kabsch
 from ds_registration.matching.inputs import prepared_input
 from ds_registration.matching.quality import RegistrationQuality, cycle_error, stretched_edge_fraction
 from ds_registration.matching.template_basis import template_basis
-from ds_registration.matching.registration import DeepShellsResult, registration_deep_shells
+from ds_registration.matching.registration import DeepShellsResult, feature_model, registration_deep_shells
 from ds_registration.scan.meshing import ScanError, ScanMesh, mesh_point_cloud
-from ds_registration.scan.partial import PARTIAL_RATIO, fit_partial, vector_area_ratio
+from ds_registration.scan.partial import DESCRIPTOR_CHECK_MIN_RATIO, PARTIAL_RATIO, deformed_feature_cost, fit_partial, vector_area_ratio
 from ds_registration.scan.prealign import rigid_prealign
 from ds_registration.geometry.shape import Shape, as_shape, mesh_arrays, vertex_normals
 
@@ -233,7 +233,7 @@ def register_scan_mesh(
             cfg.scan.partial == "always" or (cfg.scan.partial == "auto" and ratio > PARTIAL_RATIO)):
         say(f"partial scan (vector area / area {ratio:.2f}): the template is fitted in its own basis")
         result = register_partial_scan_mesh(scan_mesh, scan_points, template, normals=normals, camera_locations=camera_locations,
-                                            config=cfg, progress=say)
+                                            config=cfg, weights=weights, progress=say)
         result.quality["view_vector_area_ratio"] = ratio
         result.quality["partial_reason"] = "one-sided scan" if cfg.scan.partial == "auto" else "scan.partial: always"
         return result
@@ -261,7 +261,7 @@ def register_scan_mesh(
             # too little of the template for the complete path, while its area is a good part of the template's, says it.
             say(f"the scan covers {overlap:.0%} of the rigidly aligned template: partial, the template is fitted in its own basis")
             result = register_partial_scan_mesh(scan_mesh, scan_points, template, normals=normals,
-                                                camera_locations=camera_locations, config=cfg, progress=say)
+                                                camera_locations=camera_locations, config=cfg, weights=weights, progress=say)
             result.quality["view_vector_area_ratio"] = ratio
             result.quality["template_overlap"] = overlap
             result.quality["scan_over_template_area"] = area_ratio
@@ -332,12 +332,16 @@ def register_partial_scan_mesh(
     normals: np.ndarray | None = None,
     camera_locations: np.ndarray | None = None,
     config: Any = None,
+    weights: Any = DEFAULT_WEIGHTS,
     progress: Callable[[str], None] | None = None,
 ) -> ScanRegistrationResult:
     """The partial path (:func:`ds_registration.scan.partial.fit_partial`): the complete template deformed in
     its own spectral basis onto the scan's points, from no pose. The result has the complete path's fields;
     its ``registration`` holds nearest-vertex maps between the deformed template and ``scan_mesh`` and the
-    partial verdict, and ``observed`` the template vertices seen on the scan."""
+    partial verdict, and ``observed`` the template vertices seen on the scan. ``weights`` (as for
+    :func:`~ds_registration.matching.registration.registration_deep_shells`) give the descriptors the verdict compares
+    on the deformed template (:func:`~ds_registration.scan.partial.deformed_feature_cost`; not computed with
+    ``None``)."""
     cfg = load_config(config)
     say = progress or (lambda message: logger.info("%s", message))
     t = time.perf_counter()
@@ -363,13 +367,24 @@ def register_partial_scan_mesh(
 
     t = time.perf_counter()
     deformed = fit.vertices
+    figures = dict(fit.figures)
+    model, weights_figures = feature_model(weights, cfg, prepared, prepared)
+    figures.update(weights_figures)
+    # The descriptor check's limit was measured with the human set on surfaces seen from one side (right fits of people
+    # 0.05-0.18); on two-sided parts such as halves cut through the body's left-right axis (vector-area ratio 0.21-0.32)
+    # right fits score up to 0.30, the unseen half's limbs following no data, so those are not judged by it.
+    if figures.get("weights") == "human" and vector_area_ratio(scan_mesh.vertices, scan_mesh.faces) >= DESCRIPTOR_CHECK_MIN_RATIO:
+        figures["deformed_feature_cost"] = deformed_feature_cost(prepared, deformed, model, cfg)
+    timings["deformed_features"] = time.perf_counter() - t
+
+    t = time.perf_counter()
     _, to_scan_vertex = scan_tree.query(deformed)
     _, to_template = scipy.spatial.cKDTree(deformed).query(scan_mesh.vertices)
     gap = np.linalg.norm(deformed - scan_mesh.vertices[to_scan_vertex], axis=1)
     scale = np.sqrt(Shape(scan_mesh.vertices, scan_mesh.faces).area)
     limit = 0.02 * scale
     inlier = (gap <= limit) & fit.observed  # fitness: of the vertices with a partner on the scan
-    qc, figures = cfg.quality, fit.figures
+    qc = cfg.quality
     reasons = []
     if figures["explained_fraction"] < qc.min_explained_fraction:
         reasons.append(f"the deformed template explains only {100 * figures['explained_fraction']:.0f} % of the scan's points "
@@ -378,6 +393,10 @@ def register_partial_scan_mesh(
         reasons.append(f"ambiguous pose on a partial scan: a fit from another pose explains the scan almost as well (score "
                        f"{100 * figures['partial_margin']:.1f} % lower, need {100 * qc.min_partial_margin:.0f} %): this view "
                        "cannot tell the two apart")
+    if figures.get("deformed_feature_cost", 0.0) > qc.max_partial_feature_cost:
+        reasons.append(f"the deformed template's descriptors disagree with the template's ({figures['deformed_feature_cost']:.2f} of "
+                       f"chance, limit {qc.max_partial_feature_cost:.2f}): parts of the template were fitted onto other parts of "
+                       "the scan")
     if figures["stretched_edge_fraction"] > qc.max_stretched_edges:
         reasons.append(f"the deformed template is torn: {100 * figures['stretched_edge_fraction']:.1f} % of its edges stretched "
                        f"or shrunk more than 2x (limit {100 * qc.max_stretched_edges:.1f} %)")
