@@ -340,8 +340,8 @@ def register_partial_scan_mesh(
     its ``registration`` holds nearest-vertex maps between the deformed template and ``scan_mesh`` and the
     partial verdict, and ``observed`` the template vertices seen on the scan. ``weights`` (as for
     :func:`~ds_registration.matching.registration.registration_deep_shells`) give the descriptors the verdict compares
-    on the deformed template (:func:`~ds_registration.scan.partial.deformed_feature_cost`; not computed with
-    ``None``)."""
+    on the deformed template (:func:`~ds_registration.scan.partial.deformed_feature_cost`: with the human set, on
+    scans seen from one side)."""
     cfg = load_config(config)
     say = progress or (lambda message: logger.info("%s", message))
     t = time.perf_counter()
