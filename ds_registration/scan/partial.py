@@ -263,6 +263,5 @@ def deformed_feature_cost(template: PreparedShape, deformed: np.ndarray, model, 
     # Both cleanings see the same faces, but compare input vertex with input vertex whatever either kept.
     of_template = follow_nearest_kept(template.input_vertices, template.report.vertex_map)
     of_moved = follow_nearest_kept(moved.input_vertices, moved.report.vertex_map)
-    weights = template.mass[of_template] / np.bincount(of_template, minlength=len(template.mass))[of_template]
     return map_feature_cost(shape_features(template, config, model)[of_template], shape_features(moved, config, model)[of_moved],
-                            np.arange(len(of_template)), weights)
+                            np.arange(len(of_template)), template.mass[of_template])
