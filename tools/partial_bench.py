@@ -88,8 +88,9 @@ def main() -> None:
                              resolution=(480, 360))
         scale = np.sqrt(dsr.Shape(posed, fs).area)
         gs, gt = ds.gt(subject), ds.gt(template)
-        rng = np.random.default_rng(n)
         for views in args.views:
+            # A generator per view count, so that a scan's sample does not depend on which other views the command runs.
+            rng = np.random.default_rng(n)
             hit = np.flatnonzero(np.isin(ring.camera_index, RING[views]))
             keep = rng.choice(hit, size=min(args.points, hit.size), replace=False)
             clean = ring.surface_points(posed, fs)[keep]
