@@ -211,8 +211,13 @@ class ScanConfig:
     prealign: str = "ransac"  # template-to-scan rigid step: "ransac" (FPFH), "fgr", or "none" (poses known)
     min_overlap: float = 0.5  # fraction of the aligned template that must lie near the scan
     partial: str = "auto"  # "auto": a scan seen from one side (scan mesh vector area / area > 0.15) takes the partial path; "always", "never"
+    # Vertices of the mesh a point-cloud scan is Poisson-meshed and remeshed to for registration (register, batch, the
+    # meshing node); a mesh given as the scan, the tracker's frames and training shapes use remesh.target_vertices.
+    mesh_vertices: int = 8000
 
     def validate(self):
+        if self.mesh_vertices < 100:
+            raise ConfigError(f"scan.mesh_vertices must be at least 100, got {self.mesh_vertices}")
         if not 5 <= self.poisson_depth <= 12:
             raise ConfigError(f"scan.poisson_depth must be in 5..12, got {self.poisson_depth}")
         if not 0 <= self.density_quantile < 1:

@@ -74,8 +74,8 @@ def frame_error(ground_truth: np.ndarray | None, deformed: np.ndarray, matched: 
 
 @register("meshing")
 class Meshing(Node):
-    """Point cloud → Poisson mesh, cleaned and remeshed to the unified resolution
-    (:func:`ds_registration.scan.meshing.mesh_point_cloud`; ``scan`` and ``remesh`` sections of the method)."""
+    """Point cloud → Poisson mesh, cleaned and remeshed to ``target_vertices`` (default ``scan.mesh_vertices``, as
+    ``register`` meshes a scan; :func:`ds_registration.scan.meshing.mesh_point_cloud`, the ``scan`` section of the method)."""
 
     PARAMS = {"target_vertices": 0, "poisson_depth": 0}
 
@@ -83,12 +83,12 @@ class Meshing(Node):
         from ds_registration.scan.meshing import mesh_point_cloud
 
         _expect(self, message, PointCloudMsg)
-        sc, rm = self.method.scan, self.method.remesh
+        sc = self.method.scan
         t = time.perf_counter()
         mesh = mesh_point_cloud(
             message.points, message.normals, depth=self.params["poisson_depth"] or sc.poisson_depth,
             density_quantile=sc.density_quantile, camera_locations=message.camera_locations,
-            target_vertices=self.params["target_vertices"] or rm.target_vertices, seed=self.method.seed,
+            target_vertices=self.params["target_vertices"] or sc.mesh_vertices, seed=self.method.seed,
         )
         return MeshMsg(message.header, mesh.vertices, mesh.faces, message.points, message.ground_truth,
                        {"seconds": {"meshing": time.perf_counter() - t}})

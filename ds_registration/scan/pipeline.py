@@ -128,8 +128,8 @@ def check_units(scan_points: Any, template_vertices: Any, max_ratio: float = UNI
 def mesh_scan(scan: Any, *, normals: np.ndarray | None = None, camera_locations: np.ndarray | None = None,
               config: Any = None) -> tuple[ScanMesh, np.ndarray]:
     """The first stage of :func:`register_scan_to_template`, which needs no template: a point cloud goes
-    through Poisson meshing (:func:`~ds_registration.scan.meshing.mesh_point_cloud`), a mesh is cleaned and
-    remeshed to ``config.remesh.target_vertices``. Returns ``(scan mesh, the scan's points)`` — the points
+    through Poisson meshing (:func:`~ds_registration.scan.meshing.mesh_point_cloud`) to ``config.scan.mesh_vertices``,
+    a mesh is cleaned and remeshed to ``config.remesh.target_vertices``. Returns ``(scan mesh, the scan's points)`` — the points
     the residuals are measured against (a mesh scan: its vertices as given)."""
     cfg = load_config(config)
     sc, rm = cfg.scan, cfg.remesh
@@ -147,7 +147,7 @@ def mesh_scan(scan: Any, *, normals: np.ndarray | None = None, camera_locations:
     points = np.asarray(scan.points if hasattr(scan, "points") else scan, dtype=np.float64)
     mesh = mesh_point_cloud(
         scan, normals, depth=sc.poisson_depth, density_quantile=sc.density_quantile,
-        camera_locations=camera_locations, target_vertices=rm.target_vertices, seed=cfg.seed,
+        camera_locations=camera_locations, target_vertices=sc.mesh_vertices, seed=cfg.seed,
     )
     return mesh, points
 
