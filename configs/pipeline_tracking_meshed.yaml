@@ -10,10 +10,9 @@ nodes:
     output: clouds
     params: {path: recordings/walk/frames, ground_truth: recordings/walk/ground_truth}
   - name: mesh
-    type: meshing                 # Poisson + cleanup + remesh; tracking frames at the unified resolution (remesh.target_vertices)
+    type: meshing                 # Poisson + cleanup + remesh to scan.mesh_vertices
     input: clouds
     output: meshes
-    params: {target_vertices: 5000}
   - name: track
     type: tracking                # frame 0 from scratch, then warm starts; re-initialises on bad quality
     input: meshes

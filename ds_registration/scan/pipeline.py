@@ -234,7 +234,6 @@ def register_scan_mesh(
         say(f"partial scan (vector area / area {ratio:.2f}): the template is fitted in its own basis")
         result = register_partial_scan_mesh(scan_mesh, scan_points, template, normals=normals, camera_locations=camera_locations,
                                             config=cfg, weights=weights, progress=say)
-        result.quality["view_vector_area_ratio"] = ratio
         result.quality["partial_reason"] = "one-sided scan" if cfg.scan.partial == "auto" else "scan.partial: always"
         return result
     timings: dict[str, float] = {}
@@ -262,7 +261,6 @@ def register_scan_mesh(
             say(f"the scan covers {overlap:.0%} of the rigidly aligned template: partial, the template is fitted in its own basis")
             result = register_partial_scan_mesh(scan_mesh, scan_points, template, normals=normals,
                                                 camera_locations=camera_locations, config=cfg, weights=weights, progress=say)
-            result.quality["view_vector_area_ratio"] = ratio
             result.quality["template_overlap"] = overlap
             result.quality["scan_over_template_area"] = area_ratio
             result.quality["partial_reason"] = f"low coverage of the template ({overlap:.0%})"
@@ -373,7 +371,8 @@ def register_partial_scan_mesh(
     # The descriptor check's limit was measured with the human set on surfaces seen from one side (right fits of people
     # 0.05-0.18); on two-sided parts such as halves cut through the body's left-right axis (vector-area ratio 0.21-0.32)
     # right fits score up to 0.30, the unseen half's limbs following no data, so those are not judged by it.
-    if figures.get("weights") == "human" and vector_area_ratio(scan_mesh.vertices, scan_mesh.faces) >= DESCRIPTOR_CHECK_MIN_RATIO:
+    ratio = vector_area_ratio(scan_mesh.vertices, scan_mesh.faces)
+    if figures.get("weights") == "human" and ratio >= DESCRIPTOR_CHECK_MIN_RATIO:
         figures["deformed_feature_cost"] = deformed_feature_cost(prepared, deformed, model, cfg)
     timings["deformed_features"] = time.perf_counter() - t
 
@@ -420,6 +419,7 @@ def register_partial_scan_mesh(
         "cycle_error_mean_over_sqrt_area": _observed_cycle_error(basis.vertices, to_scan_vertex, to_template, fit.observed, basis.sqrt_area),
         "stretched_edge_fraction": figures["stretched_edge_fraction"],
         **{k: v for k, v in figures.items() if k not in ("stretched_edge_fraction", "observed_fraction")},
+        "view_vector_area_ratio": ratio,
         "warnings": list(reasons),
         "verdict_ok": verdict.ok,
         "ok": verdict.ok,
