@@ -238,3 +238,27 @@ def test_evaluate_runs_its_pairs_on_the_dask_executor(tmp_path, capsys):
     for key, record in serial["pairs"].items():
         assert dask["pairs"][key]["mean_error_x100"] == record["mean_error_x100"]
     assert "--workers 2" in dask["command"] and not dask["failed"]
+
+
+async def _lose_worker(dask_scheduler, address):
+    await dask_scheduler.remove_worker(address, stimulus_id="test-lost", expected=False, close=True)
+
+
+def test_the_shared_template_survives_the_loss_of_every_worker_holding_it():
+    """The template every registration needs is recomputed when the only worker holding it is lost
+    (scattered data would be forgotten, and every scan waiting for it cancelled)."""
+    from distributed import Client, LocalCluster, wait
+
+    from ds_registration.batch.engine import _recoverable
+
+    template = np.arange(12.0).reshape(4, 3)
+    with LocalCluster(n_workers=2, threads_per_worker=1, processes=False, dashboard_address=None) as cluster, \
+            Client(cluster) as client:
+        shared = _recoverable(client, template, key="template-test")
+        wait(shared)
+        (holder,) = client.who_has(shared)[shared.key]
+        assert client.submit(lambda t: float(t.sum()), shared, workers=[holder], pure=False).result() == 66.0
+        client.run_on_scheduler(_lose_worker, address=holder)  # abrupt: its data goes with it, nothing handed over
+        (survivor,) = [w for w in client.scheduler_info()["workers"] if w != holder]
+        again = client.submit(lambda t: float(t.sum()), shared, workers=[survivor], pure=False)
+        assert again.result(timeout=60) == 66.0

@@ -115,6 +115,25 @@ def map_unordered(fn: Callable, tasks: Iterable[tuple], settings: ExecutorSettin
             yield futures[future], future.result()
 
 
+def _held(value: Any) -> Any:
+    return value
+
+
+def _recoverable(client, value: Any, key: str):
+    """``value`` as a future the scheduler can recompute: a task holding the value in its own spec.
+
+    Scattered data has no recipe: when every worker holding it is lost, Dask forgets it and cancels every
+    task that needs it. A broadcast does not prevent that, because the active memory manager (on by default)
+    drops replicas no queued task on that worker needs yet; a killed worker then took the template's only
+    copy and the scans waiting for it failed "already forgotten". The scheduler keeps this task's spec (the
+    pickled template, tens of MB, once) and recomputes it on a surviving worker."""
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", message="Sending large graph", category=UserWarning)  # the point here
+        return client.submit(_held, value, key=key, pure=False, priority=20)
+
+
 def _clean_staging(out: Path) -> None:
     """Staging folders left by a killed run or a lost worker: never a finished scan, safe to remove."""
     shutil.rmtree(out / STAGING, ignore_errors=True)
@@ -206,7 +225,7 @@ def run_batch(
             out.mkdir(parents=True, exist_ok=True)
             _clean_staging(out)  # before any registration can stage its folder there
             save()
-            shared = client.scatter(prepared, broadcast=True, hash=False)  # once per worker, not once per task
+            shared = _recoverable(client, prepared, key=f"template-{tag}")
             futures = {client.submit(register_job, meshed[job.stem], shared, str(out), threads,
                                      key=f"register-{job.stem}-{tag}", pure=False, priority=10): job for job in todo}
             bar = tqdm(total=len(jobs), initial=len(jobs) - len(todo), desc="scans", unit="scan", disable=not progress)
