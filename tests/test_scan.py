@@ -183,3 +183,22 @@ def test_point_to_plane_icp_recovers_a_small_motion(clouds):
     assert rotation_error_deg(found[:3, :3], pose[:3, :3]) < 0.2
     assert np.linalg.norm(found[:3, 3] - pose[:3, 3]) < 1e-3
     assert fitness > 0.99 and rmse < 1e-3
+
+
+@pytest.mark.slow
+def test_the_demo_scan_mesh_reads_back_from_ply_as_written(tmp_path):
+    """The scan mesh `register` and the demo write (float32 coordinates in PLY) is, read back, the mesh that
+    was registered: no vertices so close that the file merges them into non-manifold edges (seen at 8000
+    vertices before close vertices were merged in the remesher)."""
+    from ds_registration.config import load_config
+    from ds_registration.demo import generate_demo_scan
+    from ds_registration.geometry.io import read_mesh, write_mesh
+    from ds_registration.geometry.shape import as_shape
+    from ds_registration.scan.pipeline import mesh_scan
+
+    demo = generate_demo_scan(0)
+    mesh, _ = mesh_scan(demo.points, normals=demo.normals, camera_locations=demo.camera_locations, config=load_config(None))
+    write_mesh(tmp_path / "scan_mesh.ply", mesh.vertices, mesh.faces)
+    _, report = as_shape(read_mesh(tmp_path / "scan_mesh.ply"))
+    assert report.duplicate_vertices_merged == 0 and report.non_manifold_edges == 0
+    assert report.n_input_vertices == mesh.n_vertices and report.n_input_faces == len(mesh.faces)

@@ -75,6 +75,7 @@ def main() -> None:
     p.add_argument("--views", type=int, nargs="+", default=[1, 2], choices=sorted(RING))
     p.add_argument("--points", type=int, default=40_000, help="points per scan (hits of the chosen cameras, plus 1 %% outliers)")
     p.add_argument("--cuts", nargs="+", default=None, choices=sorted(CUTS), help="plane-cut meshes instead of camera views")
+    p.add_argument("--config", default=None, help="a configuration file (default: the shipped defaults)")
     p.add_argument("--out", default=None)
     args = p.parse_args()
     logging.basicConfig(level=logging.ERROR)
@@ -82,7 +83,7 @@ def main() -> None:
     rows = []
     for n, subject, template, posed, fs, (vt, ft), rotation in posed_scan_pairs(args.first, args.scans):
         if args.cuts:
-            rows += cut_rows(ds, n, subject, template, posed, fs, (vt, ft), rotation, args.cuts)
+            rows += cut_rows(ds, n, subject, template, posed, fs, (vt, ft), rotation, args.cuts, args.config)
             continue
         ring = simulate_scan(posed, fs, n_cameras=8, seed=n, up=tuple(rotation[:, 1]), target_points=None, outlier_fraction=0.0,
                              resolution=(480, 360))
@@ -97,7 +98,7 @@ def main() -> None:
             outliers = rng.uniform(posed.min(0) - 0.1, posed.max(0) + 0.1, size=(int(0.01 * keep.size), 3))
             points = np.vstack([ring.points[keep], outliers])
             t = time.perf_counter()
-            result = dsr.register_scan_to_template(points, (vt, ft), camera_locations=ring.camera_locations[list(RING[views])])
+            result = dsr.register_scan_to_template(points, (vt, ft), config=args.config, camera_locations=ring.camera_locations[list(RING[views])])
             seconds = time.perf_counter() - t
             seen = scipy.spatial.cKDTree(clean).query(posed[gs])[0] < 0.01 * scale
             matched = points[result.template_to_scan_point[gt[seen]]]
@@ -114,7 +115,7 @@ def main() -> None:
             json.dump(rows, fh)
 
 
-def cut_rows(ds, n, subject, template, posed, fs, template_mesh, rotation, cuts) -> list:
+def cut_rows(ds, n, subject, template, posed, fs, template_mesh, rotation, cuts, config=None) -> list:
     scale = np.sqrt(dsr.Shape(posed, fs).area)
     gs, gt = ds.gt(subject), ds.gt(template)
     rows = []
@@ -123,7 +124,7 @@ def cut_rows(ds, n, subject, template, posed, fs, template_mesh, rotation, cuts)
         used, part_v, part_f = cut_by_plane(posed, fs, sign * rotation[:, axis])
         t = time.perf_counter()
         try:
-            result = dsr.register_scan_to_template((part_v, part_f), template_mesh)
+            result = dsr.register_scan_to_template((part_v, part_f), template_mesh, config=config)
         except dsr.ScanError as error:  # refused with a reason: visible, counted as flagged
             row = {"subject": subject, "template": template, "cut": cut, "vertices": int(len(used)), "refused": str(error),
                    "error_seen_x100": float("nan"), "ok": False, "partial": False, "stretched_edge_fraction": 0.0,

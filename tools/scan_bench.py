@@ -38,6 +38,7 @@ def main() -> None:
     p.add_argument("--weights", default="auto")
     p.add_argument("--data-root", default=None, help="with --pairs: the folder of shapes with .vts ground truth")
     p.add_argument("--pairs", default=None, help="a pairs file of that folder (SOURCE TARGET per line) instead of FAUST_r")
+    p.add_argument("--config", default=None, help="a configuration file (default: the shipped defaults)")
     p.add_argument("--out", default=None)
     args = p.parse_args()
     logging.basicConfig(level=logging.ERROR)
@@ -51,7 +52,7 @@ def main() -> None:
     for n, subject, template, posed, fs, (vt, ft), rotation in scans:
         scan = simulate_scan(posed, fs, n_cameras=args.views, seed=n, up=tuple(rotation[:, 1]))
         t = time.perf_counter()
-        result = dsr.register_scan_to_template(scan.points, (vt, ft), weights=None if args.weights == "none" else args.weights)
+        result = dsr.register_scan_to_template(scan.points, (vt, ft), config=args.config, weights=None if args.weights == "none" else args.weights)
         seconds = time.perf_counter() - t
         matched = scan.points[result.template_to_scan_point[ds.gt(template)]]
         truth = posed[ds.gt(subject)]
