@@ -187,9 +187,8 @@ def test_point_to_plane_icp_recovers_a_small_motion(clouds):
 
 @pytest.mark.slow
 def test_the_demo_scan_mesh_reads_back_from_ply_as_written(tmp_path):
-    """The scan mesh `register` and the demo write (float32 coordinates in PLY) is, read back, the mesh that
-    was registered: no vertices so close that the file merges them into non-manifold edges (seen at 8000
-    vertices before close vertices were merged in the remesher)."""
+    """The scan mesh `register` and the demo write is, read back, the mesh that was registered: at 8000 vertices it
+    holds vertices 1e-8 apart, which a float32 PLY merged into non-manifold edges on reading."""
     from ds_registration.config import load_config
     from ds_registration.demo import generate_demo_scan
     from ds_registration.geometry.io import read_mesh, write_mesh
@@ -202,3 +201,4 @@ def test_the_demo_scan_mesh_reads_back_from_ply_as_written(tmp_path):
     _, report = as_shape(read_mesh(tmp_path / "scan_mesh.ply"))
     assert report.duplicate_vertices_merged == 0 and report.non_manifold_edges == 0
     assert report.n_input_vertices == mesh.n_vertices and report.n_input_faces == len(mesh.faces)
+    assert np.array_equal(read_mesh(tmp_path / "scan_mesh.ply")[0], mesh.vertices)

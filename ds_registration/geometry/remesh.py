@@ -485,28 +485,6 @@ def _gather(ptr: np.ndarray, entries: np.ndarray, rows: np.ndarray) -> tuple[np.
     return owner, entries[np.repeat(ptr[rows], counts) + offset]
 
 
-def _merge_close_vertices(v: np.ndarray, f: np.ndarray, tolerance: float) -> tuple[np.ndarray, np.ndarray]:
-    """Rewire the faces of vertices closer than ``tolerance`` to one of them (faces left degenerate go in
-    :func:`repair_mesh`).
-
-    A thin handle of a Poisson surface can shrink under the projected smoothing until three of its vertices
-    lie within 1e-8 of each other round a hole too small to see. Written to a file with float32 coordinates
-    (PLY, OFF), such vertices become one and the faces round it non-manifold edges on reading; merged here,
-    the result is what every reader gets back."""
-    from scipy.sparse.csgraph import connected_components
-    from scipy.spatial import cKDTree
-
-    pairs = cKDTree(v).query_pairs(tolerance, output_type="ndarray")
-    if pairs.shape[0] == 0:
-        return v, f
-    graph = scipy.sparse.coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(len(v), len(v)))
-    _, label = connected_components(graph, directed=False)
-    first = np.full(label.max() + 1, len(v), dtype=np.int64)
-    np.minimum.at(first, label, np.arange(len(v)))
-    logger.info("merged %d vertices closer than %.2g to another", len(v) - first.size, tolerance)
-    return v, first[label][f]
-
-
 def _boundary_half_edges(f: np.ndarray):
     """Boundary edges as half-edges a→b of their single face ``f1`` with opposite corner c."""
     src, dst, opp, face, key = _half_edge_table(f)
@@ -830,7 +808,7 @@ def remesh(
     for _ in range(5):
         if not _flip_pass(rv, rf, cos_feature):
             break
-    rv, rf = repair_mesh(*_merge_close_vertices(rv + centre, rf, 1e-4 * edge), what="remeshed surface")
+    rv, rf = repair_mesh(rv + centre, rf, what="remeshed surface")
     try:
         shape, _ = as_shape((rv, rf), on_components="fail", on_non_manifold="fail")
     except ShapeError as exc:
