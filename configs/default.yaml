@@ -95,7 +95,7 @@ scan:
   prealign: ransac           # template-to-scan rigid step: "ransac" (FPFH), "fgr", or "none" (poses known)
   min_overlap: 0.5           # fraction of the aligned template that must lie near the scan
   partial: auto              # auto: a scan seen from one side (scan mesh vector area / area > 0.15) takes the partial path; always, never
-  mesh_vertices: 8000        # a point-cloud scan's mesh for registration (register, batch, meshing node); 5000 -> 8000: 16 FAUST_r scans 2.51 -> 2.29 (docs/global_matching.md, sessions 16-17)
+  mesh_vertices: 8000        # a point-cloud scan's mesh for registration (register, batch, meshing node); 5000 -> 8000: 16 FAUST_r scans 2.51 -> 2.31 (docs/global_matching.md, sessions 16-17)
 
 adaptation:
   steps: 0                   # test-time adaptation: Adam steps of the unsupervised loss on the pair itself (0 = off; needs weights)

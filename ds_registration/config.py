@@ -213,7 +213,7 @@ class ScanConfig:
     partial: str = "auto"  # "auto": a scan seen from one side (scan mesh vector area / area > 0.15) takes the partial path; "always", "never"
     # Vertices of the mesh a point-cloud scan is Poisson-meshed and remeshed to for registration (register, batch, the
     # meshing node); a mesh given as the scan, the tracker's frames and training shapes use remesh.target_vertices.
-    # 8000 against 5000: 16 FAUST_r scans 2.51 -> 2.29 (docs/global_matching.md, sessions 16-17).
+    # 8000 against 5000: 16 FAUST_r scans 2.51 -> 2.31 (docs/global_matching.md, sessions 16-17).
     mesh_vertices: int = 8000
 
     def validate(self):
