@@ -206,13 +206,13 @@ def read_mesh(path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray]:
     return vertices, faces
 
 
-def write_mesh(path: str | os.PathLike, vertices: np.ndarray, faces: np.ndarray, *, vertex_colors: np.ndarray | None = None) -> None:
+def write_mesh(path: str | os.PathLike, vertices: np.ndarray, faces: np.ndarray) -> None:
     """Write a triangle mesh atomically (a temporary file renamed into place); type from the suffix.
 
     PLY keeps float64 coordinates (Open3D's writer): trimesh's PLY writer rounds them to float32, which makes
     vertices closer than about 1e-7 of the coordinates one on reading (a remeshed Poisson scan can hold three
     vertices 1e-8 apart round a hole too small to see) and the mesh read back then has non-manifold edges that
-    the one written did not. ``vertex_colors``: (n, 3) or (n, 4), 0-255 or 0-1 (alpha dropped in PLY)."""
+    the one written did not."""
     import trimesh
 
     path = Path(path)
@@ -221,24 +221,18 @@ def write_mesh(path: str | os.PathLike, vertices: np.ndarray, faces: np.ndarray,
         raise MeshFileError(f"{path}: cannot write mesh file type {suffix!r}")
     tmp = path.with_name(f".{path.stem}.tmp{suffix}")
     if suffix == ".ply":
-        _write_ply(tmp, np.asarray(vertices, dtype=np.float64), np.asarray(faces), vertex_colors)
+        _write_ply(tmp, np.asarray(vertices, dtype=np.float64), np.asarray(faces))
     else:
-        mesh = trimesh.Trimesh(np.asarray(vertices), np.asarray(faces), process=False)
-        if vertex_colors is not None:
-            mesh.visual.vertex_colors = np.asarray(vertex_colors)
-        mesh.export(str(tmp), file_type=suffix[1:])
+        trimesh.Trimesh(np.asarray(vertices), np.asarray(faces), process=False).export(str(tmp), file_type=suffix[1:])
     os.replace(tmp, path)
 
 
-def _write_ply(path: Path, vertices: np.ndarray, faces: np.ndarray, vertex_colors: np.ndarray | None) -> None:
+def _write_ply(path: Path, vertices: np.ndarray, faces: np.ndarray) -> None:
     import open3d as o3d
 
     mesh = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(vertices), o3d.utility.Vector3iVector(np.asarray(faces, dtype=np.int32)))
-    if vertex_colors is not None:
-        colors = np.asarray(vertex_colors, dtype=np.float64)[:, :3]
-        mesh.vertex_colors = o3d.utility.Vector3dVector(colors / 255.0 if colors.max(initial=0.0) > 1.0 else colors)
     if not o3d.io.write_triangle_mesh(str(path), mesh, write_ascii=False, compressed=False, write_vertex_normals=False,
-                                      write_vertex_colors=vertex_colors is not None, write_triangle_uvs=False):
+                                      write_vertex_colors=False, write_triangle_uvs=False):
         raise MeshFileError(f"{path}: Open3D could not write the mesh")
 
 
