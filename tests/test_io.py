@@ -54,3 +54,14 @@ def test_point_cloud_files(tmp_path):
     (tmp_path / "empty.pcd").write_text("")
     with pytest.raises(MeshFileError, match="no points"):
         read_point_cloud(tmp_path / "empty.pcd")
+
+
+def test_ply_keeps_float64_coordinates_of_read_only_arrays(tmp_path):
+    """What a PLY holds reads back bit for bit (float32 merged vertices 1e-8 apart), also from read-only arrays."""
+    vertices = np.array([[0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [1e-8, 1.0, 0.0]])
+    faces = np.array([[0, 1, 2], [1, 3, 2]])
+    vertices.flags.writeable = faces.flags.writeable = False
+    write_mesh(tmp_path / "m.ply", vertices, faces)
+    back, back_faces = read_mesh(tmp_path / "m.ply")
+    assert np.array_equal(back, vertices) and np.array_equal(back_faces, faces)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["m.ply"]  # no temporary file left

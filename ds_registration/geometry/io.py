@@ -221,7 +221,7 @@ def write_mesh(path: str | os.PathLike, vertices: np.ndarray, faces: np.ndarray)
         raise MeshFileError(f"{path}: cannot write mesh file type {suffix!r}")
     tmp = path.with_name(f".{path.stem}.tmp{suffix}")
     if suffix == ".ply":
-        _write_ply(tmp, np.asarray(vertices, dtype=np.float64), np.asarray(faces))
+        _write_ply(tmp, vertices, faces)
     else:
         trimesh.Trimesh(np.asarray(vertices), np.asarray(faces), process=False).export(str(tmp), file_type=suffix[1:])
     os.replace(tmp, path)
@@ -230,7 +230,9 @@ def write_mesh(path: str | os.PathLike, vertices: np.ndarray, faces: np.ndarray)
 def _write_ply(path: Path, vertices: np.ndarray, faces: np.ndarray) -> None:
     import open3d as o3d
 
-    mesh = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(vertices), o3d.utility.Vector3iVector(np.asarray(faces, dtype=np.int32)))
+    # Copies: Open3D's vectors refuse read-only arrays (the shipped template's are).
+    mesh = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(np.array(vertices, dtype=np.float64)),
+                                     o3d.utility.Vector3iVector(np.array(faces, dtype=np.int32)))
     if not o3d.io.write_triangle_mesh(str(path), mesh, write_ascii=False, compressed=False, write_vertex_normals=False,
                                       write_vertex_colors=False, write_triangle_uvs=False):
         raise MeshFileError(f"{path}: Open3D could not write the mesh")
