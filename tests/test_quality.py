@@ -247,8 +247,8 @@ def test_an_upper_body_matched_turned_round_is_turned_back(shared_data):
     2.7. Whatever else changes, the result must be right or flagged.
 
     Which repair wins is machine-dependent: on the 2026-12-23 session machine (the code of the CI run that passed it on
-    2026-12-21, a fresh install) its completed maps tie within 1 % by the features (turned about the middle axis 0.1512,
-    wrong; about the minor axis and re-anchored 0.1523) and the wrong one is taken — still flagged."""
+    2026-12-21, a fresh install) the three leaders the repair completes are all wrong (20.0–20.1, feature costs
+    0.151–0.153): the right maps (2.9) rank below them at the run-off's k (0.161 against 0.156) — still flagged."""
     error, result = _registered_pair(shared_data, "scape_graded_rotated", (69, 56))  # sources come rotated
     assert error < 10.0 or not result.quality.ok, (error, result.quality.figures.get("feature_cost_ratio"))
     turned = result.quality.figures["turned_half"]
