@@ -250,10 +250,9 @@ def test_an_upper_body_matched_turned_round_is_turned_back(shared_data):
     2026-12-21, a fresh install) the three leaders the repair completes are all wrong (20.0–20.1, feature costs
     0.151–0.153): the right maps (2.9) rank below them at the run-off's k (0.161 against 0.156) — still flagged."""
     error, result = _registered_pair(shared_data, "scape_graded_rotated", (69, 56))  # sources come rotated
-    assert error < 10.0 or not result.quality.ok, (error, result.quality.figures.get("feature_cost_ratio"))
+    assert error < 4.0 or not result.quality.ok, (error, result.quality.figures.get("feature_cost_ratio"))
     turned = result.quality.figures["turned_half"]
     assert len(turned["completed"]) >= 2, turned  # the repair ran: its leaders were refined to k_max
-    assert error < 4.0 or not result.quality.ok, error
 
 
 @pytest.mark.data

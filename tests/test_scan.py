@@ -198,7 +198,7 @@ def test_the_demo_scan_mesh_reads_back_from_ply_as_written(tmp_path):
     demo = generate_demo_scan(0)
     mesh, _ = mesh_scan(demo.points, normals=demo.normals, camera_locations=demo.camera_locations, config=load_config(None))
     write_mesh(tmp_path / "scan_mesh.ply", mesh.vertices, mesh.faces)
-    _, report = as_shape(read_mesh(tmp_path / "scan_mesh.ply"))
+    vertices, faces = read_mesh(tmp_path / "scan_mesh.ply")
+    assert np.array_equal(vertices, mesh.vertices) and np.array_equal(faces, mesh.faces)
+    _, report = as_shape((vertices, faces))
     assert report.duplicate_vertices_merged == 0 and report.non_manifold_edges == 0
-    assert report.n_input_vertices == mesh.n_vertices and report.n_input_faces == len(mesh.faces)
-    assert np.array_equal(read_mesh(tmp_path / "scan_mesh.ply")[0], mesh.vertices)

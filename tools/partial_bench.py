@@ -2,7 +2,7 @@
 cameras stand 45° apart), registered with the default ``register_scan_to_template`` (partial path chosen
 automatically) onto another FAUST_r shape.
 
-    python tools/partial_bench.py [--scans 5] [--views 1 2 4 8] [--points 40000] [--out rows.json]
+    python tools/partial_bench.py [--scans 5] [--views 1 2 4 8] [--points 40000] [--config YAML] [--out rows.json]
     python tools/partial_bench.py --cuts left right front back top [--scans 5] [--out rows.json]
 
 With ``--cuts`` the "scans" are the posed subjects' own meshes cut by a plane through their median along one of the

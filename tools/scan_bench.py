@@ -2,7 +2,7 @@
 (8 views, depth noise, 1 % outliers, ~100k points), registered with ``register_scan_to_template`` onto another
 FAUST_r shape as the template.
 
-    python tools/scan_bench.py [--scans 4] [--views 8] [--weights auto|none|PATH] [--out rows.json]
+    python tools/scan_bench.py [--scans 4] [--views 8] [--weights auto|none|PATH] [--config YAML] [--out rows.json]
     python tools/scan_bench.py --data-root ../shared/data/SMAL_r_train/off_gz --pairs configs/smal_r_val_pairs.txt
 
 With ``--pairs`` the subjects and templates are the pairs of a folder with ``.vts`` ground truth (the evaluation's
