@@ -246,13 +246,13 @@ def test_an_upper_body_matched_turned_round_is_turned_back(shared_data):
     verdict flags it, and the turned-half repair (its upper half turned round, re-anchored, refined) brings it back to
     2.7. Whatever else changes, the result must be right or flagged.
 
-    Which repair wins is machine-dependent: on the 2026-12-23 session machine (the code of the CI run that passed it on
-    2026-12-21, a fresh install) the three leaders the repair completes are all wrong (20.0–20.1, feature costs
-    0.151–0.153): the right maps (2.9) rank below them at the run-off's k (0.161 against 0.156) — still flagged."""
+    On the 2026-12-23 session machine the three leaders the repair then completed were all wrong (20.0–20.1, feature
+    costs 0.151–0.153) and the right starts ranked below them at the run-off's k: with six leaders the right ones complete
+    at 0.1515 (2.76, chirality 1.000) against the wrong 0.1512 (0.991), and the tie rule (within 1 %, the most
+    orientation-preserving) takes the right one. Right or flagged must hold on every machine."""
     error, result = _registered_pair(shared_data, "scape_graded_rotated", (69, 56))  # sources come rotated
     assert error < 4.0 or not result.quality.ok, (error, result.quality.figures.get("feature_cost_ratio"))
-    turned = result.quality.figures["turned_half"]
-    assert len(turned["completed"]) >= 2, turned  # the repair ran: its leaders were refined to k_max
+    assert error < 4.0 and result.quality.figures["turned_half"]["taken"] is not None, error
 
 
 @pytest.mark.data
