@@ -546,9 +546,9 @@ def _turned_half_repair(px, py, run: _Run, refined, figures: dict, cfg: Config, 
     Each of the six turned starts (:func:`.fusion.turned_half_maps`) is refined to the run-off's k and re-anchored on its
     own landmarks (the first fraction of ``matching.reanchor_keep``: turning a half puts the arms on the wrong side,
     measured on rotated SCAPE 63→70); the :data:`TURNED_HALF_LEADERS` of the twelve that agree best with the features
-    (upright if the map was) go on to ``refinement.k_max`` (at the run-off's k the right one can rank third: graded
-    SCAPE 69→56), and the best replaces the map when its feature cost is lower — by ``matching.turned_half_margin``
-    when the verdict does not flag the map. Measured: rotated
+    (upright if the map was) go on to ``refinement.k_max`` (at the run-off's k the right one can rank fourth: graded
+    SCAPE 69→56); of those within :data:`TURNED_HALF_TIE` of the cheapest, the most orientation-preserving replaces the
+    map when its feature cost is lower — by ``matching.turned_half_margin`` when the verdict does not flag the map. Measured: rotated
     SCAPE 63→70 17.7 → 2.3, graded 69→56 20.1 → 2.7, anisotropic 70→57 15.5 (ratio 1.61, unflagged) → 1.7 ×100; right
     maps above the trigger come back to their own map (docs/global_matching.md, "Session 15")."""
     starts = turned_half_maps(run.x.vertices.double().numpy(), np.asarray(px.mass, dtype=np.float64),
