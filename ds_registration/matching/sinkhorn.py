@@ -188,12 +188,14 @@ def _stabilised_kernel(cost: torch.Tensor, epsilon: float):
     so no scaling update can overflow or divide by an underflowed sum."""
     # Not detached: the starting potentials depend on the cost, and after a finite number of
     # iterations so does the plan (min is differentiable almost everywhere).
-    r = cost.min(dim=1).values
     if not (torch.is_grad_enabled() and cost.requires_grad):
-        # Inference: the same arithmetic in place on one copy (a 5k × 5k kernel is 100 MB a pass).
+        # Inference: the same arithmetic in place on one copy (a 5k × 5k kernel is 100 MB a pass), and the minima
+        # by amin, which skips the indices: the same values, the column minimum 10-16x faster (2.5k-5k points).
+        r = cost.amin(dim=1)
         work = cost - r[:, None]
-        c = work.min(dim=0).values
+        c = work.amin(dim=0)
         return work.sub_(c[None, :]).div_(-epsilon).clamp_(min=_MIN_EXPONENT).exp_(), r, c
+    r = cost.min(dim=1).values
     c = (cost - r[:, None]).min(dim=0).values
     # The exponent is floored at -60: exp(-60) ~ 1e-26 is negligible next to the ones in every row and
     # column, and it keeps the kernel out of float32's subnormal range, where every later product
