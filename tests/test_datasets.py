@@ -176,5 +176,25 @@ def test_graded_variant_retriangulates_every_shape_and_carries_the_ground_truth(
     areas = Shape(gv, gf).vertex_areas
     low, high = np.quantile(t, [0.15, 0.85])
     assert areas[t < low].mean() > 1.25 * areas[t > high].mean()
-    with pytest.raises(ValueError, match="either anisotropic"):
+    with pytest.raises(ValueError, match="at most one of anisotropic"):
         type(graded)(tmp_path / "data", anisotropic=True, graded=True)
+
+
+def test_decimated_variant_retriangulates_every_shape_by_edge_collapse_and_carries_the_ground_truth(tmp_path):
+    """``*_decimated``: each shape Loop-subdivided then decimated by quadric edge collapse to 5000 vertices — no input
+    vertex kept, a closed manifold of the same surface, density following curvature; ``gt`` follows."""
+    import trimesh
+
+    from ds_registration.evaluation.datasets import FaustR, evaluation_dataset
+    from ds_registration.geometry.shape import Shape
+
+    _fake_faust(tmp_path / "data")
+    plain, dec = FaustR(tmp_path / "data"), evaluation_dataset("faust_r_decimated_rotated", tmp_path / "data")
+    v, f = (np.asarray(a) for a in plain.shape(80))
+    dv, df = dec.shape(80)
+    assert dec.name == "faust_r_decimated_rotated" and dec.decimated and not dec.graded
+    assert len(dv) == min(5000, 4 * len(v) - 6) and trimesh.Trimesh(dv, df, process=False).is_watertight  # the test sphere: 642
+    assert not np.isin(dv.view([("", dv.dtype)] * 3), v.view([("", v.dtype)] * 3)).any()  # a new set of vertices
+    assert np.linalg.norm(dv[dec.gt(80)] - v[plain.gt(80)], axis=1).max() < 0.05 * np.sqrt(Shape(v, f).area)
+    assert abs(Shape(dv, df).area / Shape(v, f).area - 1) < 0.05  # the same surface (Loop shrinks a coarse sphere a little)
+    assert np.array_equal(dec.shape(80)[0], evaluation_dataset("faust_r_decimated", tmp_path / "data").shape(80)[0])

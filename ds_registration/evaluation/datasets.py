@@ -7,7 +7,8 @@ run time by :func:`data_root`, and code that needs it should test :func:`faust_r
 
 The evaluation command (``ds-registration evaluate``, :mod:`ds_registration.evaluation.benchmark`) sees
 them through :class:`EvaluationDataset` (:func:`evaluation_dataset`): ``faust_r``, ``scape`` and the
-``*_anisotropic`` variants whose pair sources are unevenly re-sampled, and the ``*_graded`` variants whose every shape
+``*_anisotropic`` variants whose pair sources are unevenly re-sampled, the ``*_decimated`` variants whose every shape is
+re-triangulated by another family of remeshers (Loop subdivision, then quadric edge collapse), and the ``*_graded`` variants whose every shape
 is re-triangulated with a density graded across the body; each has a documented fixed list
 of 24 test pairs (:func:`faust_r_test_pairs`, :func:`scape_test_pairs`). Everything derived from this
 data (remeshed shapes, maps, errors, figures) is research-only: keep it out of the repository.
@@ -396,7 +397,9 @@ class EvaluationDataset:
     ``shape(i) -> (V, F)``
         Shape ``i`` as a target: the plain shape, or for the ``*_graded`` variants another triangulation of it whose
         density varies smoothly across the body (:func:`ds_registration.evaluation.synthetic.graded_remesh`, seeded by
-        ``i``; 5000–7000 vertices): every shape, source or target, is re-sampled on its own, and :meth:`gt` follows it.
+        ``i``; 5000–7000 vertices), or for the ``*_decimated`` variants by an edge collapser
+        (:func:`ds_registration.evaluation.synthetic.decimated_remesh`, 5000 vertices, density following curvature):
+        every shape, source or target, is re-sampled on its own, and :meth:`gt` follows it.
     ``source_shape(i) -> (V, F)``
         Shape ``i`` as a source: the target shape, or for the ``*_anisotropic`` variants
         ``refine_region(V, F, rounds=1)`` (:func:`ds_registration.evaluation.synthetic.refine_region`: the faces on
@@ -424,21 +427,23 @@ class EvaluationDataset:
     has_gt_sym: bool = False
 
     def __init__(self, root: "str | os.PathLike | None" = None, anisotropic: bool = False, rotated: bool = False,
-                 graded: bool = False):
-        if anisotropic and graded:
-            raise ValueError("a dataset is either anisotropic (sources refined on one half) or graded (every shape re-sampled)")
+                 graded: bool = False, decimated: bool = False):
+        if sum((bool(anisotropic), bool(graded), bool(decimated))) > 1:
+            raise ValueError("a dataset is at most one of anisotropic (sources refined on one half), graded or decimated "
+                             "(every shape re-sampled)")
         self._root = root
         self.anisotropic = bool(anisotropic)
         self.rotated = bool(rotated)
         self.graded = bool(graded)
+        self.decimated = bool(decimated)
         self.name = (self.base_name + ("_anisotropic" if self.anisotropic else "") + ("_graded" if self.graded else "")
-                     + ("_rotated" if self.rotated else ""))
+                     + ("_decimated" if self.decimated else "") + ("_rotated" if self.rotated else ""))
         self._sources: dict[int, tuple[np.ndarray, np.ndarray]] = {}
-        self._graded: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
+        self._resampled: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
 
     def __repr__(self) -> str:
         return (f"{type(self).__name__}(root={self._root!r}, anisotropic={self.anisotropic}, rotated={self.rotated}, "
-                f"graded={self.graded})")
+                f"graded={self.graded}, decimated={self.decimated})")
 
     def _open(self):
         raise NotImplementedError
@@ -454,27 +459,28 @@ class EvaluationDataset:
         return Path(self.base.root)
 
     def shape(self, i: int) -> tuple[np.ndarray, np.ndarray]:
-        if self.graded:
-            return self._graded_shape(int(i))[:2]
+        if self.graded or self.decimated:
+            return self._resampled_shape(int(i))[:2]
         return self.base.shape(int(i))
 
-    def _graded_shape(self, i: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Shape ``i`` re-sampled by :func:`~ds_registration.evaluation.synthetic.graded_remesh` (seeded by ``i``) and the
-        graded vertex standing for each original vertex."""
-        if i not in self._graded:
-            from ds_registration.evaluation.synthetic import graded_remesh
+    def _resampled_shape(self, i: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Shape ``i`` re-triangulated — by :func:`~ds_registration.evaluation.synthetic.graded_remesh` (seeded by
+        ``i``) or :func:`~ds_registration.evaluation.synthetic.decimated_remesh` — and the new vertex standing for each
+        original vertex."""
+        if i not in self._resampled:
+            from ds_registration.evaluation.synthetic import decimated_remesh, graded_remesh
             from ds_registration.geometry.remesh import transfer_map
 
             v, f = (np.asarray(a) for a in self.base.shape(i))
-            gv, gf = graded_remesh(v, f, seed=GRADED_SEED + i)
+            gv, gf = graded_remesh(v, f, seed=GRADED_SEED + i) if self.graded else decimated_remesh(v, f)
             for a in (gv, gf):
                 a.setflags(write=False)
-            self._graded[i] = (gv, gf, transfer_map(v, gv, gf))
-        return self._graded[i]
+            self._resampled[i] = (gv, gf, transfer_map(v, gv, gf))
+        return self._resampled[i]
 
     def _carry(self, i: int, original_ids: np.ndarray) -> np.ndarray:
         """Vertex ids of the original shape ``i`` as ids of the shape this dataset serves."""
-        return self._graded_shape(int(i))[2][original_ids] if self.graded else original_ids
+        return self._resampled_shape(int(i))[2][original_ids] if (self.graded or self.decimated) else original_ids
 
     def source_shape(self, i: int) -> tuple[np.ndarray, np.ndarray]:
         if not (self.anisotropic or self.rotated):
@@ -632,7 +638,8 @@ GRADED_SEED = 8000
 EVALUATION_DATASETS: tuple[str, ...] = (
     "faust_r", "scape", "faust_r_anisotropic", "scape_anisotropic", "faust_r_graded", "scape_graded",
     "faust_r_rotated", "scape_rotated", "faust_r_anisotropic_rotated", "scape_anisotropic_rotated",
-    "faust_r_graded_rotated", "scape_graded_rotated",
+    "faust_r_graded_rotated", "scape_graded_rotated", "faust_r_decimated", "scape_decimated",
+    "faust_r_decimated_rotated", "scape_decimated_rotated",
     "folder",
 )
 
@@ -645,9 +652,10 @@ def evaluation_dataset(name: str, root: "str | os.PathLike | None" = None) -> Ev
         return FolderEvaluation(root)
     rotated = name.endswith("_rotated")
     plain = name.removesuffix("_rotated")
-    base = plain.removesuffix("_anisotropic").removesuffix("_graded")
+    base = plain.removesuffix("_anisotropic").removesuffix("_graded").removesuffix("_decimated")
     kind = {"faust_r": FaustREvaluation, "scape": ScapeEvaluation}[base]
-    return kind(root, anisotropic=plain.endswith("_anisotropic"), rotated=rotated, graded=plain.endswith("_graded"))
+    return kind(root, anisotropic=plain.endswith("_anisotropic"), rotated=rotated, graded=plain.endswith("_graded"),
+                decimated=plain.endswith("_decimated"))
 
 
 #: (subject, template) FAUST_r pairs of the scan benchmarks (``tools/scan_bench.py``, ``tools/partial_bench.py``):

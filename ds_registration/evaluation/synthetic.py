@@ -156,6 +156,31 @@ def graded_remesh(vertices: np.ndarray, faces: np.ndarray, *, seed: int, ratio: 
     return back, rf
 
 
+def decimated_remesh(vertices: np.ndarray, faces: np.ndarray, *, vertices_out: int = 5000) -> tuple[np.ndarray, np.ndarray]:
+    r"""Another triangulation of the same surface by another family of remeshers: ``(V, F)``.
+
+    One step of Loop subdivision (smooth, so that no vertex of the input survives unmoved and the simplifier cannot
+    undo the refinement by collapsing midpoints), then quadric edge-collapse decimation (Garland & Heckbert 1997 [1]_,
+    Open3D's ``simplify_quadric_decimation``) down to ``vertices_out`` vertices (for a closed genus-0 surface). An
+    edge collapser keeps vertices where the surface bends and removes them where it is flat: density follows
+    curvature (hands, face, feet dense; back and thighs sparse) and triangles are far less regular than a
+    uniform remesher's — what meshes from decimating scanning software look like. Deterministic. Carry ground truth
+    with :func:`ds_registration.geometry.remesh.transfer_map`.
+
+    References
+    ----------
+    .. [1] M. Garland, P. S. Heckbert. Surface simplification using quadric error metrics. SIGGRAPH 1997.
+    """
+    import open3d as o3d
+
+    # Copies: Open3D refuses read-only arrays (the datasets' shapes are).
+    mesh = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(np.array(vertices, dtype=np.float64)),
+                                     o3d.utility.Vector3iVector(np.array(faces, dtype=np.int32)))
+    coarse = mesh.subdivide_loop(1).simplify_quadric_decimation(target_number_of_triangles=2 * int(vertices_out) - 4)
+    coarse.remove_unreferenced_vertices()
+    return np.asarray(coarse.vertices, dtype=np.float64), np.asarray(coarse.triangles, dtype=np.int64)
+
+
 def nearest_vertex_map(from_vertices: np.ndarray, to_vertices: np.ndarray) -> np.ndarray:
     """For each vertex of ``from_vertices``, the index of the nearest vertex of ``to_vertices``."""
     return scipy.spatial.cKDTree(to_vertices).query(from_vertices)[1].astype(np.int64)
