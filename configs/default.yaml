@@ -40,8 +40,8 @@ matching:
   runoff_k: 60               # the finalists race through the refinement up to this k; only the winner goes on to refinement.k_max
   half_fusion: true          # try the winner with half of the body from a disagreeing runner-up (matching/fusion.py)
   turned_half_repair: true   # a map whose feature-cost ratio exceeds turned_half_ratio: try each half of the source turned round
-  turned_half_ratio: 1.5     # (human set) right maps of people reach 1.60, parts turned round 1.60-1.78
-  turned_half_margin: 0.2    # below the verdict's ratio limit the repaired map must agree this much better with the features
+  turned_half_ratio: 1.4     # (human set) right maps of people reach 1.60, parts turned round 1.46-1.78
+  turned_half_margin: 0.05   # below the verdict's ratio limit the repaired map must agree this much better with the features
   fusion_agreement: 0.8      # runners-up whose map agrees with the winner's on more of the area are not tried
   fusion_margin: 0.1         # a fused map replaces the winner when its feature cost is lower by this (relative)
   fusion_runoff_margin: 0.06 # tried only when the run-off's winner leads by less (near-tied basins); 1 = always

@@ -104,8 +104,8 @@ class MatchingConfig:
     runoff_k: int = 60  # the finalists race through the refinement up to this k; only the winner goes on to refinement.k_max
     half_fusion: bool = True  # try the winner with half of the body from a disagreeing runner-up (matching/fusion.py)
     turned_half_repair: bool = True  # a map whose feature-cost ratio exceeds turned_half_ratio (human set): try each half of the source turned round (matching/fusion.py)
-    turned_half_ratio: float = 1.5  # the repair's trigger; right maps of people reach 1.60, turned parts 1.60-1.78 (the verdict's limit: quality.max_feature_cost_ratio)
-    turned_half_margin: float = 0.2  # below the verdict's ratio limit, a repaired map must agree this much better with the features (relative)
+    turned_half_ratio: float = 1.4  # the repair's trigger; right maps of people reach 1.60, turned parts 1.46-1.78 (decimated meshings: 1.46-1.48; the verdict's limit: quality.max_feature_cost_ratio)
+    turned_half_margin: float = 0.05  # below the verdict's ratio limit, a repaired map must agree this much better with the features (relative)
     fusion_agreement: float = 0.8  # runners-up whose map agrees with the winner's on more of the area are not tried
     fusion_margin: float = 0.1  # a fused map replaces the winner when its feature cost is lower by this (relative)
     fusion_runoff_margin: float = 0.06  # tried only when the run-off's winner leads by less (near-tied basins); 1 = always

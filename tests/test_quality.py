@@ -261,9 +261,14 @@ def test_an_upper_body_matched_turned_round_is_turned_back(shared_data):
     # Anisotropic meshing, rotated: the upper body matched turned round (15.5), ratio 1.61, under the verdict's limit;
     # the turned-half repair finds a map 26 % cheaper by the features, and right.
     ("scape_anisotropic_rotated", (70, 57), False, True),
-    # Rotated: the right map (2.6) has ratio 1.61 too, and a turned start ends 10 % cheaper and wrong (20 x100): below
-    # the verdict's limit the repair must ask for a clear margin.
+    # Rotated: the right map (2.6) has ratio 1.61 too, and turned starts end 2-10 % cheaper and wrong (20 x100), each
+    # turning more of the surface inside out (chirality 0.892, 0.983 against 0.999): below the verdict's limit the repair
+    # asks for a margin (5 %) and for orientation kept (TURNED_HALF_CHIRALITY_DROP).
     ("scape", (69, 56), True, False),
+    # Another remesher (Loop + quadric edge collapse), rotated: the upper body turned round (21.0) at ratio 1.478, under
+    # the old trigger (1.5); its repair's completion is 8 % cheaper (the old 20 % margin refused it) and keeps
+    # orientation, where 69 -> 56's cheaper wrong completions do not.
+    ("scape_decimated_rotated", (63, 70), False, True),
 ])
 def test_the_turned_half_repair_takes_clear_gains_only(shared_data, dataset, pair, rotate, repaired):
     error, result = _registered_pair(shared_data, dataset, pair, rotate)

@@ -58,6 +58,9 @@ TURNED_HALF_LEADERS = 6
 # Completed repairs within this fraction of the cheapest tie by the features; the most orientation-preserving of them is
 # taken (graded SCAPE 69->56: right 0.1515 at chirality 1.000 against wrong 0.1512 at 0.991).
 TURNED_HALF_TIE = 0.01
+# A completed repair may not turn more of the surface inside out than the map it replaces by more than this (rotated
+# SCAPE 69->56: the right map at 0.999, wrong completions 3-10 % cheaper at 0.892 and 0.983).
+TURNED_HALF_CHIRALITY_DROP = 0.02
 
 
 def _admissible(chirality: float, reference_upright: bool) -> bool:
@@ -540,17 +543,19 @@ def _finish(px, py, run: _Run, rest: list[int], cfg: Config, rotation, max_dista
 def _turned_half_repair(px, py, run: _Run, refined, figures: dict, cfg: Config, fx, fy, normals, low: list[int],
                         rest: list[int], reanchor_shapes) -> tuple[_Run, Any, dict]:
     """The final map, or one from a start with a principal half of the source turned round when that agrees better
-    with the features; for a map whose feature-cost ratio exceeds ``matching.turned_half_ratio`` (1.5, below the
-    verdict's limit: a part turned round that no run-off start held the other way).
+    with the features; for a map whose feature-cost ratio exceeds ``matching.turned_half_ratio`` (1.4, below the
+    verdict's limit: a part turned round that no run-off start held the other way; decimated meshings: 1.46-1.48).
 
     Each of the six turned starts (:func:`.fusion.turned_half_maps`) is refined to the run-off's k and re-anchored on its
     own landmarks (the first fraction of ``matching.reanchor_keep``: turning a half puts the arms on the wrong side,
     measured on rotated SCAPE 63→70); the :data:`TURNED_HALF_LEADERS` of the twelve that agree best with the features
     (upright if the map was) go on to ``refinement.k_max`` (at the run-off's k the right one can rank fourth: graded
-    SCAPE 69→56); of those within :data:`TURNED_HALF_TIE` of the cheapest, the most orientation-preserving replaces the
-    map when its feature cost is lower — by ``matching.turned_half_margin`` when the verdict does not flag the map. Measured: rotated
+    SCAPE 69→56); of those no more than :data:`TURNED_HALF_CHIRALITY_DROP` less orientation-preserving than the map and
+    within :data:`TURNED_HALF_TIE` of the cheapest, the most orientation-preserving replaces the map when its feature
+    cost is lower — by ``matching.turned_half_margin`` when the verdict does not flag the map. Measured: rotated
     SCAPE 63→70 17.7 → 2.3, graded 69→56 20.1 → 2.7, anisotropic 70→57 15.5 (ratio 1.61, unflagged) → 1.7 ×100; right
-    maps above the trigger come back to their own map (docs/global_matching.md, "Session 15")."""
+    maps above the trigger come back to their own map (docs/global_matching.md, "Session 15"); decimated SCAPE 63→70
+    21.0 → 2.3 and 70→57 20.7 → 1.6 (ratios 1.48 and 1.46, "Session 18")."""
     starts = turned_half_maps(run.x.vertices.double().numpy(), np.asarray(px.mass, dtype=np.float64),
                               run.y.vertices.double().numpy(), np.asarray(refined.map_xy), np.asarray(refined.map_yx))
     mc = cfg.matching
@@ -580,7 +585,8 @@ def _turned_half_repair(px, py, run: _Run, refined, figures: dict, cfg: Config, 
         return candidate, completed, _map_figures(px, py, fx, fy, normals, completed.map_xy)
 
     finished = [f for f in _side_by_side([lambda c=c: complete(c) for c in leaders])
-                if _admissible(f[2]["chirality"], upright)]
+                if _admissible(f[2]["chirality"], upright)
+                and f[2]["chirality"] >= figures["chirality"] - TURNED_HALF_CHIRALITY_DROP]
     cheapest = min((f[2]["feature_cost"] for f in finished), default=None)
     tied = [f for f in finished if f[2]["feature_cost"] <= cheapest * (1.0 + TURNED_HALF_TIE)] if finished else []
     best = max(tied, key=lambda f: (f[2]["chirality"], -f[2]["feature_cost"]), default=None)
