@@ -8,8 +8,8 @@ run time by :func:`data_root`, and code that needs it should test :func:`faust_r
 The evaluation command (``ds-registration evaluate``, :mod:`ds_registration.evaluation.benchmark`) sees
 them through :class:`EvaluationDataset` (:func:`evaluation_dataset`): ``faust_r``, ``scape`` and the
 ``*_anisotropic`` variants whose pair sources are unevenly re-sampled, the ``*_decimated`` variants whose every shape is
-re-triangulated by another family of remeshers (Loop subdivision, then quadric edge collapse), and the ``*_graded`` variants whose every shape
-is re-triangulated with a density graded across the body; each has a documented fixed list
+re-triangulated by another family of remeshers (Loop subdivision, then quadric edge collapse), and the ``*_graded``
+variants whose every shape is re-triangulated with a density graded across the body; each has a documented fixed list
 of 24 test pairs (:func:`faust_r_test_pairs`, :func:`scape_test_pairs`). Everything derived from this
 data (remeshed shapes, maps, errors, figures) is research-only: keep it out of the repository.
 
