@@ -12,7 +12,7 @@ A ground-truth point k of a pair is *contested* when its target vertex g_t(k) li
 from the target vertices g_t(k') of most points k' whose source vertices are mesh neighbours of g_s(k). The test uses
 the ground truth and the meshes only, never the map. Per pair and over all, it prints the contested share, the
 evaluation's mean error and the mean over uncontested points (a secondary figure: the primary stays the Princeton
-mean over every point). Reads an ``ds-registration evaluate --dataset faust_r`` output folder (``errors/<s>-<t>.npy``);
+mean over every point). Reads a ``ds-registration evaluate --dataset faust_r`` output folder (``errors/<s>-<t>.npy``);
 research data (``$DS_REGISTRATION_DATA`` or ../shared/data) is read, never written.
 """
 

@@ -186,8 +186,6 @@ def _stabilised_kernel(cost: torch.Tensor, epsilon: float):
     r""":math:`\tilde K = \exp(-(D_{ij} - r_i - c_j)/\varepsilon)` with :math:`r_i = \min_j D_{ij}`,
     :math:`c_j = \min_i (D_{ij} - r_i)`: every entry is at most one and every row and column holds a one,
     so no scaling update can overflow or divide by an underflowed sum."""
-    # Not detached: the starting potentials depend on the cost, and after a finite number of
-    # iterations so does the plan (min is differentiable almost everywhere).
     if not (torch.is_grad_enabled() and cost.requires_grad):
         # Inference: the same arithmetic in place on one copy (a 5k × 5k kernel is 100 MB a pass), and the minima
         # by amin, which skips the indices: the same values, the column minimum 10-16x faster (2.5k-5k points).
@@ -195,6 +193,8 @@ def _stabilised_kernel(cost: torch.Tensor, epsilon: float):
         work = cost - r[:, None]
         c = work.amin(dim=0)
         return work.sub_(c[None, :]).div_(-epsilon).clamp_(min=_MIN_EXPONENT).exp_(), r, c
+    # Not detached: the starting potentials depend on the cost, and after a finite number of
+    # iterations so does the plan (min is differentiable almost everywhere).
     r = cost.min(dim=1).values
     c = (cost - r[:, None]).min(dim=0).values
     # The exponent is floored at -60: exp(-60) ~ 1e-26 is negligible next to the ones in every row and
