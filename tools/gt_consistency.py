@@ -26,11 +26,12 @@ import scipy.sparse
 
 from ds_registration.evaluation.datasets import data_root
 from ds_registration.geometry.io import read_mesh
+from ds_registration.matching.quality import mesh_edges
 
 
 def vertex_reach(faces: np.ndarray, n: int, rings: int) -> scipy.sparse.csr_matrix:
     """Boolean (n, n): vertices within ``rings`` edges of each other."""
-    e = np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]])
+    e = mesh_edges(faces)
     step = scipy.sparse.coo_matrix((np.ones(2 * len(e) + n, dtype=bool),
                                     (np.r_[e[:, 0], e[:, 1], np.arange(n)], np.r_[e[:, 1], e[:, 0], np.arange(n)])),
                                    shape=(n, n)).tocsr()

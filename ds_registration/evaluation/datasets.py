@@ -458,8 +458,13 @@ class EvaluationDataset:
         """The collection's folder (what the constructor accepts back as ``root``)."""
         return Path(self.base.root)
 
+    @property
+    def _retriangulated(self) -> bool:
+        """Every shape, source or target, is served re-triangulated on its own (graded or decimated)."""
+        return self.graded or self.decimated
+
     def shape(self, i: int) -> tuple[np.ndarray, np.ndarray]:
-        if self.graded or self.decimated:
+        if self._retriangulated:
             return self._resampled_shape(int(i))[:2]
         return self.base.shape(int(i))
 
@@ -480,7 +485,7 @@ class EvaluationDataset:
 
     def _carry(self, i: int, original_ids: np.ndarray) -> np.ndarray:
         """Vertex ids of the original shape ``i`` as ids of the shape this dataset serves."""
-        return self._resampled_shape(int(i))[2][original_ids] if (self.graded or self.decimated) else original_ids
+        return self._resampled_shape(int(i))[2][original_ids] if self._retriangulated else original_ids
 
     def source_shape(self, i: int) -> tuple[np.ndarray, np.ndarray]:
         if not (self.anisotropic or self.rotated):

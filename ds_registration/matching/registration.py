@@ -591,7 +591,7 @@ def _turned_half_repair(px, py, run: _Run, refined, figures: dict, cfg: Config, 
     tied = [f for f in finished if f[2]["feature_cost"] <= cheapest * (1.0 + TURNED_HALF_TIE)] if finished else []
     best = max(tied, key=lambda f: (f[2]["chirality"], -f[2]["feature_cost"]), default=None)
     # Below the verdict's limit the map may be right, and a wider search finds cheaper wrong maps too (rotated SCAPE 69→56:
-    # right at ratio 1.61, a turned start ends 10 % cheaper and wrong): there a clear margin is asked for.
+    # right at ratio 1.61, an orientation-keeping turned start ends 2 % cheaper and wrong): there a margin is asked for.
     margin = 0.0 if feature_cost_ratio_exceeded(figures, cfg.quality.max_feature_cost_ratio) else mc.turned_half_margin
     taken = best is not None and best[2]["feature_cost"] < figures["feature_cost"] * (1.0 - margin)
     summary = {"turned_half": {
