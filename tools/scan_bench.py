@@ -4,10 +4,12 @@ FAUST_r shape as the template.
 
     python tools/scan_bench.py [--scans 4] [--views 8] [--weights auto|none|PATH] [--config YAML] [--out rows.json]
     python tools/scan_bench.py --data-root ../shared/data/SMAL_r_train/off_gz --pairs configs/smal_r_val_pairs.txt
+    python tools/scan_bench.py --dataset scape [--scans 8]
 
 With ``--pairs`` the subjects and templates are the pairs of a folder with ``.vts`` ground truth (the evaluation's
 ``--dataset folder``): each pair's source, turned and moved as the FAUST_r subjects are, is scanned and registered
-onto the pair's target as the template.
+onto the pair's target as the template. With ``--dataset`` (an evaluation dataset, e.g. ``scape``: another body) the
+subjects and templates are that dataset's test pairs, posed and scanned the same way.
 
 Per scan: the mean distance ×100 (over sqrt(subject area)) between the scan point each template ground-truth
 vertex was matched to and where that vertex's counterpart really lies on the posed subject, the seconds, and
@@ -38,6 +40,7 @@ def main() -> None:
     p.add_argument("--weights", default="auto")
     p.add_argument("--data-root", default=None, help="with --pairs: the folder of shapes with .vts ground truth")
     p.add_argument("--pairs", default=None, help="a pairs file of that folder (SOURCE TARGET per line) instead of FAUST_r")
+    p.add_argument("--dataset", default=None, help="an evaluation dataset's test pairs (e.g. scape) instead of FAUST_r's scan pairs")
     p.add_argument("--config", default=None, help="a configuration file (default: the shipped defaults)")
     p.add_argument("--out", default=None)
     args = p.parse_args()
@@ -45,6 +48,9 @@ def main() -> None:
     if args.pairs:
         ds = evaluation_dataset("folder", args.data_root)
         scans = posed_scan_pairs(args.first, args.scans, dataset=ds, pairs=ds.test_pairs(args.pairs))
+    elif args.dataset:
+        ds = evaluation_dataset(args.dataset)
+        scans = posed_scan_pairs(args.first, args.scans, dataset=ds, pairs=ds.test_pairs(args.first + args.scans))
     else:
         ds = evaluation_dataset("faust_r")
         scans = posed_scan_pairs(args.first, args.scans)
