@@ -7,8 +7,9 @@ import scipy.spatial
 from conftest import SMALL, mean_euclidean_error
 from ds_registration import load_config
 from ds_registration.evaluation import synthetic
+from ds_registration.geometry.sampling import farthest_point_sampling
 from ds_registration.geometry.shape import vertex_normals
-from ds_registration.matching.quality import assess_map, map_chirality, stretched_edge_fraction
+from ds_registration.matching.quality import assess_figures, assess_map, largest_stretched_region, map_chirality, stretched_edge_fraction
 from ds_registration.matching.registration import registration_deep_shells
 
 CONFIG = {**SMALL, "cache": {"enabled": False}}
@@ -44,6 +45,31 @@ def test_stretched_edges_detect_a_torn_deformation(blob):
     torn = v.copy()
     torn[v[:, 0] > 0.3] += np.array([2.0, 0.0, 0.0])
     assert stretched_edge_fraction(v, torn, f) > 0.01
+
+
+def test_a_stretched_patch_is_measured_by_its_area_whatever_the_size_and_pose(blob):
+    v, f = blob
+    rotation = synthetic.random_rotation(3)
+    assert largest_stretched_region(v, 2.5 * v @ rotation.T + 1.0, f) == 0.0  # a similar copy: nothing stretched
+    centre = v[np.argmax(v[:, 0])]
+    cap = np.linalg.norm(v - centre, axis=1) < 0.8  # the end of the blob's long axis, blown up to twice its size
+    slid = v.copy()
+    slid[cap] = centre + 2.0 * (v[cap] - centre)
+    region = largest_stretched_region(v, slid, f)
+    assert 0.05 < region < 0.4
+    assert largest_stretched_region(v, 2.5 * slid @ rotation.T, f) == pytest.approx(region, abs=1e-9)
+    # The same kind of stretch in small pieces far apart is no region (though stretched_edge_fraction counts it).
+    edge = np.linalg.norm(v[f[:, 0]] - v[f[:, 1]], axis=1).mean()
+    spots = farthest_point_sampling(v, 40, 0)
+    speckled = v.copy()
+    speckled[spots] += 1.5 * edge * vertex_normals(v, f)[spots]
+    assert stretched_edge_fraction(v, speckled, f, factor=1.5) > 0.02
+    assert largest_stretched_region(v, speckled, f) < 0.01
+    cfg = load_config(CONFIG)
+    figures = {"chirality": 1.0, "stretched_edge_fraction": 0.03, "cycle_error": 0.0, "largest_stretched_region": region}
+    verdict = assess_figures(figures, cfg)
+    assert not verdict.ok and "slid along the target" in verdict.reasons[0]
+    assert assess_figures({**figures, "largest_stretched_region": 0.03}, cfg).ok
 
 
 def test_verdict_flags_a_mirrored_map_and_passes_the_right_one(blob):

@@ -11,6 +11,10 @@ at the map itself:
 * **tearing** (:func:`stretched_edge_fraction`): a limb matched to the wrong limb or a body matched the
   wrong way round has to tear the deformed source; the fraction of edges whose length changes by more
   than 2× jumps (scans, walk recording: about 1 % when right, 3–12 % when wrong);
+* **a slid or torn region** (:func:`largest_stretched_region`): where one part of the source slides along the target
+  (a tail along a longer tail) the stretch gathers in one connected patch; the largest patch of edges stretched or shrunk
+  more than 1.5× measured ≤ 3.9 % of the area on right maps of people and ≤ 5.9 % on right maps of animals, 13 % on an
+  animal scan that every other check passed (docs/global_matching.md, "Session 19");
 * **consistency** (:func:`cycle_error`): source → target → source should come back near where it started;
 * **descriptor agreement** (``feature_cost``, ``feature_cost_ratio``: the map's over the expected one of the best
   initial transport plan of the global stage): a cost above 0.6 of chance means the descriptors cannot decide;
@@ -36,7 +40,8 @@ import scipy.spatial
 from ds_registration.config import Config
 from ds_registration.display import CompactRepr
 
-__all__ = ["RegistrationQuality", "map_chirality", "stretched_edge_fraction", "cycle_error", "assess_map"]
+__all__ = ["RegistrationQuality", "map_chirality", "stretched_edge_fraction", "largest_stretched_region", "cycle_error",
+           "assess_map"]
 
 
 @dataclasses.dataclass(repr=False)
@@ -106,6 +111,40 @@ def mesh_edges(faces: np.ndarray) -> np.ndarray:
     return np.stack([keys // n, keys % n], axis=1)
 
 
+def largest_stretched_region(rest: np.ndarray, deformed: np.ndarray, faces: np.ndarray, factor: float = 1.5) -> float:
+    r"""Area fraction of the largest connected patch of edges whose length the deformation changes by more than
+    ``factor`` (either way), the deformed surface first scaled to the rest surface's area.
+
+    With :math:`\ell_e`, :math:`\ell'_e` an edge's rest and deformed lengths and :math:`s^2` the ratio of the
+    deformed to the rest area, an edge is stretched when :math:`|\log(\ell'_e / (s\,\ell_e))| > \log` ``factor``;
+    the stretched edges form a graph on the vertices, and the figure is the rest area (lumped vertex areas) of its
+    largest component over the total. Shapes of different sizes are compared by their shape alone; the stretch that
+    :func:`stretched_edge_fraction` counts anywhere on the surface counts here only where it gathers."""
+    import scipy.sparse
+    import scipy.sparse.csgraph
+
+    rest, deformed = np.asarray(rest, dtype=np.float64), np.asarray(deformed, dtype=np.float64)
+    f = np.asarray(faces, dtype=np.int64)
+    face_areas = 0.5 * np.linalg.norm(np.cross(rest[f[:, 1]] - rest[f[:, 0]], rest[f[:, 2]] - rest[f[:, 0]]), axis=1)
+    deformed_area = 0.5 * np.linalg.norm(np.cross(deformed[f[:, 1]] - deformed[f[:, 0]], deformed[f[:, 2]] - deformed[f[:, 0]]), axis=1).sum()
+    total = face_areas.sum()
+    if total <= 0 or deformed_area <= 0:
+        return 0.0
+    scale = np.sqrt(deformed_area / total)
+    edges = mesh_edges(f)
+    before = np.linalg.norm(rest[edges[:, 0]] - rest[edges[:, 1]], axis=1)
+    after = np.linalg.norm(deformed[edges[:, 0]] - deformed[edges[:, 1]], axis=1) / scale
+    stretched = edges[(before > 0) & (np.abs(np.log(np.maximum(after, 1e-300) / np.maximum(before, 1e-300))) > np.log(factor))]
+    if not len(stretched):
+        return 0.0
+    n = len(rest)
+    graph = scipy.sparse.coo_matrix((np.ones(len(stretched)), (stretched[:, 0], stretched[:, 1])), shape=(n, n))
+    _, label = scipy.sparse.csgraph.connected_components(graph, directed=False)
+    touched = np.unique(stretched)
+    vertex_areas = np.bincount(f.ravel(), np.repeat(face_areas / 3.0, 3), minlength=n)
+    return float(np.bincount(label[touched], vertex_areas[touched]).max() / total)
+
+
 def stretched_edge_fraction(rest: np.ndarray, deformed: np.ndarray, faces: np.ndarray, factor: float = 2.0) -> float:
     """Fraction of edges whose length the deformation changes by more than ``factor`` (either way).
 
@@ -157,6 +196,7 @@ def assess_map(source_vertices: np.ndarray, source_faces: np.ndarray, source_wei
     figures = {
         "chirality": map_chirality(source_vertices, normals_x, target_vertices[map_xy], normals_y[map_xy], source_weights),
         "stretched_edge_fraction": stretched_edge_fraction(source_vertices, deformed_source, source_faces),
+        "largest_stretched_region": largest_stretched_region(source_vertices, deformed_source, source_faces),
         "cycle_error": cycle_error(source_vertices, map_xy, map_yx, scale),
     }
     if features is not None:
@@ -192,6 +232,11 @@ def assess_figures(figures: dict, config: Config) -> RegistrationQuality:
     if figures["stretched_edge_fraction"] > qc.max_stretched_edges:
         reasons.append(f"the deformed source is torn: {100 * figures['stretched_edge_fraction']:.1f} % of its edges stretched "
                        f"or shrunk more than 2x (limit {100 * qc.max_stretched_edges:.1f} %): parts matched to the wrong parts")
+    region = figures.get("largest_stretched_region")
+    if region is not None and region > qc.max_stretched_region:
+        reasons.append(f"one region of {100 * region:.0f} % of the surface is stretched or shrunk more than 1.5x "
+                       f"(limit {100 * qc.max_stretched_region:.0f} %): a part slid along the target or was matched onto "
+                       "another part")
     if figures["cycle_error"] > qc.max_cycle_error:
         reasons.append(f"the two directions of the map disagree (cycle error {figures['cycle_error']:.3f} > {qc.max_cycle_error}): "
                        "parts slide or fold")
