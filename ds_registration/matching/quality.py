@@ -13,7 +13,7 @@ at the map itself:
   than 2× jumps (scans, walk recording: about 1 % when right, 3–12 % when wrong);
 * **a slid or torn region** (:func:`largest_stretched_region`): where one part of the source slides along the target
   (a tail along a longer tail) the stretch gathers in one connected patch; the largest patch of edges stretched or shrunk
-  more than 1.5× measured ≤ 3.9 % of the area on right maps of people and ≤ 5.9 % on right maps of animals, 13 % on an
+  more than 1.5× measured ≤ 6.5 % of the area on right maps of people and ≤ 5.9 % on right maps of animals, 13 % on an
   animal scan that every other check passed (docs/global_matching.md, "Session 19");
 * **consistency** (:func:`cycle_error`): source → target → source should come back near where it started;
 * **descriptor agreement** (``feature_cost``, ``feature_cost_ratio``: the map's over the expected one of the best
