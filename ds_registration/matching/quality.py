@@ -35,6 +35,8 @@ from __future__ import annotations
 import dataclasses
 
 import numpy as np
+import scipy.sparse
+import scipy.sparse.csgraph
 import scipy.spatial
 
 from ds_registration.config import Config
@@ -120,9 +122,6 @@ def largest_stretched_region(rest: np.ndarray, deformed: np.ndarray, faces: np.n
     the stretched edges form a graph on the vertices, and the figure is the rest area (lumped vertex areas) of its
     largest component over the total. Shapes of different sizes are compared by their shape alone; the stretch that
     :func:`stretched_edge_fraction` counts anywhere on the surface counts here only where it gathers."""
-    import scipy.sparse
-    import scipy.sparse.csgraph
-
     rest, deformed = np.asarray(rest, dtype=np.float64), np.asarray(deformed, dtype=np.float64)
     f = np.asarray(faces, dtype=np.int64)
     face_areas = 0.5 * np.linalg.norm(np.cross(rest[f[:, 1]] - rest[f[:, 0]], rest[f[:, 2]] - rest[f[:, 0]]), axis=1)
