@@ -41,6 +41,7 @@ import scipy.spatial
 
 from ds_registration.config import Config
 from ds_registration.display import CompactRepr
+from ds_registration.geometry.shape import Shape
 
 __all__ = ["RegistrationQuality", "map_chirality", "stretched_edge_fraction", "largest_stretched_region", "cycle_error",
            "assess_map"]
@@ -122,26 +123,28 @@ def largest_stretched_region(rest: np.ndarray, deformed: np.ndarray, faces: np.n
     the stretched edges form a graph on the vertices, and the figure is the rest area (lumped vertex areas) of its
     largest component over the total. Shapes of different sizes are compared by their shape alone; the stretch that
     :func:`stretched_edge_fraction` counts anywhere on the surface counts here only where it gathers."""
-    rest, deformed = np.asarray(rest, dtype=np.float64), np.asarray(deformed, dtype=np.float64)
-    f = np.asarray(faces, dtype=np.int64)
-    face_areas = 0.5 * np.linalg.norm(np.cross(rest[f[:, 1]] - rest[f[:, 0]], rest[f[:, 2]] - rest[f[:, 0]]), axis=1)
-    deformed_area = 0.5 * np.linalg.norm(np.cross(deformed[f[:, 1]] - deformed[f[:, 0]], deformed[f[:, 2]] - deformed[f[:, 0]]), axis=1).sum()
-    total = face_areas.sum()
-    if total <= 0 or deformed_area <= 0:
+    rest_shape, deformed_area = Shape(rest, faces), Shape(deformed, faces).area
+    if rest_shape.area <= 0 or deformed_area <= 0:
         return 0.0
-    scale = np.sqrt(deformed_area / total)
-    edges = mesh_edges(f)
-    before = np.linalg.norm(rest[edges[:, 0]] - rest[edges[:, 1]], axis=1)
-    after = np.linalg.norm(deformed[edges[:, 0]] - deformed[edges[:, 1]], axis=1) / scale
-    stretched = edges[(before > 0) & (np.abs(np.log(np.maximum(after, 1e-300) / np.maximum(before, 1e-300))) > np.log(factor))]
+    edges, ratio = _edge_log_ratios(rest_shape.vertices, np.asarray(deformed, dtype=np.float64), rest_shape.faces)
+    # log(l' / (s l)) with s the size ratio: the stretch relative to the shape's own scale.
+    stretched = edges[np.abs(ratio - 0.5 * np.log(deformed_area / rest_shape.area)) > np.log(factor)]
     if not len(stretched):
         return 0.0
-    n = len(rest)
+    n = rest_shape.n_vertices
     graph = scipy.sparse.coo_matrix((np.ones(len(stretched)), (stretched[:, 0], stretched[:, 1])), shape=(n, n))
     _, label = scipy.sparse.csgraph.connected_components(graph, directed=False)
     touched = np.unique(stretched)
-    vertex_areas = np.bincount(f.ravel(), np.repeat(face_areas / 3.0, 3), minlength=n)
-    return float(np.bincount(label[touched], vertex_areas[touched]).max() / total)
+    return float(np.bincount(label[touched], rest_shape.vertex_areas[touched]).max() / rest_shape.area)
+
+
+def _edge_log_ratios(rest: np.ndarray, deformed: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The mesh's edges of nonzero rest length and the log of each one's deformed over rest length."""
+    edges = mesh_edges(faces)
+    before = np.linalg.norm(rest[edges[:, 0]] - rest[edges[:, 1]], axis=1)
+    after = np.linalg.norm(deformed[edges[:, 0]] - deformed[edges[:, 1]], axis=1)
+    ok = before > 0
+    return edges[ok], np.log(np.maximum(after[ok], 1e-300) / before[ok])
 
 
 def stretched_edge_fraction(rest: np.ndarray, deformed: np.ndarray, faces: np.ndarray, factor: float = 2.0) -> float:
@@ -151,12 +154,8 @@ def stretched_edge_fraction(rest: np.ndarray, deformed: np.ndarray, faces: np.nd
     limb matched to the wrong part of the target has to tear the surface and shows as a jump (measured on
     the walk recording: 1 % for good frames, 7–12 % for frames with a leg on the wrong leg), while the
     residuals stay small because the torn source still lies on the target."""
-    edges = mesh_edges(faces)
-    before = np.linalg.norm(rest[edges[:, 0]] - rest[edges[:, 1]], axis=1)
-    after = np.linalg.norm(deformed[edges[:, 0]] - deformed[edges[:, 1]], axis=1)
-    ok = before > 0
-    ratio = np.abs(np.log(np.maximum(after[ok], 1e-300) / before[ok]))
-    return float(np.mean(ratio > np.log(factor)))
+    _, ratio = _edge_log_ratios(rest, deformed, faces)
+    return float(np.mean(np.abs(ratio) > np.log(factor)))
 
 
 def cycle_error(source_vertices: np.ndarray, map_xy: np.ndarray, map_yx: np.ndarray, scale: float) -> float:
