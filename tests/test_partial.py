@@ -150,29 +150,6 @@ def test_register_command_writes_the_observed_vertices_of_a_partial_scan(ring_sc
         assert code == 2
 
 
-def test_a_mesh_scan_with_holes_is_closed_by_poisson_and_registered_right():
-    # A scanner's own meshing leaves holes where it saw nothing; seen all round, such a mesh is rebuilt by Poisson from
-    # samples of its surface instead of being matched with its holes (which move its spectrum and descriptors).
-    template = load_human_template()
-    v, f = np.asarray(template.vertices, dtype=np.float64), np.asarray(template.faces, dtype=np.int64)
-    rotation = random_rotation(33)
-    posed = (pose_template(template, seed=7) - v.mean(0)) @ rotation.T
-    scale = np.sqrt(Shape(posed, f).area)
-    centres = posed[np.random.default_rng(7).choice(len(posed), 6, replace=False)]
-    far = scipy.spatial.cKDTree(centres).query(posed[f].mean(axis=1))[0] > 0.06 * scale
-    kept_faces = f[far]
-    used = np.unique(kept_faces)
-    index = np.full(len(posed), -1)
-    index[used] = np.arange(len(used))
-    result = register_scan_to_template((posed[used], index[kept_faces]), (v, f))
-    q = result.quality
-    assert result.scan_mesh.report["input"] == "mesh with holes" and result.scan_mesh.report["input_boundary_edges"] > 0
-    assert result.observed is None  # seen all round: the complete path
-    error = 100 * np.linalg.norm(result.deformed_template_vertices[used] - posed[used], axis=1) / scale
-    # Measured: 3.0 (ok); the same mesh matched with its holes, as before: 3.4.
-    assert q["ok"] and error.mean() < 3.25, (error.mean(), q["warnings"])
-
-
 def test_an_upper_body_is_told_partial_by_its_coverage_of_the_template():
     # Cut at the waist, a body is two-sided (low vector-area ratio), so only its coverage of the rigidly aligned template
     # says that it is partial; the complete path would refuse it for too little overlap.

@@ -30,7 +30,6 @@ from ds_registration.matching.registration import DeepShellsResult, feature_mode
 from ds_registration.scan.meshing import ScanError, ScanMesh, mesh_point_cloud
 from ds_registration.scan.partial import DESCRIPTOR_CHECK_MIN_RATIO, PARTIAL_RATIO, deformed_feature_cost, fit_partial, vector_area_ratio
 from ds_registration.scan.prealign import rigid_prealign
-from ds_registration.geometry.sampling import surface_samples
 from ds_registration.geometry.shape import Shape, as_shape, mesh_arrays, vertex_normals
 
 logger = logging.getLogger(__name__)
@@ -130,8 +129,7 @@ def mesh_scan(scan: Any, *, normals: np.ndarray | None = None, camera_locations:
               config: Any = None) -> tuple[ScanMesh, np.ndarray]:
     """The first stage of :func:`register_scan_to_template`, which needs no template: a point cloud goes
     through Poisson meshing (:func:`~ds_registration.scan.meshing.mesh_point_cloud`) to ``config.scan.mesh_vertices``,
-    a mesh is cleaned and remeshed to ``config.remesh.target_vertices`` — or, when it has holes but is seen all round,
-    rebuilt by Poisson from samples of its surface (:func:`_closed_scan_mesh`). Returns ``(scan mesh, the scan's points)`` — the points
+    a mesh is cleaned and remeshed to ``config.remesh.target_vertices``. Returns ``(scan mesh, the scan's points)`` — the points
     the residuals are measured against (a mesh scan: its vertices as given)."""
     cfg = load_config(config)
     sc, rm = cfg.scan, cfg.remesh
@@ -140,10 +138,8 @@ def mesh_scan(scan: Any, *, normals: np.ndarray | None = None, camera_locations:
 
         t = time.perf_counter()
         vertices, faces = mesh_arrays(scan)
-        shape, report = as_shape((vertices, faces), on_components="largest")
+        shape, _ = as_shape((vertices, faces), on_components="largest")
         v, f = shape.vertices, shape.faces
-        if report.boundary_edges and vector_area_ratio(v, f) <= PARTIAL_RATIO:
-            return _closed_scan_mesh(shape, report.boundary_edges, cfg), np.asarray(vertices, dtype=np.float64)
         if abs(shape.n_vertices - rm.target_vertices) > 0.1 * rm.target_vertices:
             v, f = remesh(v, f, rm.target_vertices, seed=cfg.seed)
         mesh = ScanMesh(v, f, np.ones(len(v)), {"seconds": {"remesh": time.perf_counter() - t}, "input": "mesh"})
@@ -154,27 +150,6 @@ def mesh_scan(scan: Any, *, normals: np.ndarray | None = None, camera_locations:
         camera_locations=camera_locations, target_vertices=sc.mesh_vertices, seed=cfg.seed,
     )
     return mesh, points
-
-
-#: Surface samples a mesh scan with holes is rebuilt from (about the virtual scanner's point count).
-HOLED_MESH_SAMPLES = 100_000
-
-
-def _closed_scan_mesh(shape: Shape, boundary_edges: int, cfg: Config) -> ScanMesh:
-    """A mesh scan seen all round but with holes (a scanner's own meshing leaves them where it saw nothing), rebuilt
-    as a point-cloud scan is: Poisson from samples of its surface with its faces' normals. The holes change the
-    shape's Laplacian spectrum and its descriptors around them; Poisson closes them smoothly. Measured on SCAPE
-    pairs with eight holes of 0.08 √area each in the target (15 % of the surface; ``tools/holes_bench.py``):
-    docs/global_matching.md, "Session 20". A scan seen from one side keeps its boundary (the partial path)."""
-    sc = cfg.scan
-    points, normals = surface_samples(shape.vertices, shape.faces, HOLED_MESH_SAMPLES, cfg.seed)
-    logger.info("the scan mesh has holes (%d boundary edges): rebuilt by Poisson from %d samples of its surface",
-                boundary_edges, HOLED_MESH_SAMPLES)
-    mesh = mesh_point_cloud(points, normals, depth=sc.poisson_depth, density_quantile=sc.density_quantile,
-                            target_vertices=sc.mesh_vertices, outlier_std_ratio=None, seed=cfg.seed)
-    mesh.report["input"] = "mesh with holes"
-    mesh.report["input_boundary_edges"] = int(boundary_edges)
-    return mesh
 
 
 def register_scan_to_template(
