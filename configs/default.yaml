@@ -89,6 +89,7 @@ remesh:
   target_vertices: 5000      # the unified resolution scans and templates meet at
   irregular_inputs: false    # remesh irregularly sampled inputs internally, maps carried back (see README)
   anisotropy_threshold: 3.0  # 90th/10th percentile ratio of vertex areas that counts as irregular
+  min_hole_edges: 12         # holes of at least this many boundary edges are closed before matching (a fan to the centroid), maps carried back; 0 = never
 
 scan:
   poisson_depth: 8           # Open3D Poisson octree depth: 2^depth cells across the object

@@ -200,9 +200,14 @@ class RemeshConfig:
     target_vertices: int = 5000  # one unified resolution for scans and templates
     irregular_inputs: bool = False  # remesh irregularly sampled inputs internally, maps carried back (see README)
     anisotropy_threshold: float = 3.0  # ratio of 90th to 10th percentile vertex area that counts as irregular
+    # Holes of at least this many boundary edges are closed (a fan to the centroid) before matching, maps carried back;
+    # 0 = never. The benchmark meshes' own loops have at most 4 edges (docs/global_matching.md, session 20).
+    min_hole_edges: int = 12
 
     def validate(self):
         _positive(self, "target_vertices", "anisotropy_threshold")
+        if self.min_hole_edges < 0 or self.min_hole_edges in (1, 2):
+            raise ConfigError(f"remesh.min_hole_edges must be 0 (never) or at least 3, got {self.min_hole_edges}")
 
 
 @dataclasses.dataclass(frozen=True)

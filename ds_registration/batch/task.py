@@ -87,7 +87,7 @@ def prepare_template(path: "str | os.PathLike", config: Any = None, weights: Any
     if regularise_input(matched, cfg)[2] is None:  # used as it is: prepare it here, once
         matched = preprocess(matched, cfg, cache=cfg.cache.enabled)
     else:
-        logger.info("%s is irregularly sampled: each worker matches through a remeshed stand-in (prepared there)", path)
+        logger.info("%s is irregularly sampled or has holes: each worker matches through a stand-in (prepared there)", path)
     weights_path = weights_option(weights)
     model = weights_path
     if weights_path not in (None, "auto"):

@@ -125,9 +125,10 @@ def registration_deep_shells(
 
 def _register_regularised(source, target, max_correspondence_distance, cfg: Config, weights, init=None, init_correspondence=None) -> DeepShellsResult:
     t = time.perf_counter()
-    src, tgt = regularise_input(source, cfg), regularise_input(target, cfg)
+    warm = init_correspondence is not None
+    src, tgt = regularise_input(source, cfg, close_holes=not warm), regularise_input(target, cfg, close_holes=not warm)
     remesh_seconds = time.perf_counter() - t
-    if init_correspondence is not None and (src[2] is not None or tgt[2] is not None):
+    if warm and (src[2] is not None or tgt[2] is not None):
         raise ValueError("init_correspondence cannot be combined with remesh.irregular_inputs on irregular inputs")
     result = _register(src[0], tgt[0], max_correspondence_distance, cfg, weights, init, init_correspondence)
     if src[2] is None and tgt[2] is None:

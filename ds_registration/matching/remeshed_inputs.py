@@ -12,6 +12,7 @@ import scipy.spatial
 from ds_registration.display import CompactRepr
 from ds_registration.config import Config
 from ds_registration.geometry.preprocess import PreparedShape
+from ds_registration.geometry.holes import fill_holes
 from ds_registration.geometry.remesh import remesh, sampling_irregularity, surface_barycentric, transfer_map
 from ds_registration.geometry.shape import as_shape, mesh_arrays
 from ds_registration.matching.result import DeepShellsResult
@@ -33,21 +34,28 @@ class StandIn(CompactRepr):
     kept: np.ndarray  # (n_input,) bool
 
 
-def regularise_input(obj: Any, config: Config):
-    """An irregularly sampled input is remeshed to the unified resolution (SHOT and the marginals
-    depend on vertex density); returns (what to match, input (V, F), map input vertex -> remeshed
-    vertex) — the last two None when the input is used as it is."""
+def regularise_input(obj: Any, config: Config, close_holes: bool = True):
+    """An input with holes is matched closed (:func:`~ds_registration.geometry.holes.fill_holes`: the holes move the
+    spectrum and the descriptors), an irregularly sampled one remeshed to the unified resolution (SHOT and the marginals
+    depend on vertex density; ``remesh.irregular_inputs``); returns (what to match, input (V, F), map input vertex ->
+    stand-in vertex) — the last two None when the input is used as it is. ``close_holes=False``: holes are kept (a warm
+    start's correspondence refers to the input's own vertices)."""
     rc = config.remesh
-    if not rc.irregular_inputs or isinstance(obj, PreparedShape):
+    min_hole_edges = rc.min_hole_edges if close_holes else 0
+    if isinstance(obj, PreparedShape) or not (rc.irregular_inputs or min_hole_edges):
         return obj, None, None
 
     vertices, faces = (np.asarray(a) for a in mesh_arrays(obj))
     shape, report = as_shape((vertices, faces), on_components=config.preprocess.on_components)
-    irregularity = sampling_irregularity(shape.vertices, shape.faces)
-    if irregularity <= rc.anisotropy_threshold:
+    rv, rf, holes = fill_holes(shape.vertices, shape.faces, min_hole_edges) if min_hole_edges else (shape.vertices, shape.faces, 0)
+    irregularity = sampling_irregularity(shape.vertices, shape.faces) if rc.irregular_inputs else 0.0
+    if not holes and irregularity <= rc.anisotropy_threshold:
         return obj, None, None
-    logger.info("input sampling is irregular (area ratio %.1f > %.1f): remeshing to %d vertices", irregularity, rc.anisotropy_threshold, rc.target_vertices)
-    rv, rf = remesh(shape.vertices, shape.faces, rc.target_vertices, seed=config.seed)
+    if holes:
+        logger.info("the input has %d holes of at least %d edges: matched closed, maps carried back", holes, min_hole_edges)
+    if irregularity > rc.anisotropy_threshold:
+        logger.info("input sampling is irregular (area ratio %.1f > %.1f): remeshing to %d vertices", irregularity, rc.anisotropy_threshold, rc.target_vertices)
+        rv, rf = remesh(rv, rf, rc.target_vertices, seed=config.seed)
     vertices = np.asarray(vertices, dtype=np.float64)
     kept = np.zeros(len(vertices), dtype=bool)
     kept[report.vertex_map] = True

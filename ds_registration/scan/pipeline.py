@@ -269,8 +269,13 @@ def register_scan_mesh(
 
     t = time.perf_counter()
     say("Deep Shells registration" + (" (warm start)" if init_correspondence is not None else ""))
+    # A point-cloud scan's Poisson mesh keeps its openings (density-trimmed where no point was: its loops reach 14-36
+    # edges, and the scan benchmarks were measured with them open); a mesh given as the scan has its holes closed as
+    # the plain call does (remesh.min_hole_edges).
+    matching = cfg if scan_mesh.report.get("input") == "mesh" else dataclasses.replace(
+        cfg, remesh=dataclasses.replace(cfg.remesh, min_hole_edges=0))
     result = registration_deep_shells(
-        template, (scan_mesh.vertices, scan_mesh.faces), config=cfg, weights=weights,
+        template, (scan_mesh.vertices, scan_mesh.faces), config=matching, weights=weights,
         init=None if init_correspondence is not None else transform, init_correspondence=init_correspondence,
     )
     timings["deep_shells"] = time.perf_counter() - t
