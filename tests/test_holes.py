@@ -45,6 +45,14 @@ def test_loops_shorter_than_the_limit_stay_open():
     assert fill_holes(v, f, min_edges=sizes[-1] + 1)[2] == 0
 
 
+def test_an_opening_that_is_the_shapes_own_stays_open():
+    sphere = trimesh.creation.icosphere(subdivisions=3)
+    v, f = np.asarray(sphere.vertices), np.asarray(sphere.faces)
+    hemisphere = f[v[f].mean(axis=1)[:, 2] > 0]  # its rim's cap would be half its area
+    assert len(boundary_loops(hemisphere)) == 1 and fill_holes(v, hemisphere, min_edges=3)[2] == 0
+    assert fill_holes(v, hemisphere, min_edges=3, max_area=0.6)[2] == 1
+
+
 @pytest.mark.parametrize("min_hole_edges", [12, 0])
 def test_a_body_with_holes_is_matched_closed_and_its_map_refers_to_its_own_vertices(min_hole_edges):
     import ds_registration as dsr

@@ -2,9 +2,9 @@
 
 A hole changes the Laplace–Beltrami spectrum (the boundary condition reaches the whole shape) and the descriptors
 around it, so a body with a scanner's holes matches worse than the same body closed. Each loop of at least
-``min_edges`` boundary edges is closed by a fan of triangles to one new vertex at the loop's centroid, oriented with
-the faces around it; the input's vertices keep their indices (the new ones follow), so maps on the closed copy carry
-back to the input by dropping the new vertices. Measured on FAUST_r and SCAPE pairs with holes punched in the target
+``min_edges`` boundary edges whose cap covers at most ``max_area`` of the surface is closed by a fan of triangles to
+one new vertex at the loop's centroid, oriented with the faces around it; the input's vertices keep their indices (the
+new ones follow), so maps on the closed copy carry back to the input by dropping the new vertices. Measured on FAUST_r and SCAPE pairs with holes punched in the target
 (``tools/holes_bench.py``): docs/global_matching.md, "Session 20".
 """
 
@@ -35,16 +35,32 @@ def boundary_loops(faces: np.ndarray) -> list[np.ndarray]:
     return loops
 
 
-def fill_holes(vertices: np.ndarray, faces: np.ndarray, min_edges: int = 12) -> tuple[np.ndarray, np.ndarray, int]:
-    """``(vertices', faces', holes filled)``: each boundary loop of at least ``min_edges`` edges closed by a fan to
-    a new vertex at its centroid (appended after the input's vertices, which keep their indices)."""
+def fill_holes(vertices: np.ndarray, faces: np.ndarray, min_edges: int = 12,
+               max_area: float = 0.1) -> tuple[np.ndarray, np.ndarray, int]:
+    """``(vertices', faces', holes filled)``: each boundary loop of at least ``min_edges`` edges whose cap would cover
+    at most ``max_area`` of the mesh's area closed by a fan to a new vertex at its centroid (appended after the input's
+    vertices, which keep their indices). Larger openings are the shape's own (a sheet's rim, a body cut in half) and
+    stay open."""
     vertices = np.asarray(vertices, dtype=np.float64)
     faces = np.asarray(faces, dtype=np.int64)
-    loops = [loop for loop in boundary_loops(faces) if len(loop) >= min_edges]
-    if not loops:
+    area = _areas(vertices, faces).sum()
+    first, centres, caps = len(vertices), [], []
+    for loop in boundary_loops(faces):
+        if len(loop) < min_edges:
+            continue
+        # A boundary edge a -> b lies in a face wound a -> b, so the cap's face over it runs b -> a.
+        cap = np.stack([np.roll(loop, -1), loop, np.full(len(loop), first)], axis=1)
+        centre = vertices[loop].mean(axis=0)
+        if _areas(np.vstack([vertices, centre]), cap).sum() > max_area * area:
+            continue
+        cap[:, 2] += len(centres)
+        centres.append(centre)
+        caps.append(cap)
+    if not caps:
         return vertices, faces, 0
-    centres = np.array([vertices[loop].mean(axis=0) for loop in loops])
-    first = len(vertices)
-    # A boundary edge a -> b lies in a face wound a -> b, so the cap's face over it runs b -> a.
-    caps = [np.stack([np.roll(loop, -1), loop, np.full(len(loop), first + i)], axis=1) for i, loop in enumerate(loops)]
-    return np.vstack([vertices, centres]), np.vstack([faces, *caps]), len(loops)
+    return np.vstack([vertices, *centres]), np.vstack([faces, *caps]), len(caps)
+
+
+def _areas(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    corners = vertices[faces]
+    return 0.5 * np.linalg.norm(np.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0]), axis=1)

@@ -11,7 +11,7 @@ import scipy.spatial
 
 from ds_registration.display import CompactRepr
 from ds_registration.config import Config
-from ds_registration.geometry.preprocess import PreparedShape
+from ds_registration.geometry.preprocess import PreparedShape, check_size
 from ds_registration.geometry.holes import fill_holes
 from ds_registration.geometry.remesh import remesh, sampling_irregularity, surface_barycentric, transfer_map
 from ds_registration.geometry.shape import as_shape, mesh_arrays
@@ -47,7 +47,10 @@ def regularise_input(obj: Any, config: Config, close_holes: bool = True):
 
     vertices, faces = (np.asarray(a) for a in mesh_arrays(obj))
     shape, report = as_shape((vertices, faces), on_components=config.preprocess.on_components)
-    rv, rf, holes = fill_holes(shape.vertices, shape.faces, min_hole_edges) if min_hole_edges else (shape.vertices, shape.faces, 0)
+    rv, rf, holes = shape.vertices, shape.faces, 0
+    check_size(shape.n_vertices, config.preprocess.num_eigenpairs)  # before a stand-in is built from it
+    if min_hole_edges and report.boundary_edges >= min_hole_edges:
+        rv, rf, holes = fill_holes(shape.vertices, shape.faces, min_hole_edges)
     irregularity = sampling_irregularity(shape.vertices, shape.faces) if rc.irregular_inputs else 0.0
     if not holes and irregularity <= rc.anisotropy_threshold:
         return obj, None, None
