@@ -47,8 +47,8 @@ def regularise_input(obj: Any, config: Config, close_holes: bool = True):
 
     vertices, faces = (np.asarray(a) for a in mesh_arrays(obj))
     shape, report = as_shape((vertices, faces), on_components=config.preprocess.on_components)
-    rv, rf, holes = shape.vertices, shape.faces, 0
     check_size(shape.n_vertices, config.preprocess.num_eigenpairs)  # before a stand-in is built from it
+    rv, rf, holes = shape.vertices, shape.faces, 0
     if min_hole_edges and report.boundary_edges >= min_hole_edges:
         rv, rf, holes = fill_holes(shape.vertices, shape.faces, min_hole_edges)
     irregularity = sampling_irregularity(shape.vertices, shape.faces) if rc.irregular_inputs else 0.0
