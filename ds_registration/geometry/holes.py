@@ -4,13 +4,15 @@ A hole changes the Laplace–Beltrami spectrum (the boundary condition reaches t
 around it, so a body with a scanner's holes matches worse than the same body closed. Each loop of at least
 ``min_edges`` boundary edges whose cap covers at most ``max_area`` of the surface is closed by a fan of triangles to
 one new vertex at the loop's centroid, oriented with the faces around it; the input's vertices keep their indices (the
-new ones follow), so maps on the closed copy carry back to the input by dropping the new vertices. Measured on FAUST_r and SCAPE pairs with holes punched in the target
-(``tools/holes_bench.py``): docs/global_matching.md, "Session 20".
+new ones follow), so maps on the closed copy carry back to the input by dropping the new vertices. Measured on FAUST_r
+and SCAPE pairs with holes punched in the target (``tools/holes_bench.py``): docs/global_matching.md, "Session 20".
 """
 
 from __future__ import annotations
 
 import numpy as np
+
+from ds_registration.geometry.shape import Shape
 
 __all__ = ["boundary_loops", "fill_holes"]
 
@@ -41,26 +43,19 @@ def fill_holes(vertices: np.ndarray, faces: np.ndarray, min_edges: int = 12,
     at most ``max_area`` of the mesh's area closed by a fan to a new vertex at its centroid (appended after the input's
     vertices, which keep their indices). Larger openings are the shape's own (a sheet's rim, a body cut in half) and
     stay open."""
-    vertices = np.asarray(vertices, dtype=np.float64)
-    faces = np.asarray(faces, dtype=np.int64)
-    area = _areas(vertices, faces).sum()
-    first, centres, caps = len(vertices), [], []
+    shape = Shape(vertices, faces)
+    vertices, faces = shape.vertices, shape.faces
+    centres, caps = [], []
     for loop in boundary_loops(faces):
         if len(loop) < min_edges:
             continue
-        # A boundary edge a -> b lies in a face wound a -> b, so the cap's face over it runs b -> a.
-        cap = np.stack([np.roll(loop, -1), loop, np.full(len(loop), first)], axis=1)
         centre = vertices[loop].mean(axis=0)
-        if _areas(np.vstack([vertices, centre]), cap).sum() > max_area * area:
+        cap_area = 0.5 * np.linalg.norm(np.cross(vertices[loop] - centre, vertices[np.roll(loop, -1)] - centre), axis=1).sum()
+        if cap_area > max_area * shape.area:
             continue
-        cap[:, 2] += len(centres)
+        # A boundary edge a -> b lies in a face wound a -> b, so the cap's face over it runs b -> a.
+        caps.append(np.stack([np.roll(loop, -1), loop, np.full(len(loop), len(vertices) + len(centres))], axis=1))
         centres.append(centre)
-        caps.append(cap)
     if not caps:
         return vertices, faces, 0
     return np.vstack([vertices, *centres]), np.vstack([faces, *caps]), len(caps)
-
-
-def _areas(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
-    corners = vertices[faces]
-    return 0.5 * np.linalg.norm(np.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0]), axis=1)
