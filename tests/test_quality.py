@@ -9,7 +9,8 @@ from ds_registration import load_config
 from ds_registration.evaluation import synthetic
 from ds_registration.geometry.sampling import farthest_point_sampling
 from ds_registration.geometry.shape import vertex_normals
-from ds_registration.matching.quality import assess_figures, assess_map, largest_stretched_region, map_chirality, stretched_edge_fraction
+from ds_registration.matching.quality import (assess_figures, assess_map, largest_stretched_region, map_chirality,
+                                              stretched_edge_fraction, torn_seam_length)
 from ds_registration.matching.registration import registration_deep_shells
 
 CONFIG = {**SMALL, "cache": {"enabled": False}}
@@ -171,6 +172,54 @@ def _assess(source, target, faces, mapping):
     back = scipy.spatial.cKDTree(py.vertices[mapping]).query(py.vertices)[1]
     return assess_map(px.vertices, px.shape.faces, px.mass, py.vertices, py.shape.faces, mapping, back, py.vertices[mapping],
                       cfg)
+
+
+def test_a_map_that_jumps_along_a_seam_is_flagged():
+    """Two poses of the CC0 body: the true map has no seam; the true map with the upper body turned round (each upper
+    vertex sent to the vertex at its position turned 180 degrees about the vertical axis) jumps around the waist, the
+    swapped arms at the shoulders; single vertices one ring off add nothing; the figure is free of scale and pose."""
+    from ds_registration.assets.template import load_human_template, pose_template
+
+    template = load_human_template()
+    v, f = template.vertices.astype(np.float64), template.faces
+    source = pose_template(template, seed=3)
+    target = pose_template(template, seed=8) @ synthetic.random_rotation(5).T
+    identity = np.arange(len(v))
+    tree = scipy.spatial.cKDTree(v)
+    upper = v[:, 1] > np.percentile(v[:, 1], 55)
+    centre = v[upper].mean(axis=0)
+    turned = identity.copy()
+    turned[upper] = tree.query((v[upper] - centre) * np.array([-1.0, 1.0, -1.0]) + centre)[1]
+    rng = np.random.default_rng(0)
+    speckled = identity.copy()
+    spots = rng.choice(len(v), 300, replace=False)
+    speckled[spots] = tree.query(v[spots], k=4)[1][:, 3]
+    assert torn_seam_length(source, f, target, f, identity) == 0.0
+    assert torn_seam_length(source, f, target, f, speckled) == 0.0
+    seam = torn_seam_length(source, f, target, f, turned)
+    assert seam > 1.0
+    assert torn_seam_length(2.0 * source, f, 0.3 * target @ synthetic.random_rotation(1).T, f, turned) == pytest.approx(seam)
+    assert torn_seam_length(source, f, target, f, _arm_swap(template)[0]) > 1.0
+    wrong, right = _assess(source, target, f, turned), _assess(source, target, f, identity)
+    assert right.ok, right
+    assert not wrong.ok and any("jumps along a seam" in r for r in wrong.reasons), wrong
+
+
+@pytest.mark.data
+@pytest.mark.slow
+def test_a_full_resolution_upper_body_turned_round_is_flagged(shared_data):
+    """SCAPE 69 -> 56 as published (12,500 vertices), the source turned at random: the default call matches the upper
+    body turned round (19.7 x100), which keeps orientation, hardly stretches the deformation and agrees with the
+    descriptors as well as the ground truth does (0.132 against 0.131); only the map's seam around the waist gives it
+    away. Right or flagged."""
+    from ds_registration.evaluation.datasets import evaluation_dataset
+    from ds_registration.evaluation.synthetic import random_rotation
+
+    ds = evaluation_dataset("scape_original", shared_data)
+    (va, fa), (vb, fb) = ds.shape(69), ds.shape(56)
+    result = registration_deep_shells((va @ random_rotation(1000 * 69 + 56).T, fa), (vb, fb))
+    error = mean_euclidean_error((vb, fb), result.source_to_target, np.arange(len(va)))
+    assert error < 0.05 or not result.quality.ok, (error, result.quality.figures.get("torn_seam_length"))
 
 
 def test_a_rescued_orientation_must_beat_the_mirrored_map_clearly():

@@ -392,8 +392,8 @@ class EvaluationDataset:
 
     ``name``
         The dataset's name (``faust_r``, ``scape``, ``faust_r_anisotropic``, ``scape_anisotropic``, ``faust_r_graded``,
-        ``scape_graded``, and each of
-        them with ``_rotated``: every source turned by a uniformly random rotation, seeded by its id).
+        ``scape_graded``, ``faust_r_decimated``, ``scape_decimated``, ``scape_original`` (the published 12,500-vertex
+        meshes), and each of them with ``_rotated``: every source turned by a uniformly random rotation, seeded by its id).
     ``shape(i) -> (V, F)``
         Shape ``i`` as a target: the plain shape, or for the ``*_graded`` variants another triangulation of it whose
         density varies smoothly across the body (:func:`ds_registration.evaluation.synthetic.graded_remesh`, seeded by
@@ -570,6 +570,27 @@ class ScapeEvaluation(EvaluationDataset):
         return scape_test_pairs()
 
 
+class ScapeOriginal(ScapeRemeshed):
+    """The SCAPE meshes as published (12,500 vertices, vertex ids shared by every pose), with the remeshed collection's
+    template points (:attr:`ScapeRemeshed.template_ids`) as ground truth: what a user who passes the meshes as they are
+    registers."""
+
+    def shape(self, i: int) -> tuple[np.ndarray, np.ndarray]:
+        return self.original(int(i))
+
+    def gt(self, i: int) -> np.ndarray:
+        return np.asarray(self.template_ids, dtype=np.int64)
+
+
+class ScapeOriginalEvaluation(ScapeEvaluation):
+    """SCAPE test shapes 052–071 at their published resolution (:class:`ScapeOriginal`); fixed pairs :func:`scape_test_pairs`."""
+
+    base_name = "scape_original"
+
+    def _open(self):
+        return ScapeOriginal(self._root)
+
+
 class FolderCollection:
     """Any folder of shapes with ``.vts`` ground truth (:mod:`ds_registration.learning.folder`): shape ``i`` is the
     ``i``-th file by name; its ground truth ``<gt>/<name>.vts`` (default: ``corres/`` in or beside the folder)."""
@@ -644,7 +665,7 @@ EVALUATION_DATASETS: tuple[str, ...] = (
     "faust_r", "scape", "faust_r_anisotropic", "scape_anisotropic", "faust_r_graded", "scape_graded",
     "faust_r_rotated", "scape_rotated", "faust_r_anisotropic_rotated", "scape_anisotropic_rotated",
     "faust_r_graded_rotated", "scape_graded_rotated", "faust_r_decimated", "scape_decimated",
-    "faust_r_decimated_rotated", "scape_decimated_rotated",
+    "faust_r_decimated_rotated", "scape_decimated_rotated", "scape_original", "scape_original_rotated",
     "folder",
 )
 
@@ -658,7 +679,7 @@ def evaluation_dataset(name: str, root: "str | os.PathLike | None" = None) -> Ev
     rotated = name.endswith("_rotated")
     plain = name.removesuffix("_rotated")
     base = plain.removesuffix("_anisotropic").removesuffix("_graded").removesuffix("_decimated")
-    kind = {"faust_r": FaustREvaluation, "scape": ScapeEvaluation}[base]
+    kind = {"faust_r": FaustREvaluation, "scape": ScapeEvaluation, "scape_original": ScapeOriginalEvaluation}[base]
     return kind(root, anisotropic=plain.endswith("_anisotropic"), rotated=rotated, graded=plain.endswith("_graded"),
                 decimated=plain.endswith("_decimated"))
 

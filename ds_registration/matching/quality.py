@@ -15,6 +15,9 @@ at the map itself:
   (a tail along a longer tail) the stretch gathers in one connected patch; the largest patch of edges stretched or shrunk
   more than 1.5× measured ≤ 6.5 % of the area on right maps of people and ≤ 5.9 % on right maps of animals, 13 % on an
   animal scan that every other check passed (docs/global_matching.md, "Session 19");
+* **a seam** (:func:`torn_seam_length`): a map can jump where the smooth deformation cannot tear — around the waist of
+  an upper body matched turned round, at the root of a limb on another limb; right maps measured 0 (above a jump of
+  0.15 × √area), a turned upper body that every other check passed 0.21 (docs/global_matching.md, "Session 21");
 * **consistency** (:func:`cycle_error`): source → target → source should come back near where it started;
 * **descriptor agreement** (``feature_cost``, ``feature_cost_ratio``: the map's over the expected one of the best
   initial transport plan of the global stage): a cost above 0.6 of chance means the descriptors cannot decide;
@@ -43,8 +46,8 @@ from ds_registration.config import Config
 from ds_registration.display import CompactRepr
 from ds_registration.geometry.shape import Shape
 
-__all__ = ["RegistrationQuality", "map_chirality", "stretched_edge_fraction", "largest_stretched_region", "cycle_error",
-           "assess_map"]
+__all__ = ["RegistrationQuality", "map_chirality", "stretched_edge_fraction", "largest_stretched_region", "torn_seam_length",
+           "cycle_error", "assess_map"]
 
 
 @dataclasses.dataclass(repr=False)
@@ -158,6 +161,36 @@ def stretched_edge_fraction(rest: np.ndarray, deformed: np.ndarray, faces: np.nd
     return float(np.mean(np.abs(ratio) > np.log(factor)))
 
 
+#: A map "jumps" across a source edge whose image is this much longer than the edge (over sqrt(area)): the largest
+#: jump measured on 132 right maps was 0.149 (FAUST_r 80→99, at the neck), the turned upper bodies' seams jump 0.15–0.2.
+SEAM_JUMP = 0.15
+
+
+def torn_seam_length(source_vertices: np.ndarray, source_faces: np.ndarray, target_vertices: np.ndarray,
+                     target_faces: np.ndarray, map_xy: np.ndarray, jump: float = SEAM_JUMP) -> float:
+    r"""Length of the seams along which a map jumps: the total rest length, over :math:`\sqrt{\mathrm{area}}` of the
+    source, of the source edges whose images lie more than ``jump`` × :math:`\sqrt{\mathrm{area}}` of the target
+    further apart than the edge is long.
+
+    With :math:`\ell_{ij}` an edge's length and :math:`\ell'_{ij} = \lVert y_{\pi(i)} - y_{\pi(j)}\rVert` that of its
+    image, both over their shape's :math:`\sqrt{\mathrm{area}}`, the figure is :math:`\sum \ell_{ij}` over the edges with
+    :math:`\ell'_{ij} - \ell_{ij} >` ``jump``. The map is a nearest-neighbour assignment after a smooth deformation, so it
+    can jump where the deformed source cannot tear (:func:`stretched_edge_fraction` sees the deformation, not the
+    map): a half of a body matched turned round jumps from front to back around the waist, a limb on another limb
+    at its root. Measured (docs/global_matching.md, "Session 21"): 0 on every right map of people and animals
+    (132 maps, six meshings), 0.21 on the full-resolution SCAPE pair 69→56 with its upper body turned round
+    (19.7 ×100, every other check passed), 0.23–0.26 on two animal maps with legs on the wrong legs."""
+    v = np.asarray(source_vertices, dtype=np.float64)
+    w = np.asarray(target_vertices, dtype=np.float64)
+    source_scale, target_scale = np.sqrt(Shape(v, source_faces).area), np.sqrt(Shape(w, target_faces).area)
+    if source_scale <= 0 or target_scale <= 0:
+        return 0.0
+    edges = mesh_edges(source_faces)
+    rest = np.linalg.norm(v[edges[:, 0]] - v[edges[:, 1]], axis=1) / source_scale
+    image = np.linalg.norm(w[map_xy[edges[:, 0]]] - w[map_xy[edges[:, 1]]], axis=1) / target_scale
+    return float(rest[image - rest > jump].sum())
+
+
 def cycle_error(source_vertices: np.ndarray, map_xy: np.ndarray, map_yx: np.ndarray, scale: float) -> float:
     """Mean distance between a source vertex and where source → target → source brings it, over ``scale``
     (e.g. sqrt of the source area): near 0 for a consistent pair of maps, large where they slide or fold."""
@@ -196,6 +229,9 @@ def assess_map(source_vertices: np.ndarray, source_faces: np.ndarray, source_wei
         "stretched_edge_fraction": stretched_edge_fraction(source_vertices, deformed_source, source_faces),
         "largest_stretched_region": largest_stretched_region(source_vertices, deformed_source, source_faces),
         "cycle_error": cycle_error(source_vertices, map_xy, map_yx, scale),
+        "torn_seam_length": torn_seam_length(source_vertices, source_faces, target_vertices, target_faces, map_xy),
+        **{f"torn_seam_{j}": torn_seam_length(source_vertices, source_faces, target_vertices, target_faces, map_xy, j)
+           for j in (0.1, 0.12, 0.17)},  # TEMPORARY analysis
     }
     if features is not None:
         figures["feature_cost"] = map_feature_cost(features[0], features[1], map_xy, source_weights)
@@ -235,6 +271,11 @@ def assess_figures(figures: dict, config: Config) -> RegistrationQuality:
         reasons.append(f"one region of {100 * region:.0f} % of the surface is stretched or shrunk more than 1.5x "
                        f"(limit {100 * qc.max_stretched_region:.0f} %): a part slid along the target or was matched onto "
                        "another part")
+    seam = figures.get("torn_seam_length")
+    if seam is not None and seam > qc.max_torn_seam:
+        reasons.append(f"the map jumps along a seam: source edges {seam:.2f} x sqrt(area) long in all land more than "
+                       f"{SEAM_JUMP} x sqrt(area) apart on the target (limit {qc.max_torn_seam}): a part matched turned round, "
+                       "or onto another part")
     if figures["cycle_error"] > qc.max_cycle_error:
         reasons.append(f"the two directions of the map disagree (cycle error {figures['cycle_error']:.3f} > {qc.max_cycle_error}): "
                        "parts slide or fold")
