@@ -207,11 +207,12 @@ def test_a_map_that_jumps_along_a_seam_is_flagged():
 
 @pytest.mark.data
 @pytest.mark.slow
-def test_a_full_resolution_upper_body_turned_round_is_flagged(shared_data):
-    """SCAPE 69 -> 56 as published (12,500 vertices), the source turned at random: the default call matches the upper
-    body turned round (19.7 x100), which keeps orientation, hardly stretches the deformation and agrees with the
-    descriptors as well as the ground truth does (0.132 against 0.131); only the map's seam around the waist gives it
-    away. Right or flagged."""
+def test_a_full_resolution_upper_body_turned_round_is_caught_by_its_seam(shared_data):
+    """SCAPE 69 -> 56 as published (12,500 vertices), the source turned at random: the run-off and the re-anchoring end
+    with the upper body turned round (19.7 x100), which keeps orientation, hardly stretches the deformation and agrees
+    with the descriptors as well as the ground truth does (0.132 against 0.131); only the map's seam around the waist
+    gives it away, and the turned-half repair, run for the seam, finds the right map (2.3, 11 % more expensive by the
+    descriptors, no seam). Right or flagged must hold on every machine; repaired is what was measured."""
     from ds_registration.evaluation.datasets import evaluation_dataset
     from ds_registration.evaluation.synthetic import random_rotation
 
@@ -220,6 +221,7 @@ def test_a_full_resolution_upper_body_turned_round_is_flagged(shared_data):
     result = registration_deep_shells((va @ random_rotation(1000 * 69 + 56).T, fa), (vb, fb))
     error = mean_euclidean_error((vb, fb), result.source_to_target, np.arange(len(va)))
     assert error < 0.05 or not result.quality.ok, (error, result.quality.figures.get("torn_seam_length"))
+    assert error < 0.05 and result.quality.figures["turned_half"]["taken"] is not None, error
 
 
 def test_a_rescued_orientation_must_beat_the_mirrored_map_clearly():

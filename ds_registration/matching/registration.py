@@ -35,7 +35,7 @@ from ds_registration.matching.inputs import eigenpairs_needed, prepared_input, r
 from ds_registration.matching.remeshed_inputs import carry_back, regularise_input
 from ds_registration.geometry.shape import vertex_normals
 from ds_registration.matching.quality import (assess_figures, assess_map, feature_cost_ratio_exceeded, map_chirality,
-                                              map_feature_cost)
+                                              map_feature_cost, torn_seam_length)
 from ds_registration.matching.domains import choose_weights, spectral_signature
 from ds_registration.matching.reanchor import landmark_signatures, reanchored_map
 from ds_registration.matching.result import DeepShellsResult, assemble_result
@@ -61,6 +61,10 @@ TURNED_HALF_TIE = 0.01
 # A completed repair may not turn more of the surface inside out than the map it replaces by more than this (rotated
 # SCAPE 69->56: the right map at 0.999, wrong completions 3-10 % cheaper at 0.892 and 0.983).
 TURNED_HALF_CHIRALITY_DROP = 0.02
+# A map that jumps along a seam (quality.max_torn_seam) may be replaced by a completed repair without one that agrees
+# this much worse with the features at most (full-resolution SCAPE 69->56, rotated: the turned upper body 0.132 with a
+# seam, the right map 0.147, 11 % more, without; the ground truth itself scores 0.131).
+SEAMLESS_ALLOWANCE = 0.15
 
 
 def _admissible(chirality: float, reference_upright: bool) -> bool:
@@ -504,7 +508,8 @@ def _finish(px, py, run: _Run, rest: list[int], cfg: Config, rotation, max_dista
             extra_figures=None, repair=None) -> DeepShellsResult:
     """The run's remaining refinement levels, its verdict, the result in the caller's vertices. ``rotation`` is the
     caller's ``init`` (the run's start poses the source on top of it); ``repair(run, refined, figures)`` gives another
-    ``(run, refined, figures)`` for a map whose feature-cost ratio exceeds ``matching.turned_half_ratio``."""
+    ``(run, refined, figures)`` for a map whose feature-cost ratio exceeds ``matching.turned_half_ratio`` or (human set)
+    that jumps along a seam (``quality.max_torn_seam``)."""
     timings = run.timings
     refined = run.refined
     if rest:
@@ -522,7 +527,8 @@ def _finish(px, py, run: _Run, rest: list[int], cfg: Config, rotation, max_dista
     t = time.perf_counter()
     quality = verdict(run, refined, {})
     timings["quality"] = time.perf_counter() - t
-    if repair is not None and feature_cost_ratio_exceeded(quality.figures, cfg.matching.turned_half_ratio):
+    if repair is not None and (feature_cost_ratio_exceeded(quality.figures, cfg.matching.turned_half_ratio)
+                               or _seamed(quality.figures, cfg)):
         t = time.perf_counter()
         repaired, refined, repair_figures = repair(run, refined, quality.figures)
         # The map is judged again only when it changed; else the figures of the repair are added to the verdict.
@@ -539,6 +545,11 @@ def _finish(px, py, run: _Run, rest: list[int], cfg: Config, rotation, max_dista
     else:
         logger.warning("registration result flagged: %s", "; ".join(result.quality.reasons))
     return result
+
+
+def _seamed(figures: dict, cfg: Config) -> bool:
+    """Whether a map of the human set jumps along a seam longer than ``quality.max_torn_seam`` (a half turned round)."""
+    return figures.get("weights") == "human" and figures.get("torn_seam_length", 0.0) > cfg.quality.max_torn_seam
 
 
 def _turned_half_repair(px, py, run: _Run, refined, figures: dict, cfg: Config, fx, fy, normals, low: list[int],
@@ -595,6 +606,13 @@ def _turned_half_repair(px, py, run: _Run, refined, figures: dict, cfg: Config, 
     # right at ratio 1.61, an orientation-keeping turned start ends 2 % cheaper and wrong): there a margin is asked for.
     margin = 0.0 if feature_cost_ratio_exceeded(figures, cfg.quality.max_feature_cost_ratio) else mc.turned_half_margin
     taken = best is not None and best[2]["feature_cost"] < figures["feature_cost"] * (1.0 - margin)
+    if not taken and _seamed(figures, cfg):
+        # A seam says the map is wrong somewhere even where the descriptors cannot tell (a turned upper body scoring as
+        # well as the truth): the cheapest completion without one is taken if it agrees nearly as well.
+        seamless = [f for f in finished if torn_seam_length(px.vertices, px.shape.faces, py.vertices, py.shape.faces,
+                                                            f[1].map_xy) <= cfg.quality.max_torn_seam]
+        best = min(seamless, key=lambda f: f[2]["feature_cost"], default=None)
+        taken = best is not None and best[2]["feature_cost"] <= figures["feature_cost"] * (1.0 + SEAMLESS_ALLOWANCE)
     summary = {"turned_half": {
         "taken": best[0].start.name if taken else None, "map_feature_cost": figures["feature_cost"],
         "completed": [{"start": c.start.name, **found} for c, _, found in finished],
