@@ -230,8 +230,6 @@ def assess_map(source_vertices: np.ndarray, source_faces: np.ndarray, source_wei
         "largest_stretched_region": largest_stretched_region(source_vertices, deformed_source, source_faces),
         "cycle_error": cycle_error(source_vertices, map_xy, map_yx, scale),
         "torn_seam_length": torn_seam_length(source_vertices, source_faces, target_vertices, target_faces, map_xy),
-        **{f"torn_seam_{j}": torn_seam_length(source_vertices, source_faces, target_vertices, target_faces, map_xy, j)
-           for j in (0.1, 0.12, 0.17)},  # TEMPORARY analysis
     }
     if features is not None:
         figures["feature_cost"] = map_feature_cost(features[0], features[1], map_xy, source_weights)
