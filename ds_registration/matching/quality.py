@@ -161,8 +161,8 @@ def stretched_edge_fraction(rest: np.ndarray, deformed: np.ndarray, faces: np.nd
     return float(np.mean(np.abs(ratio) > np.log(factor)))
 
 
-#: A map "jumps" across a source edge whose image is this much longer than the edge (over sqrt(area)): the largest
-#: jump measured on 132 right maps was 0.149 (FAUST_r 80→99, at the neck), the turned upper bodies' seams jump 0.15–0.2.
+#: A map "jumps" across a source edge whose image is this much longer than the edge (over sqrt(area)): the largest jump
+#: measured on 139 right maps of people was 0.149 (FAUST_r 80→99, at the neck); a turned upper body's seam jumps 0.15–0.2.
 SEAM_JUMP = 0.15
 
 
@@ -177,9 +177,10 @@ def torn_seam_length(source_vertices: np.ndarray, source_faces: np.ndarray, targ
     :math:`\ell'_{ij} - \ell_{ij} >` ``jump``. The map is a nearest-neighbour assignment after a smooth deformation, so it
     can jump where the deformed source cannot tear (:func:`stretched_edge_fraction` sees the deformation, not the
     map): a half of a body matched turned round jumps from front to back around the waist, a limb on another limb
-    at its root. Measured (docs/global_matching.md, "Session 21"): 0 on every right map of people and animals
-    (132 maps, six meshings), 0.21 on the full-resolution SCAPE pair 69→56 with its upper body turned round
-    (19.7 ×100, every other check passed), 0.23–0.26 on two animal maps with legs on the wrong legs."""
+    at its root. Measured (docs/global_matching.md, "Session 21"): 0 on 138 of 139 right maps of people (six meshings)
+    and on 8 right maps of animals, 0.33 on the other (a hand mismatched at the seam); 0.21 on the full-resolution SCAPE
+    pair 69→56 with its upper body turned round (19.7 ×100, every other check passed), 0.23–0.26 on two animal maps
+    with legs on the wrong legs."""
     v = np.asarray(source_vertices, dtype=np.float64)
     w = np.asarray(target_vertices, dtype=np.float64)
     source_scale, target_scale = np.sqrt(Shape(v, source_faces).area), np.sqrt(Shape(w, target_faces).area)
