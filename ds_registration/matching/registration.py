@@ -552,6 +552,12 @@ def _seamed(figures: dict, cfg: Config) -> bool:
     return figures.get("weights") == "human" and figures.get("torn_seam_length", 0.0) > cfg.quality.max_torn_seam
 
 
+def _only_the_seam(figures: dict, cfg: Config) -> bool:
+    """Whether the seam is the only reason the verdict gives against the map."""
+    relaxed = dataclasses.replace(cfg, quality=dataclasses.replace(cfg.quality, max_torn_seam=float("inf")))
+    return assess_figures(figures, relaxed).ok
+
+
 def _turned_half_repair(px, py, run: _Run, refined, figures: dict, cfg: Config, fx, fy, normals, low: list[int],
                         rest: list[int], reanchor_shapes) -> tuple[_Run, Any, dict]:
     """The final map, or one from a start with a principal half of the source turned round when that agrees better
@@ -606,9 +612,11 @@ def _turned_half_repair(px, py, run: _Run, refined, figures: dict, cfg: Config, 
     # right at ratio 1.61, an orientation-keeping turned start ends 2 % cheaper and wrong): there a margin is asked for.
     margin = 0.0 if feature_cost_ratio_exceeded(figures, cfg.quality.max_feature_cost_ratio) else mc.turned_half_margin
     taken = best is not None and best[2]["feature_cost"] < figures["feature_cost"] * (1.0 - margin)
-    if not taken and _seamed(figures, cfg):
+    if not taken and _seamed(figures, cfg) and _only_the_seam(figures, cfg):
         # A seam says the map is wrong somewhere even where the descriptors cannot tell (a turned upper body scoring as
-        # well as the truth): the cheapest completion without one is taken if it agrees nearly as well.
+        # well as the truth): the cheapest completion without one is taken if it agrees nearly as well. Not for a map
+        # that other checks flag as well (a SCAPE scan with part of the body mirrored: its seamless completion, 12 % more
+        # expensive, is wrong too, 14.5 -> 26.9).
         seamless = [f for f in finished if torn_seam_length(px.vertices, px.shape.faces, py.vertices, py.shape.faces,
                                                             f[1].map_xy) <= cfg.quality.max_torn_seam]
         best = min(seamless, key=lambda f: f[2]["feature_cost"], default=None)
