@@ -573,7 +573,9 @@ def _turned_half_repair(px, py, run: _Run, refined, figures: dict, cfg: Config, 
     cost is lower — by ``matching.turned_half_margin`` when the verdict does not flag the map. Measured: rotated
     SCAPE 63→70 17.7 → 2.3, graded 69→56 20.1 → 2.7, anisotropic 70→57 15.5 (ratio 1.61, unflagged) → 1.7 ×100; right
     maps above the trigger come back to their own map (docs/global_matching.md, "Session 15"); decimated SCAPE 63→70
-    21.0 → 2.3 and 70→57 20.7 → 1.6 (ratios 1.48 and 1.46, "Session 18")."""
+    21.0 → 2.3 and 70→57 20.7 → 1.6 (ratios 1.48 and 1.46, "Session 18"). A map the verdict flags for its seam alone
+    (:func:`_seamed`, :func:`_only_the_seam`) takes, when no completion is cheaper, the cheapest completion without a
+    seam within :data:`SEAMLESS_ALLOWANCE`: SCAPE as published 69→56 19.7 → 2.3 ("Session 21")."""
     starts = turned_half_maps(run.x.vertices.double().numpy(), np.asarray(px.mass, dtype=np.float64),
                               run.y.vertices.double().numpy(), np.asarray(refined.map_xy), np.asarray(refined.map_yx))
     mc = cfg.matching
