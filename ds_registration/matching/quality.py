@@ -164,17 +164,21 @@ def stretched_edge_fraction(rest: np.ndarray, deformed: np.ndarray, faces: np.nd
 #: A map "jumps" across a source edge whose image is this much longer than the edge (over sqrt(area)): the largest jump
 #: measured on 139 right maps of people was 0.149 (FAUST_r 80→99, at the neck); a turned upper body's seam jumps 0.15–0.2.
 SEAM_JUMP = 0.15
+#: Torn edges shorter in all than this many mean edge lengths are no seam: the steps of a nearest-vertex map on a coarse
+#: mesh (a right map of the CC0 body at 1500 vertices, untrained features: 4.4 edges; the turned upper body: 21).
+SEAM_MIN_EDGES = 5
 
 
 def torn_seam_length(source_vertices: np.ndarray, source_faces: np.ndarray, target_vertices: np.ndarray,
-                     target_faces: np.ndarray, map_xy: np.ndarray, jump: float = SEAM_JUMP) -> float:
+                     target_faces: np.ndarray, map_xy: np.ndarray, jump: float = SEAM_JUMP,
+                     min_edges: float = SEAM_MIN_EDGES) -> float:
     r"""Length of the seams along which a map jumps: the total rest length, over :math:`\sqrt{\mathrm{area}}` of the
     source, of the source edges whose images lie more than ``jump`` × :math:`\sqrt{\mathrm{area}}` of the target
     further apart than the edge is long.
 
     With :math:`\ell_{ij}` an edge's length and :math:`\ell'_{ij} = \lVert y_{\pi(i)} - y_{\pi(j)}\rVert` that of its
     image, both over their shape's :math:`\sqrt{\mathrm{area}}`, the figure is :math:`\sum \ell_{ij}` over the edges with
-    :math:`\ell'_{ij} - \ell_{ij} >` ``jump``. The map is a nearest-neighbour assignment after a smooth deformation, so it
+    :math:`\ell'_{ij} - \ell_{ij} >` ``jump``, or 0 when that is less than ``min_edges`` mean edge lengths. The map is a nearest-neighbour assignment after a smooth deformation, so it
     can jump where the deformed source cannot tear (:func:`stretched_edge_fraction` sees the deformation, not the
     map): a half of a body matched turned round jumps from front to back around the waist, a limb on another limb
     at its root. Measured (docs/global_matching.md, "Session 21"): 0 on 138 of 139 right maps of people (six meshings)
@@ -189,7 +193,8 @@ def torn_seam_length(source_vertices: np.ndarray, source_faces: np.ndarray, targ
     edges = mesh_edges(source_faces)
     rest = np.linalg.norm(v[edges[:, 0]] - v[edges[:, 1]], axis=1) / source_scale
     image = np.linalg.norm(w[map_xy[edges[:, 0]]] - w[map_xy[edges[:, 1]]], axis=1) / target_scale
-    return float(rest[image - rest > jump].sum())
+    seam = float(rest[image - rest > jump].sum())
+    return seam if seam >= min_edges * rest.mean() else 0.0
 
 
 def cycle_error(source_vertices: np.ndarray, map_xy: np.ndarray, map_yx: np.ndarray, scale: float) -> float:
