@@ -223,6 +223,9 @@ class ScanConfig:
     # meshing node); a mesh given as the scan, the tracker's frames and training shapes use remesh.target_vertices.
     # 8000 against 5000: 16 FAUST_r scans 2.51 -> 2.31 (docs/global_matching.md, sessions 16-17).
     mesh_vertices: int = 8000
+    # "remove": a point cloud loses the planes far flatter than the template (floor, walls, a table) before meshing
+    # (scan/background.py); "keep": a flat object, or a scan already cropped.
+    support_planes: str = "remove"
 
     def validate(self):
         if self.mesh_vertices < 100:
@@ -235,6 +238,7 @@ class ScanConfig:
             raise ConfigError(f"scan.min_overlap must be in [0, 1], got {self.min_overlap}")
         _choice(self, "prealign", ("ransac", "fgr", "none"))
         _choice(self, "partial", ("auto", "always", "never"))
+        _choice(self, "support_planes", ("remove", "keep"))
 
 
 @dataclasses.dataclass(frozen=True)

@@ -27,7 +27,8 @@ from ds_registration.matching.inputs import prepared_input
 from ds_registration.matching.quality import RegistrationQuality, cycle_error, stretched_edge_fraction
 from ds_registration.matching.template_basis import template_basis
 from ds_registration.matching.registration import DeepShellsResult, feature_model, registration_deep_shells
-from ds_registration.scan.meshing import ScanError, ScanMesh, mesh_point_cloud
+from ds_registration.scan.background import find_support_planes
+from ds_registration.scan.meshing import ScanError, ScanMesh, as_points, mesh_point_cloud
 from ds_registration.scan.partial import DESCRIPTOR_CHECK_MIN_RATIO, PARTIAL_RATIO, deformed_feature_cost, fit_partial, vector_area_ratio
 from ds_registration.scan.prealign import rigid_prealign
 from ds_registration.geometry.shape import Shape, as_shape, mesh_arrays, vertex_normals
@@ -168,7 +169,9 @@ def register_scan_to_template(
     Stages: scan meshing (normals, Poisson, density trimming, repair) and remeshing to
     ``config.remesh.target_vertices``; rigid pre-alignment of the template to the scan (FPFH + RANSAC
     then point-to-plane ICP; ``known_pose`` skips the global step, ``config.scan.prealign = "none"``
-    skips both); Deep Shells from the aligned template to the remeshed scan. A scan seen from one side
+    skips both); Deep Shells from the aligned template to the remeshed scan. A point cloud first loses its support
+    planes (``config.scan.support_planes``: the floor, a wall, a table — planes far flatter than the template,
+    :mod:`ds_registration.scan.background`); every index in the result still refers to the points as given. A scan seen from one side
     (``config.scan.partial``: ``"auto"`` decides by the scan mesh's vector area, :mod:`ds_registration.scan.partial`)
     takes the partial path instead (:func:`register_partial_scan_mesh`): ``result.observed`` says which
     template vertices have a partner on the scan.
@@ -193,14 +196,46 @@ def register_scan_to_template(
     say = progress or (lambda message: logger.info("%s", message))
     check_units(mesh_arrays(scan)[0] if _is_mesh(scan) else getattr(scan, "points", scan), _template_arrays(template)[0])
     t = time.perf_counter()
+    kept, planes = None, []
+    if not _is_mesh(scan) and cfg.scan.support_planes == "remove":
+        scan, normals, camera_locations, kept, planes = _without_support_planes(scan, normals, camera_locations, template, cfg)
+        if planes:
+            say(f"removed {len(planes)} support plane(s) (floor, wall, table): {sum(p['points'] for p in planes)} points")
+    planes_seconds = time.perf_counter() - t
+    t = time.perf_counter()
     say("meshing the scan")
     scan_mesh, scan_points = mesh_scan(scan, normals=normals, camera_locations=camera_locations, config=cfg)
     meshing = time.perf_counter() - t
     say(f"  scan mesh: {scan_mesh.n_vertices} vertices ({meshing:.1f} s)")
     result = register_scan_mesh(scan_mesh, scan_points, template, known_pose=known_pose, config=cfg, weights=weights, progress=say,
                                 normals=None if _is_mesh(scan) else normals, camera_locations=camera_locations)
-    result.timings = {"scan_meshing": meshing, **result.timings}
+    result.timings = {"support_planes": planes_seconds, "scan_meshing": meshing, **result.timings}
+    if kept is not None:
+        result.template_to_scan_point = kept[result.template_to_scan_point]
+        result.quality["support_planes_removed"] = len(planes)
+        result.quality["support_plane_points"] = int(sum(p["points"] for p in planes))
     return result
+
+
+def _without_support_planes(scan: Any, normals, camera_locations, template: Any, cfg: Config):
+    """The cloud without its support planes (:func:`~ds_registration.scan.background.find_support_planes`): ``(points,
+    normals, camera_locations, indices of the kept points as given, planes)``. Per-point camera rows and normals follow
+    the points."""
+    if normals is None and hasattr(scan, "has_normals") and scan.has_normals():
+        normals = np.asarray(scan.normals)
+    points = as_points(scan)
+    found = find_support_planes(points, *_template_arrays(template), seed=cfg.seed)
+    kept = np.flatnonzero(found.keep)
+    if not found.planes:
+        return points, normals, camera_locations, kept, []
+    if len(kept) < 0.05 * len(points):
+        raise ScanError(f"the scan is almost all plane: {len(found.planes)} plane(s) far flatter than the template hold "
+                        f"{len(points) - len(kept)} of its {len(points)} points; if the object is flat, set scan.support_planes: keep")
+    if normals is not None and np.shape(normals) == points.shape:
+        normals = np.asarray(normals)[kept]
+    if camera_locations is not None and np.ndim(camera_locations) == 2 and len(camera_locations) == len(points) > 3:
+        camera_locations = np.asarray(camera_locations)[kept]
+    return points[kept], normals, camera_locations, kept, found.planes
 
 
 def register_scan_mesh(
