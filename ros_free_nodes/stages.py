@@ -94,6 +94,31 @@ class Meshing(Node):
                        {"seconds": {"meshing": time.perf_counter() - t}})
 
 
+@register("support_planes")
+class SupportPlanes(Node):
+    """Point cloud → the same cloud without its support planes: the floor, walls, a table — planes far flatter than
+    the ``template`` (:func:`ds_registration.scan.background.find_support_planes`). Put it before ``meshing`` or
+    ``tracking``; later nodes see (and index) the remaining points."""
+
+    PARAMS = {"template": "embedded"}
+
+    def setup(self, context):
+        from ds_registration.scan.background import largest_flat_area
+
+        super().setup(context)
+        self.template_vertices, self.template_faces = load_template(self, self.params["template"])
+        self.template_flat = largest_flat_area(self.template_vertices, self.template_faces, seed=self.method.seed)
+
+    def process(self, message):
+        from ds_registration.scan.background import without_support_planes
+
+        _expect(self, message, PointCloudMsg)
+        points, normals, cameras, _, planes = without_support_planes(
+            message.points, message.normals, message.camera_locations, self.template_vertices, self.template_faces,
+            seed=self.method.seed, template_flat=self.template_flat)
+        return PointCloudMsg(message.header, points, normals, cameras, message.ground_truth) if planes else message
+
+
 @register("remesh")
 class Remesh(Node):
     """Mesh → the same surface remeshed to ``target_vertices`` (:func:`ds_registration.geometry.remesh.remesh`)."""

@@ -74,6 +74,7 @@ def main() -> None:
     p.add_argument("--first", type=int, default=0)
     p.add_argument("--views", type=int, nargs="+", default=[1, 2], choices=sorted(RING))
     p.add_argument("--points", type=int, default=40_000, help="points per scan (hits of the chosen cameras, plus 1 %% outliers)")
+    p.add_argument("--floor", type=float, default=0.0, help="a floor under the subject, side × its height (0: none), seen by the cameras")
     p.add_argument("--cuts", nargs="+", default=None, choices=sorted(CUTS), help="plane-cut meshes instead of camera views")
     p.add_argument("--config", default=None, help="a configuration file (default: the shipped defaults)")
     p.add_argument("--out", default=None)
@@ -86,7 +87,7 @@ def main() -> None:
             rows += cut_rows(ds, n, subject, template, posed, fs, (vt, ft), rotation, args.cuts, args.config)
             continue
         ring = simulate_scan(posed, fs, n_cameras=8, seed=n, up=tuple(rotation[:, 1]), target_points=None, outlier_fraction=0.0,
-                             resolution=(480, 360))
+                             resolution=(480, 360), floor=args.floor)
         scale = np.sqrt(dsr.Shape(posed, fs).area)
         gs, gt = ds.gt(subject), ds.gt(template)
         for views in args.views:
@@ -95,6 +96,7 @@ def main() -> None:
             hit = np.flatnonzero(np.isin(ring.camera_index, RING[views]))
             keep = rng.choice(hit, size=min(args.points, hit.size), replace=False)
             clean = ring.surface_points(posed, fs)[keep]
+            clean = clean[np.isfinite(clean).all(axis=1)]  # floor points are not the subject
             outliers = rng.uniform(posed.min(0) - 0.1, posed.max(0) + 0.1, size=(int(0.01 * keep.size), 3))
             points = np.vstack([ring.points[keep], outliers])
             t = time.perf_counter()

@@ -5,6 +5,7 @@ FAUST_r shape as the template.
     python tools/scan_bench.py [--scans 4] [--views 8] [--weights auto|none|PATH] [--config YAML] [--out rows.json]
     python tools/scan_bench.py --data-root ../shared/data/SMAL_r_train/off_gz --pairs configs/smal_r_val_pairs.txt
     python tools/scan_bench.py --dataset scape [--scans 8]
+    python tools/scan_bench.py --floor 1.0   # a floor under each subject (side 1 × its height), seen by the cameras
 
 With ``--pairs`` the subjects and templates are the pairs of a folder with ``.vts`` ground truth (the evaluation's
 ``--dataset folder``): each pair's source, turned and moved as the FAUST_r subjects are, is scanned and registered
@@ -38,6 +39,7 @@ def main() -> None:
     p.add_argument("--first", type=int, default=0)
     p.add_argument("--views", type=int, default=8)
     p.add_argument("--weights", default="auto")
+    p.add_argument("--floor", type=float, default=0.0, help="a floor under the subject, side × its height (0: none), seen by the cameras")
     p.add_argument("--data-root", default=None, help="with --pairs: the folder of shapes with .vts ground truth")
     p.add_argument("--pairs", default=None, help="a pairs file of that folder (SOURCE TARGET per line) instead of FAUST_r")
     p.add_argument("--dataset", default=None, help="an evaluation dataset's test pairs (e.g. scape) instead of FAUST_r's scan pairs")
@@ -56,7 +58,7 @@ def main() -> None:
         scans = posed_scan_pairs(args.first, args.scans)
     rows = []
     for n, subject, template, posed, fs, (vt, ft), rotation in scans:
-        scan = simulate_scan(posed, fs, n_cameras=args.views, seed=n, up=tuple(rotation[:, 1]))
+        scan = simulate_scan(posed, fs, n_cameras=args.views, seed=n, up=tuple(rotation[:, 1]), floor=args.floor)
         t = time.perf_counter()
         result = dsr.register_scan_to_template(scan.points, (vt, ft), config=args.config, weights=None if args.weights == "none" else args.weights)
         seconds = time.perf_counter() - t
@@ -66,6 +68,7 @@ def main() -> None:
         name = ds.shape_name if args.pairs else (lambda i: i)
         row = {"subject": name(subject), "template": name(template), "error_x100": round(float(error), 2), "seconds": round(seconds, 1),
                "ok": bool(result.quality["ok"]), "reasons": result.quality["warnings"],
+               "floor_points": int(scan.is_background.sum()), "support_plane_points": result.quality.get("support_plane_points"),
                "figures": {k: round(v, 4) for k, v in result.quality.items() if isinstance(v, float)},
                "global_start": result.quality.get("global_start")}
         rows.append(row)

@@ -214,10 +214,11 @@ def run_batch(
             tag = os.urandom(4).hex()  # keys unique to this run: a shared scheduler may hold an earlier batch's
             # The template is prepared here while the workers import their libraries and then mesh the first
             # scans (no template needed); a registration that can run is preferred over meshing the next scan.
+            flat = _template_flat_area(template, cfg)
             with ThreadPoolExecutor(1) as pool:
                 preparing = pool.submit(prepare_template, template, cfg, weights)
                 client.register_plugin(BatchWorkerSetup(threads))  # every worker imports before its first task
-                meshed = {job.stem: client.submit(mesh_job, job, cfg, threads, key=f"mesh-{job.stem}-{tag}", pure=False)
+                meshed = {job.stem: client.submit(mesh_job, job, cfg, threads, flat, key=f"mesh-{job.stem}-{tag}", pure=False)
                           for job in todo}
                 prepared = preparing.result()
             summary.update(weights=prepared.weights, template_seconds=round(prepared.seconds, 3))
@@ -247,3 +248,14 @@ def run_batch(
     _clean_staging(out)
     save(done=True)
     return summary
+
+
+def _template_flat_area(template, cfg):
+    """The template's flattest part, which the meshing tasks need to tell support planes from the object (None when
+    ``scan.support_planes`` keeps them)."""
+    if cfg.scan.support_planes != "remove":
+        return None
+    from ds_registration.geometry.io import read_mesh
+    from ds_registration.scan.background import largest_flat_area
+
+    return largest_flat_area(*read_mesh(template), seed=cfg.seed)

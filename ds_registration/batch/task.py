@@ -167,8 +167,10 @@ class MeshedScan(CompactRepr):
     ----------
     job : the scan.
     mesh : the :class:`~ds_registration.scan.meshing.ScanMesh` the template is registered onto.
-    points : the scan's points (a mesh scan: its vertices as given), the residuals are measured against them.
+    points : the scan's points as given (a mesh scan: its vertices), for the outputs.
     normals : the points' normals when the file had them (the partial path uses them), else None.
+    kept : indices of the points left after the support planes were removed (``scan.support_planes``), or None: the
+        registration sees ``points[kept]``, the outputs index ``points``.
     timings : ``read`` and ``scan_meshing`` seconds.
     seconds, cpu_seconds : wall and worker-process CPU time of the stage.
     started : when the stage began (Unix time), for the batch's timeline.
@@ -182,6 +184,7 @@ class MeshedScan(CompactRepr):
     seconds: float
     cpu_seconds: float
     started: float
+    kept: "np.ndarray | None" = None
 
 
 def _failed_record(job: ScanJob, exc: BaseException, seconds: float) -> dict:
@@ -190,9 +193,13 @@ def _failed_record(job: ScanJob, exc: BaseException, seconds: float) -> dict:
             "traceback": traceback.format_exc(limit=6), "worker": _worker_name(), "seconds": seconds}
 
 
-def mesh_job(job: ScanJob, config: Config, threads: int = 1) -> "MeshedScan | dict":
-    """Read one scan and mesh it (no template needed); a scan that cannot be read or meshed gives its
-    ``"failed"`` record instead, which :func:`register_job` passes on."""
+def mesh_job(job: ScanJob, config: Config, threads: int = 1, template_flat: "tuple[float, float] | None" = None) -> "MeshedScan | dict":
+    """Read one scan and mesh it (the template only through ``template_flat``, its
+    :func:`~ds_registration.scan.background.largest_flat_area`: a point cloud loses its support planes first when it is
+    given); a scan that cannot be read or meshed gives its ``"failed"`` record instead, which :func:`register_job`
+    passes on."""
+    from ds_registration.scan.background import without_support_planes
+    from ds_registration.scan.meshing import as_points
     from ds_registration.scan.pipeline import mesh_scan
 
     t0, cpu0, started = time.perf_counter(), time.process_time(), time.time()
@@ -200,12 +207,23 @@ def mesh_job(job: ScanJob, config: Config, threads: int = 1) -> "MeshedScan | di
     try:
         scan, normals = read_scan(job.path)
         read_seconds = time.perf_counter() - t0
+        timings = {"read": read_seconds}
+        kept = None
+        given, given_normals = scan, normals
+        if template_flat is not None and not isinstance(scan, tuple):
+            t = time.perf_counter()
+            scan, normals, _, kept, planes = without_support_planes(as_points(scan), normals, None, None, None,
+                                                                    seed=config.seed, template_flat=template_flat)
+            kept = kept if planes else None
+            timings["support_planes"] = time.perf_counter() - t
         t = time.perf_counter()
         mesh, points = mesh_scan(scan, normals=normals, config=config)
-        timings = {"read": read_seconds, "scan_meshing": time.perf_counter() - t}
+        timings["scan_meshing"] = time.perf_counter() - t
     except Exception as exc:  # this scan's record; the batch goes on
         return _failed_record(job, exc, time.perf_counter() - t0)
-    return MeshedScan(job, mesh, points, normals, timings, time.perf_counter() - t0, time.process_time() - cpu0, started)
+    if kept is not None:
+        points, normals = np.asarray(given, dtype=np.float64), given_normals
+    return MeshedScan(job, mesh, points, normals, timings, time.perf_counter() - t0, time.process_time() - cpu0, started, kept)
 
 
 def register_job(meshed: "MeshedScan | dict", template: BatchTemplate, out: "str | os.PathLike", threads: int = 1) -> dict:
@@ -230,8 +248,14 @@ def register_job(meshed: "MeshedScan | dict", template: BatchTemplate, out: "str
     set_threads(threads)
     write_id = uuid.uuid4().hex[:12]
     try:
-        result = register_scan_mesh(meshed.mesh, meshed.points, template.matched, normals=meshed.normals,
-                                    config=template.config, weights=template.model)
+        kept = meshed.kept
+        points = meshed.points if kept is None else meshed.points[kept]
+        normals = meshed.normals if kept is None or meshed.normals is None else meshed.normals[kept]
+        result = register_scan_mesh(meshed.mesh, points, template.matched, normals=normals, config=template.config,
+                                    weights=template.model)
+        if kept is not None:  # the outputs index the points as given
+            result.template_to_scan_point = kept[result.template_to_scan_point]
+            result.quality["support_plane_points"] = len(meshed.points) - len(kept)
         t = time.perf_counter()
         extra = {"scan": job.path, "template": template.path, "batch": {"write_id": write_id, "worker": worker, "threads": threads}}
         result.timings = {**meshed.timings, **result.timings}

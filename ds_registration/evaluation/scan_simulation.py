@@ -63,7 +63,7 @@ class SimulatedScan(CompactRepr):
     camera_index : (N,) int64
         The camera that produced each point; -1 for outliers.
     face_index : (N,) int64
-        The mesh triangle each ray hit; -1 for outliers.
+        The mesh triangle each ray hit; -1 for outliers, -2 for points on the floor (``floor``).
     barycentric : (N, 3) float64
         Barycentric coordinates of the noise-free hit in that triangle (rows sum to 1); zeros for
         outliers.
@@ -89,25 +89,30 @@ class SimulatedScan(CompactRepr):
     @property
     def is_outlier(self) -> np.ndarray:
         """(N,) bool: points that are simulated outliers, not surface measurements."""
-        return self.face_index < 0
+        return self.face_index == -1
+
+    @property
+    def is_background(self) -> np.ndarray:
+        """(N,) bool: points measured on the floor (``simulate_scan(..., floor=...)``), not on the object."""
+        return self.face_index == -2
 
     def surface_points(self, vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
-        """(N, 3) noise-free hit positions on the scanned mesh; NaN rows for outliers."""
+        """(N, 3) noise-free hit positions on the scanned mesh; NaN rows for outliers and floor points."""
         v = np.asarray(vertices, dtype=np.float64)
         f = np.asarray(faces, dtype=np.int64)
         out = np.full((self.n_points, 3), np.nan)
-        hit = ~self.is_outlier
+        hit = self.face_index >= 0
         out[hit] = np.einsum("nk,nkd->nd", self.barycentric[hit], v[f[self.face_index[hit]]])
         return out
 
     def nearest_vertex(self, faces: np.ndarray) -> np.ndarray:
-        """(N,) index of the hit triangle's corner with the largest barycentric weight; -1 for outliers.
+        """(N,) index of the hit triangle's corner with the largest barycentric weight; -1 for outliers and floor points.
 
         A ground-truth point-to-vertex correspondence (exact up to half an edge length).
         """
         f = np.asarray(faces, dtype=np.int64)
         out = np.full(self.n_points, -1, dtype=np.int64)
-        hit = ~self.is_outlier
+        hit = self.face_index >= 0
         out[hit] = f[self.face_index[hit], np.argmax(self.barycentric[hit], axis=1)]
         return out
 
@@ -178,6 +183,7 @@ def simulate_scan(
     up: tuple[float, float, float] = (0.0, 1.0, 0.0),
     max_incidence_deg: float = 80.0,
     distance_factor: float = 1.1,
+    floor: float = 0.0,
 ) -> SimulatedScan:
     """Simulate a multi-view depth scan of a triangle mesh.
 
@@ -213,6 +219,10 @@ def simulate_scan(
         grazing returns); 90 keeps all.
     distance_factor : float
         Extra margin (> 0) on the camera distance.
+    floor : float
+        0: the mesh alone. Otherwise a square floor under it (at its lowest point along ``up``, centred under its
+        centroid, side ``floor`` × its extent along ``up``) is in the scene: seen, occluding and occluded like the
+        mesh, but not framed by the cameras (what a scanning booth or a robot's camera sees around a person).
 
     Returns
     -------
@@ -251,6 +261,8 @@ def simulate_scan(
         raise ScanSimulationError(f"resolution must be (width, height) with positive entries, got {resolution}")
     if distance_factor <= 0:
         raise ScanSimulationError(f"distance_factor must be positive, got {distance_factor}")
+    if floor < 0:
+        raise ScanSimulationError(f"floor must be non-negative, got {floor}")
     rng = np.random.default_rng(seed)
     up_vec = np.asarray(up, dtype=np.float64)
 
@@ -265,9 +277,19 @@ def simulate_scan(
     distance = distance_factor * radius / np.sin(vertical_half)
     eyes = camera_positions(centre, distance, n_cameras, elevation_deg=elevation_deg, up=up_vec)
 
+    scene_v, scene_f = v, f
+    if floor > 0:
+        axis = up_vec / np.linalg.norm(up_vec)
+        height = v @ axis
+        side = floor * float(np.ptp(height))
+        u = np.linalg.svd(np.eye(3) - np.outer(axis, axis))[0][:, :2].T  # two unit vectors across `up`
+        base = centre - (centre @ axis - height.min()) * axis
+        corners = np.array([base + 0.5 * side * (a * u[0] + b * u[1]) for a, b in ((-1, -1), (1, -1), (1, 1), (-1, 1))])
+        scene_v = np.vstack([v, corners])
+        scene_f = np.vstack([f, len(v) + np.array([[0, 1, 2], [0, 2, 3]])])
     scene = o3d.t.geometry.RaycastingScene()
     scene.add_triangles(
-        o3d.core.Tensor(v.astype(np.float32)), o3d.core.Tensor(f.astype(np.uint32))
+        o3d.core.Tensor(scene_v.astype(np.float32)), o3d.core.Tensor(scene_f.astype(np.uint32))
     )
     n_outliers_wanted = 0 if target_points is None else int(round(outlier_fraction * target_points))
     hits_wanted = None if target_points is None else target_points - n_outliers_wanted
@@ -325,6 +347,8 @@ def simulate_scan(
     points = eyes[cam] + measured_depth[:, None] * direction
     # Embree's (u, v): hit = (1 - u - v) v0 + u v1 + v v2.
     barycentric = np.column_stack([1.0 - uv[:, 0] - uv[:, 1], uv[:, 0], uv[:, 1]])
+    on_floor = face_index >= len(f)
+    face_index[on_floor], barycentric[on_floor] = -2, 0.0
     # Normals face the camera that saw them.
     normal = normal / np.linalg.norm(normal, axis=1, keepdims=True)
     normal *= -np.sign(np.einsum("ij,ij->i", normal, direction))[:, None]

@@ -40,10 +40,11 @@ import open3d as o3d
 import trimesh
 
 from ds_registration.display import CompactRepr
+from ds_registration.scan.meshing import ScanError
 
 logger = logging.getLogger(__name__)
 
-__all__ = ["SupportPlanes", "find_support_planes", "largest_flat_area", "flat_area"]
+__all__ = ["SupportPlanes", "find_support_planes", "without_support_planes", "largest_flat_area", "flat_area"]
 
 #: Slab half-thickness of a plane's points, × √(template area): noise of a structured-light scanner is ~0.1 %.
 PLANE_DISTANCE = 0.008
@@ -110,11 +111,12 @@ def largest_flat_area(vertices: np.ndarray, faces: np.ndarray, *, seed: int = 0)
 
 
 def find_support_planes(points: np.ndarray, template_vertices: np.ndarray, template_faces: np.ndarray, *,
-                        seed: int = 0) -> SupportPlanes:
+                        seed: int = 0, template_flat: tuple[float, float] | None = None) -> SupportPlanes:
     """Planes of ``points`` (n, 3) far flatter than the template and with the rest of the scan on one side (see the
-    module docstring): the floor, walls, a table. Scan and template in the same units."""
+    module docstring): the floor, walls, a table. Scan and template in the same units. ``template_flat``: the
+    template's :func:`largest_flat_area`, when already measured (a sequence of frames onto one template)."""
     pts = np.asarray(points, dtype=np.float64)
-    template_area, sqrt_area = largest_flat_area(template_vertices, template_faces, seed=seed)
+    template_area, sqrt_area = template_flat or largest_flat_area(template_vertices, template_faces, seed=seed)
     distance, cell = PLANE_DISTANCE * sqrt_area, FLAT_CELL * sqrt_area
     keep = np.ones(len(pts), dtype=bool)
     planes = []
@@ -140,3 +142,26 @@ def find_support_planes(points: np.ndarray, template_vertices: np.ndarray, templ
         logger.info("removed a support plane (floor, wall or table): %d points, %.0f× the template's flattest part",
                     planes[-1]["points"], planes[-1]["area_over_template_flat_area"])
     return SupportPlanes(keep, planes, template_area / sqrt_area**2)
+
+
+def without_support_planes(points: np.ndarray, normals: np.ndarray | None, camera_locations: np.ndarray | None,
+                           template_vertices: np.ndarray | None, template_faces: np.ndarray | None, *, seed: int = 0,
+                           template_flat: tuple[float, float] | None = None):
+    """The cloud without its support planes (:func:`find_support_planes`): ``(points, normals, camera_locations, indices
+    of the kept points as given, planes)``; normals and per-point camera rows follow the points.
+
+    Raises :class:`~ds_registration.scan.meshing.ScanError` when the planes hold more than 95 % of the points (a flat
+    object is better served by ``scan.support_planes: keep``)."""
+    points = np.asarray(points, dtype=np.float64)
+    found = find_support_planes(points, template_vertices, template_faces, seed=seed, template_flat=template_flat)
+    kept = np.flatnonzero(found.keep)
+    if not found.planes:
+        return points, normals, camera_locations, kept, []
+    if len(kept) < 0.05 * len(points):
+        raise ScanError(f"the scan is almost all plane: {len(found.planes)} plane(s) far flatter than the template hold "
+                        f"{len(points) - len(kept)} of its {len(points)} points; if the object is flat, set scan.support_planes: keep")
+    if normals is not None and np.shape(normals) == points.shape:
+        normals = np.asarray(normals)[kept]
+    if camera_locations is not None and np.ndim(camera_locations) == 2 and len(camera_locations) == len(points) > 3:
+        camera_locations = np.asarray(camera_locations)[kept]
+    return points[kept], normals, camera_locations, kept, found.planes

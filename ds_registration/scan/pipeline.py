@@ -27,7 +27,7 @@ from ds_registration.matching.inputs import prepared_input
 from ds_registration.matching.quality import RegistrationQuality, cycle_error, stretched_edge_fraction
 from ds_registration.matching.template_basis import template_basis
 from ds_registration.matching.registration import DeepShellsResult, feature_model, registration_deep_shells
-from ds_registration.scan.background import find_support_planes
+from ds_registration.scan.background import without_support_planes
 from ds_registration.scan.meshing import ScanError, ScanMesh, as_points, mesh_point_cloud
 from ds_registration.scan.partial import DESCRIPTOR_CHECK_MIN_RATIO, PARTIAL_RATIO, deformed_feature_cost, fit_partial, vector_area_ratio
 from ds_registration.scan.prealign import rigid_prealign
@@ -198,7 +198,10 @@ def register_scan_to_template(
     t = time.perf_counter()
     kept, planes = None, []
     if not _is_mesh(scan) and cfg.scan.support_planes == "remove":
-        scan, normals, camera_locations, kept, planes = _without_support_planes(scan, normals, camera_locations, template, cfg)
+        if normals is None and hasattr(scan, "has_normals") and scan.has_normals():
+            normals = np.asarray(scan.normals)
+        scan, normals, camera_locations, kept, planes = without_support_planes(
+            as_points(scan), normals, camera_locations, *_template_arrays(template), seed=cfg.seed)
         if planes:
             say(f"removed {len(planes)} support plane(s) (floor, wall, table): {sum(p['points'] for p in planes)} points")
     planes_seconds = time.perf_counter() - t
@@ -212,30 +215,8 @@ def register_scan_to_template(
     result.timings = {"support_planes": planes_seconds, "scan_meshing": meshing, **result.timings}
     if kept is not None:
         result.template_to_scan_point = kept[result.template_to_scan_point]
-        result.quality["support_planes_removed"] = len(planes)
         result.quality["support_plane_points"] = int(sum(p["points"] for p in planes))
     return result
-
-
-def _without_support_planes(scan: Any, normals, camera_locations, template: Any, cfg: Config):
-    """The cloud without its support planes (:func:`~ds_registration.scan.background.find_support_planes`): ``(points,
-    normals, camera_locations, indices of the kept points as given, planes)``. Per-point camera rows and normals follow
-    the points."""
-    if normals is None and hasattr(scan, "has_normals") and scan.has_normals():
-        normals = np.asarray(scan.normals)
-    points = as_points(scan)
-    found = find_support_planes(points, *_template_arrays(template), seed=cfg.seed)
-    kept = np.flatnonzero(found.keep)
-    if not found.planes:
-        return points, normals, camera_locations, kept, []
-    if len(kept) < 0.05 * len(points):
-        raise ScanError(f"the scan is almost all plane: {len(found.planes)} plane(s) far flatter than the template hold "
-                        f"{len(points) - len(kept)} of its {len(points)} points; if the object is flat, set scan.support_planes: keep")
-    if normals is not None and np.shape(normals) == points.shape:
-        normals = np.asarray(normals)[kept]
-    if camera_locations is not None and np.ndim(camera_locations) == 2 and len(camera_locations) == len(points) > 3:
-        camera_locations = np.asarray(camera_locations)[kept]
-    return points[kept], normals, camera_locations, kept, found.planes
 
 
 def register_scan_mesh(
