@@ -197,3 +197,19 @@ def test_one_camera_warm_frames_are_better_with_visibility(template, one_camera_
                               for f in one_camera_frames[1:]]
     assert np.mean(errors[True]) < 0.85 * np.mean(errors[False]), errors
     assert np.mean(errors[True]) < 3.5, errors
+
+
+def test_a_subject_walking_on_a_floor_is_tracked_as_without_it(template):
+    floored = list(hard_sequence(4, target_points=25_000, n_cameras=4, seed=1, floor=1.0))
+    tracker = DeformableTracker(template)
+    tracker.restore(0, floored[0].truth)
+    errors = []
+    for frame in floored[1:]:
+        tracked = tracker.track(frame.points, normals=frame.normals)
+        assert tracked.mode == "warm" and tracked.quality_ok, tracked.quality
+        errors.append(surface_error(tracked.deformed_template_vertices, frame.truth, template[1]))
+        lowest = frame.truth @ np.array([0.0, 1.0, 0.0])
+        matched = frame.points[tracked.template_to_point] @ np.array([0.0, 1.0, 0.0])
+        assert (matched < lowest.min() - 0.005).mean() < 0.01  # indices into the frame as given; none on the floor
+    assert len(tracker._support_planes) == 1  # found once, then checked per frame
+    assert np.mean(errors) < 2.5 and max(errors) < 4.0, errors

@@ -140,7 +140,8 @@ def _blend_poses(a: dict, b: dict, s: float) -> dict:
 
 def hard_sequence(n_frames: int = 25, *, seed: int = 0, target_points: int = 40_000, n_cameras: int = 4,
                   speed: float = 4.0, turn_deg_per_frame: float = 6.0, pose_every: int = 6, pose_scale: float = 1.0,
-                  subject=None, noise_std: float = 0.001, outlier_fraction: float = 0.01) -> Iterator[RecordedFrame]:
+                  subject=None, noise_std: float = 0.001, outlier_fraction: float = 0.01,
+                  floor: float = 0.0) -> Iterator[RecordedFrame]:
     """Yield ``n_frames`` frames of a fast-moving subject of another body shape than the template.
 
     Per frame ``i``: the walk cycle advances ``speed`` template frames (the walk recording advances
@@ -149,7 +150,8 @@ def hard_sequence(n_frames: int = 25, *, seed: int = 0, target_points: int = 40_
     and legs, re-drawn every ``pose_every`` frames and interpolated between, is composed on top of the
     walk. ``subject`` is a rigged body (default :func:`subject_template`); ``truth`` is where each
     template vertex is on it. Cameras stand at fixed azimuths around the subject (1 camera: one side
-    only; what faces away is unseen).
+    only; what faces away is unseen). ``floor`` > 0: the subject walks on a floor the cameras see
+    (:func:`~ds_registration.evaluation.scan_simulation.simulate_scan`'s ``floor``).
     """
     from ds_registration.evaluation.scan_simulation import simulate_scan
     from ds_registration.assets.template import pose_template, random_pose, walk_cycle_pose
@@ -172,7 +174,7 @@ def hard_sequence(n_frames: int = 25, *, seed: int = 0, target_points: int = 40_
         rotation = np.array([[np.cos(a), 0, np.sin(a)], [0, 1, 0], [-np.sin(a), 0, np.cos(a)]])
         posed = pose_template(body, pose, translation=tau) @ rotation.T
         scan = simulate_scan(posed, faces, n_cameras=n_cameras, target_points=target_points, seed=seed * 100_003 + i,
-                             noise_std=noise_std, outlier_fraction=outlier_fraction)
+                             noise_std=noise_std, outlier_fraction=outlier_fraction, floor=floor)
         stamp = int(round(i * speed / body.walk_fps * 1e9))
         yield RecordedFrame(i, stamp, scan.points, scan.normals, posed, scan.camera_locations)
 

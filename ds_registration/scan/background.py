@@ -44,7 +44,7 @@ from ds_registration.scan.meshing import ScanError
 
 logger = logging.getLogger(__name__)
 
-__all__ = ["SupportPlanes", "find_support_planes", "without_support_planes", "largest_flat_area", "flat_area"]
+__all__ = ["SupportPlanes", "find_support_planes", "without_support_planes", "planes_still_support", "largest_flat_area", "flat_area"]
 
 #: Slab half-thickness of a plane's points, × √(template area): noise of a structured-light scanner is ~0.1 %.
 PLANE_DISTANCE = 0.008
@@ -137,7 +137,7 @@ def find_support_planes(points: np.ndarray, template_vertices: np.ndarray, templ
         if below > above:
             normal, offset, signed = -normal, -offset, -signed
         keep[rest[signed < distance]] = False  # the slab and whatever lies behind it
-        planes.append({"normal": normal.tolist(), "offset": offset, "points": int((signed < distance).sum()),
+        planes.append({"normal": normal.tolist(), "offset": offset, "distance": distance, "points": int((signed < distance).sum()),
                        "area_over_template_flat_area": area / template_area})
         logger.info("removed a support plane (floor, wall or table): %d points, %.0f× the template's flattest part",
                     planes[-1]["points"], planes[-1]["area_over_template_flat_area"])
@@ -165,3 +165,20 @@ def without_support_planes(points: np.ndarray, normals: np.ndarray | None, camer
     if camera_locations is not None and np.ndim(camera_locations) == 2 and len(camera_locations) == len(points) > 3:
         camera_locations = np.asarray(camera_locations)[kept]
     return points[kept], normals, camera_locations, kept, found.planes
+
+
+def planes_still_support(points: np.ndarray, planes: list) -> np.ndarray | None:
+    """The points that ``planes`` (from :func:`find_support_planes` on an earlier frame) leave, when each still holds at
+    least :data:`MIN_PLANE_FRACTION` of ``points`` in its slab with the rest on its object side; None when one does not
+    (the camera or the floor moved: detect again). A tracker checks a static floor this way for the cost of a dot
+    product per plane instead of a RANSAC per frame."""
+    pts = np.asarray(points, dtype=np.float64)
+    keep = np.ones(len(pts), dtype=bool)
+    for plane in planes:
+        signed = pts @ np.asarray(plane["normal"]) + plane["offset"]
+        slab = np.abs(signed) < plane["distance"]
+        off = ~slab & keep
+        if slab.sum() < MIN_PLANE_FRACTION * len(pts) or (signed[off] > 0).mean() < ONE_SIDED:
+            return None
+        keep &= signed >= plane["distance"]
+    return keep

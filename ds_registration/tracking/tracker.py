@@ -39,10 +39,11 @@ from ds_registration.display import CompactRepr
 from ds_registration.matching.weights import DEFAULT_WEIGHTS
 from ds_registration.config import Config, load_config
 from ds_registration.geometry.preprocess import PreparedShape, preprocess
+from ds_registration.scan.background import find_support_planes, largest_flat_area, planes_still_support
 from ds_registration.scan.meshing import ScanMesh, mesh_point_cloud
 from ds_registration.scan.pipeline import ScanError, ScanRegistrationResult, register_scan_mesh
 from ds_registration.matching.template_basis import TemplateBasis, WarmState, extrapolate, state_from_vertices, template_basis
-from ds_registration.tracking.frames import as_cloud
+from ds_registration.tracking.frames import Cloud, as_cloud
 from ds_registration.matching.basis_icp import PreparedFrame, WarmFitParams, prepare_frame, warm_fit
 
 logger = logging.getLogger(__name__)
@@ -192,6 +193,8 @@ class DeformableTracker:
         self.state_before: WarmState | None = None  # and of the good frame before it (velocity)
         self._basis: TemplateBasis | None = None
         self.params = warm_fit_params(self.config)
+        self._support_planes: list | None = None  # the floor, walls found in an earlier frame (scan.support_planes)
+        self._template_flat: tuple[float, float] | None = None
 
     @property
     def basis(self) -> TemplateBasis:
@@ -222,6 +225,7 @@ class DeformableTracker:
         """Forget the previous frame: the next one is registered from scratch."""
         self.previous = self.previous_index = None
         self.state = self.state_before = None
+        self._support_planes = None
 
     # -- meshed frames (the earlier warm start: Deep Shells refinement on the scan mesh) -----------------
     def _attempt(self, mode: str, scan_mesh: ScanMesh, scan_points: np.ndarray) -> tuple[ScanRegistrationResult, dict]:
@@ -326,9 +330,30 @@ class DeformableTracker:
         return {"state": fit.state, "vertices": fit.vertices, "nearest": fit.template_to_point, "residuals": fit.residuals,
                 "figures": fit.figures, "timings": dict(fit.timings)}
 
+    def _without_support_planes(self, cloud: Cloud) -> Cloud:
+        """The frame without the floor and walls (``scan.support_planes``): the planes of an earlier frame while they
+        still fit (a static camera: a dot product per plane), else found again (RANSAC, ~0.15 s at 40k points)."""
+        if self.config.scan.support_planes != "remove":
+            return cloud
+        keep = None if self._support_planes is None else planes_still_support(cloud.points, self._support_planes)
+        if keep is None:
+            if self._template_flat is None:
+                self._template_flat = largest_flat_area(self.template_vertices, self.template_faces, seed=self.config.seed)
+            found = find_support_planes(cloud.points, None, None, seed=self.config.seed, template_flat=self._template_flat)
+            self._support_planes, keep = found.planes, found.keep
+        if keep.all():
+            return cloud
+        if keep.sum() < 10:
+            raise ScanError(f"the frame is all floor or wall: {int((~keep).sum())} of its {len(keep)} points lie on support planes")
+        cameras = cloud.camera_locations
+        if cameras is not None and len(cameras) == len(keep) > 3:
+            cameras = cameras[keep]
+        return Cloud(cloud.points[keep], None if cloud.normals is None else cloud.normals[keep], cameras, cloud.kept[keep])
+
     def _track_points(self, cloud, index: int) -> TrackedFrame:
         tc = self.config.tracking
         t0 = time.perf_counter()
+        cloud = self._without_support_planes(cloud)
         if self.state is None and self.previous is not None:  # resumed from stored vertices
             self.state = state_from_vertices(self.basis, self.previous)
         warm = tc.warm_start and self.state is not None
