@@ -39,6 +39,7 @@ def main() -> None:
     p.add_argument("--first", type=int, default=0)
     p.add_argument("--views", type=int, default=8)
     p.add_argument("--weights", default="auto")
+    p.add_argument("--points", type=int, default=100_000, help="points per scan (the floor's included)")
     p.add_argument("--floor", type=float, default=0.0, help="a floor under the subject, side × its height (0: none), seen by the cameras")
     p.add_argument("--data-root", default=None, help="with --pairs: the folder of shapes with .vts ground truth")
     p.add_argument("--pairs", default=None, help="a pairs file of that folder (SOURCE TARGET per line) instead of FAUST_r")
@@ -58,7 +59,8 @@ def main() -> None:
         scans = posed_scan_pairs(args.first, args.scans)
     rows = []
     for n, subject, template, posed, fs, (vt, ft), rotation in scans:
-        scan = simulate_scan(posed, fs, n_cameras=args.views, seed=n, up=tuple(rotation[:, 1]), floor=args.floor)
+        scan = simulate_scan(posed, fs, n_cameras=args.views, seed=n, up=tuple(rotation[:, 1]), floor=args.floor,
+                             target_points=args.points)
         t = time.perf_counter()
         result = dsr.register_scan_to_template(scan.points, (vt, ft), config=args.config, weights=None if args.weights == "none" else args.weights)
         seconds = time.perf_counter() - t
