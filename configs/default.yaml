@@ -99,6 +99,7 @@ scan:
   min_overlap: 0.5           # fraction of the aligned template that must lie near the scan
   partial: auto              # auto: a scan seen from one side (scan mesh vector area / area > 0.15) takes the partial path; always, never
   mesh_vertices: 8000        # a point-cloud scan's mesh for registration (register, batch, meshing node); 5000 -> 8000: 16 FAUST_r scans 2.51 -> 2.31 (docs/global_matching.md, sessions 16-17)
+  partial_completion: true   # a one-sided partial scan completed by the fitted template where no camera saw it, then the complete path (scan/completion.py); false: the partial fit alone
   support_planes: remove     # remove: a point cloud loses planes far flatter than the template (floor, walls, a table) before meshing; keep: a flat object
 
 adaptation:

@@ -226,6 +226,9 @@ class ScanConfig:
     # "remove": a point cloud loses the planes far flatter than the template (floor, walls, a table) before meshing
     # (scan/background.py); "keep": a flat object, or a scan already cropped.
     support_planes: str = "remove"
+    # A partial scan seen from one side (or with known cameras) is completed by the partial fit's template where no
+    # camera saw it and registered again by the complete path (scan/completion.py); false: the partial fit alone.
+    partial_completion: bool = True
 
     def validate(self):
         if self.mesh_vertices < 100:

@@ -25,11 +25,12 @@ from ds_registration.geometry.preprocess import PreparedShape
 from ds_registration.geometry.rigid import weighted_kabsch
 from ds_registration.matching.inputs import prepared_input
 from ds_registration.matching.quality import RegistrationQuality, cycle_error, stretched_edge_fraction
-from ds_registration.matching.template_basis import template_basis
+from ds_registration.matching.template_basis import state_from_vertices, template_basis
 from ds_registration.matching.registration import DeepShellsResult, feature_model, registration_deep_shells
 from ds_registration.scan.background import without_support_planes
+from ds_registration.scan.completion import completed_cloud
 from ds_registration.scan.meshing import ScanError, ScanMesh, as_points, mesh_point_cloud
-from ds_registration.scan.partial import DESCRIPTOR_CHECK_MIN_RATIO, PARTIAL_RATIO, deformed_feature_cost, fit_partial, vector_area_ratio
+from ds_registration.scan.partial import DESCRIPTOR_CHECK_MIN_RATIO, FROM_SCRATCH, PARTIAL_RATIO, deformed_feature_cost, fit_partial, vector_area_ratio
 from ds_registration.scan.prealign import rigid_prealign
 from ds_registration.geometry.shape import Shape, as_shape, mesh_arrays, vertex_normals
 
@@ -90,6 +91,12 @@ def _is_mesh(scan: Any) -> bool:
 #: fraction of the template's (measured: FAUST_r upper bodies cut at the waist 0.25–0.47; the CLI test's potato 0.004).
 PARTIAL_MIN_OVERLAP = 0.1
 PARTIAL_MIN_AREA_RATIO = 0.2
+
+#: Poisson depth of a completed partial scan: finer than its 5000-vertex mesh needs, 4x faster than depth 8.
+COMPLETION_POISSON_DEPTH = 7
+#: The completed registration's deformation is projected onto this many of the template's eigenfunctions: its
+#: stretched-edge fraction 1.6-3.5 % -> 0.7-1.6 % on the right one-camera fits, the error on the seen part within ±0.15.
+COMPLETION_SMOOTH_K = 100
 
 #: Scan and template bounding-box diagonals further apart than this factor are a units mismatch.
 UNITS_RATIO = 20.0
@@ -383,6 +390,14 @@ def register_partial_scan_mesh(
     fit.template_to_point = kept[fit.template_to_point]
     timings["partial_fit"] = time.perf_counter() - t
     timings.update({f"partial_fit.{k}": v for k, v in fit.timings.items()})
+    ratio = vector_area_ratio(scan_mesh.vertices, scan_mesh.faces)
+    completion = None
+    if cfg.scan.partial_completion and (camera_locations is not None or ratio >= DESCRIPTOR_CHECK_MIN_RATIO):
+        t = time.perf_counter()
+        say("completing the scan with the fitted template, then the complete path")
+        completion = _completed_registration(points[kept], np.asarray(normals)[kept], fit, prepared, basis.faces,
+                                             camera_locations, cfg, weights)
+        timings["completion"] = time.perf_counter() - t
 
     t = time.perf_counter()
     deformed = fit.vertices
@@ -392,18 +407,34 @@ def register_partial_scan_mesh(
     # The descriptor check's limit was measured with the human set on surfaces seen from one side (right fits of people
     # 0.05-0.18); on two-sided parts such as halves cut through the body's left-right axis (vector-area ratio 0.21-0.32)
     # right fits score up to 0.30, the unseen half's limbs following no data, so those are not judged by it.
-    ratio = vector_area_ratio(scan_mesh.vertices, scan_mesh.faces)
     if figures.get("weights") == "human" and ratio >= DESCRIPTOR_CHECK_MIN_RATIO:
         figures["deformed_feature_cost"] = deformed_feature_cost(prepared, deformed, model, cfg)
     timings["deformed_features"] = time.perf_counter() - t
 
     t = time.perf_counter()
+    observed, template_to_point, residuals = fit.observed, fit.template_to_point, fit.residuals
+    completion_reasons = []
+    if completion is not None:
+        result_c, n_scan = completion
+        # The deformation smoothed in the template's basis (Deep Shells' own stretches some edges where the scan and the
+        # fitted template meet); each vertex's partner is its nearest scan point, as for the fit, and a vertex the
+        # completed registration put on the template's own surface (the unseen part) has none.
+        state = state_from_vertices(basis, result_c.deformed_template_vertices, k=COMPLETION_SMOOTH_K)
+        deformed = basis.deform(state)
+        residuals, nearest = scipy.spatial.cKDTree(points[kept]).query(deformed)
+        template_to_point = kept[nearest]
+        observed = (result_c.template_to_scan_point < n_scan) & (residuals < FROM_SCRATCH.explained_distance * basis.sqrt_area)
+        figures["stretched_edge_fraction"] = stretched_edge_fraction(basis.vertices, deformed, basis.faces)
+        figures["observed_fraction"] = float(observed.mean())
+        figures.update({f"completed_{k}": v for k, v in result_c.quality.items()
+                        if k in ("feature_cost", "feature_cost_ratio", "chirality", "torn_seam_length", "largest_stretched_region", "fitness")})
+        completion_reasons = [f"on the completed scan: {reason}" for reason in result_c.quality["warnings"]]
     _, to_scan_vertex = scan_tree.query(deformed)
     _, to_template = scipy.spatial.cKDTree(deformed).query(scan_mesh.vertices)
     gap = np.linalg.norm(deformed - scan_mesh.vertices[to_scan_vertex], axis=1)
     scale = np.sqrt(Shape(scan_mesh.vertices, scan_mesh.faces).area)
     limit = 0.02 * scale
-    inlier = (gap <= limit) & fit.observed  # fitness: of the vertices with a partner on the scan
+    inlier = (gap <= limit) & observed  # fitness: of the vertices with a partner on the scan
     qc = cfg.quality
     reasons = []
     if figures["explained_fraction"] < qc.min_explained_fraction:
@@ -420,24 +451,26 @@ def register_partial_scan_mesh(
     if figures["stretched_edge_fraction"] > qc.max_stretched_edges:
         reasons.append(f"the deformed template is torn: {100 * figures['stretched_edge_fraction']:.1f} % of its edges stretched "
                        f"or shrunk more than 2x (limit {100 * qc.max_stretched_edges:.1f} %)")
+    reasons += [reason for reason in completion_reasons if reason not in reasons]
     verdict = RegistrationQuality(ok=not reasons, reasons=reasons, figures={**figures, "partial": True})
     registration = DeepShellsResult(
         correspondence_set=np.stack([np.arange(len(deformed)), to_scan_vertex], axis=1),
         inverse_correspondence_set=np.stack([np.arange(scan_mesh.n_vertices), to_template], axis=1),
-        deformed_source_vertices=deformed, source_faces=basis.faces, fitness=float(inlier.sum() / max(fit.observed.sum(), 1)),
+        deformed_source_vertices=deformed, source_faces=basis.faces, fitness=float(inlier.sum() / max(observed.sum(), 1)),
         inlier_rmse=float(np.sqrt(np.mean(gap[inlier] ** 2))) if inlier.any() else 0.0, residuals=gap,
-        confidence=fit.observed.astype(np.float64), timings=dict(timings), max_correspondence_distance=float(limit),
+        confidence=observed.astype(np.float64), timings=dict(timings), max_correspondence_distance=float(limit),
         quality=verdict,
     )
     transform = np.eye(4)
-    transform[:3, :3], transform[:3, 3] = fit.state.rotation, fit.state.translation
+    final_state = fit.state if completion is None else state
+    transform[:3, :3], transform[:3, 3] = final_state.rotation, final_state.translation
     quality = {
         "partial": True,
         "fitness": registration.fitness,
         "observed_fraction": figures["observed_fraction"],
-        "residual_median": float(np.median(fit.residuals[fit.observed])) if fit.observed.any() else float("nan"),
-        "residual_median_over_sqrt_area": float(np.median(fit.residuals[fit.observed]) / scale) if fit.observed.any() else float("nan"),
-        "cycle_error_mean_over_sqrt_area": _observed_cycle_error(basis.vertices, to_scan_vertex, to_template, fit.observed, basis.sqrt_area),
+        "residual_median": float(np.median(residuals[observed])) if observed.any() else float("nan"),
+        "residual_median_over_sqrt_area": float(np.median(residuals[observed]) / scale) if observed.any() else float("nan"),
+        "cycle_error_mean_over_sqrt_area": _observed_cycle_error(basis.vertices, to_scan_vertex, to_template, observed, basis.sqrt_area),
         "stretched_edge_fraction": figures["stretched_edge_fraction"],
         **{k: v for k, v in figures.items() if k not in ("stretched_edge_fraction", "observed_fraction")},
         "view_vector_area_ratio": ratio,
@@ -450,9 +483,24 @@ def register_partial_scan_mesh(
         logger.warning("partial registration flagged: %s", "; ".join(reasons))
     return ScanRegistrationResult(
         deformed_template_vertices=deformed, template_faces=basis.faces, template_to_scan_vertex=to_scan_vertex.astype(np.int64),
-        template_to_scan_point=fit.template_to_point, residuals=fit.residuals, rigid_transform=transform, scan_mesh=scan_mesh,
-        registration=registration, quality=quality, timings=timings, observed=fit.observed,
+        template_to_scan_point=template_to_point, residuals=residuals, rigid_transform=transform, scan_mesh=scan_mesh,
+        registration=registration, quality=quality, timings=timings, observed=observed,
     )
+
+
+def _completed_registration(points: np.ndarray, normals: np.ndarray, fit, template: PreparedShape, faces: np.ndarray,
+                            camera_locations, cfg: Config, weights) -> tuple[ScanRegistrationResult, int]:
+    """The complete path on the scan completed by the partial fit (:mod:`ds_registration.scan.completion`), warm-started
+    from the fit (each template vertex on the completed mesh's vertex nearest to it: the fit's basin, the descriptors'
+    correspondences): ``(its result, the number of scan points)`` — the completed cloud's first points are the scan's.
+    The completed mesh has the unified resolution (``remesh.target_vertices``; measured on the one-camera benchmark:
+    8000 vertices gave the same errors, 2 s slower)."""
+    cloud, cloud_normals, n_scan = completed_cloud(points, normals, fit.vertices, faces, camera_locations, seed=cfg.seed)
+    mesh = mesh_point_cloud(cloud, cloud_normals, depth=COMPLETION_POISSON_DEPTH, density_quantile=cfg.scan.density_quantile,
+                            target_vertices=cfg.remesh.target_vertices, seed=cfg.seed)
+    _, start = scipy.spatial.cKDTree(mesh.vertices).query(fit.vertices)
+    complete = cfg.replace(scan={"partial": "never"})
+    return register_scan_mesh(mesh, cloud, template, init_correspondence=start, config=complete, weights=weights), n_scan
 
 
 def _inliers(points: np.ndarray, neighbours: int = 20, std_ratio: float = 2.0) -> np.ndarray:
