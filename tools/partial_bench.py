@@ -11,7 +11,8 @@ having known ground truth; they reach the same default call as a mesh.
 
 Per scan: the error on the seen part — for every ground-truth template vertex whose true position on the posed
 subject lies within 1 % of sqrt(area) of a noise-free scan hit, the distance ×100 (over sqrt(subject area)) between
-the scan point it was matched to and that true position —, whether the partial path ran, the verdict, the
+the scan point it was matched to and that true position —, the deformed template's distance to the truth on the rest
+(``error_unseen_x100``: where the template's unseen part went), whether the partial path ran, the verdict, the
 stretched-edge fraction of the deformed template, the observed fraction, and the seconds. Research data
 (``$DS_REGISTRATION_DATA`` or ../shared/data) is read, never written.
 """
@@ -74,6 +75,7 @@ def main() -> None:
     p.add_argument("--first", type=int, default=0)
     p.add_argument("--views", type=int, nargs="+", default=[1, 2], choices=sorted(RING))
     p.add_argument("--points", type=int, default=40_000, help="points per scan (hits of the chosen cameras, plus 1 %% outliers)")
+    p.add_argument("--no-cameras", action="store_true", help="do not pass the cameras' positions (a cloud without its sensor pose)")
     p.add_argument("--floor", type=float, default=0.0, help="a floor under the subject, side × its height (0: none), seen by the cameras")
     p.add_argument("--cuts", nargs="+", default=None, choices=sorted(CUTS), help="plane-cut meshes instead of camera views")
     p.add_argument("--config", default=None, help="a configuration file (default: the shipped defaults)")
@@ -100,13 +102,15 @@ def main() -> None:
             outliers = rng.uniform(posed.min(0) - 0.1, posed.max(0) + 0.1, size=(int(0.01 * keep.size), 3))
             points = np.vstack([ring.points[keep], outliers])
             t = time.perf_counter()
-            result = dsr.register_scan_to_template(points, (vt, ft), config=args.config, camera_locations=ring.camera_locations[list(RING[views])])
+            result = dsr.register_scan_to_template(points, (vt, ft), config=args.config, camera_locations=None if args.no_cameras else ring.camera_locations[list(RING[views])])
             seconds = time.perf_counter() - t
             seen = scipy.spatial.cKDTree(clean).query(posed[gs])[0] < 0.01 * scale
             matched = points[result.template_to_scan_point[gt[seen]]]
             error = 100 * np.linalg.norm(matched - posed[gs[seen]], axis=1) / scale
+            unseen = 100 * np.linalg.norm(result.deformed_template_vertices[gt[~seen]] - posed[gs[~seen]], axis=1) / scale
             row = {"subject": subject, "template": template, "views": views, "points": int(points.shape[0]),
-                   "seen_fraction": round(float(seen.mean()), 3), **row_figures(result, error, seen, gt, seconds)}
+                   "seen_fraction": round(float(seen.mean()), 3), **row_figures(result, error, seen, gt, seconds),
+                   "error_unseen_x100": round(float(unseen.mean()), 2)}
             rows.append(row)
             print(json.dumps(row), flush=True)
     key, values = ("cut", args.cuts) if args.cuts else ("views", args.views)

@@ -375,13 +375,7 @@ def _orient_outward(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray
     directed = np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]])
     _, counts = np.unique(_row_keys(directed, int(faces.max()) + 1), return_counts=True)
     consistent = not (counts > 1).any()
-    fixed = faces
-    if not consistent:
-        import trimesh
-
-        mesh = trimesh.Trimesh(vertices, faces, process=False)
-        trimesh.repair.fix_winding(mesh)
-        fixed = np.asarray(mesh.faces, dtype=np.int64)
+    fixed = faces if consistent else _consistent_winding(faces)
     n_boundary = _edge_counts(fixed)[1]
     if n_boundary == 0:
         # Divergence theorem: the signed volume of a closed, outward-wound surface is positive.
@@ -394,6 +388,45 @@ def _orient_outward(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray
     for shift in range(3):
         same |= (np.roll(fixed, shift, axis=1) == faces).all(axis=1)
     return np.ascontiguousarray(fixed), int((~same).sum())
+
+
+def _consistent_winding(faces: np.ndarray) -> np.ndarray:
+    """``faces`` with each face flipped or not so that neighbours across a manifold edge traverse it in opposite
+    directions: a breadth-first walk over the face graph from one face per connected piece. trimesh's
+    ``repair.fix_winding`` does the same through networkx and took 1.7 s on a 10k-face mesh (a completed partial scan);
+    this takes milliseconds."""
+    f = np.asarray(faces, dtype=np.int64)
+    m = len(f)
+    directed = np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]])
+    owner = np.tile(np.arange(m), 3)
+    forward = directed[:, 0] < directed[:, 1]
+    keys = _row_keys(np.sort(directed, axis=1), int(f.max()) + 1)
+    order = np.argsort(keys, kind="stable")
+    keys, owner, forward = keys[order], owner[order], forward[order]
+    starts = np.flatnonzero(np.r_[True, keys[1:] != keys[:-1]])
+    sizes = np.diff(np.r_[starts, len(keys)])
+    pair = starts[sizes == 2]  # manifold interior edges: exactly two faces
+    a, b = owner[pair], owner[pair + 1]
+    # Two faces agree when they traverse their shared edge in opposite directions.
+    disagree = (forward[pair] == forward[pair + 1]).astype(np.int8)
+    graph = scipy.sparse.coo_matrix((np.ones(len(a)), (a, b)), shape=(m, m)).tocsr()
+    graph = graph + graph.T
+    lookup = {}
+    for x, y, d in zip(a.tolist(), b.tolist(), disagree.tolist()):
+        lookup[(x, y)] = lookup[(y, x)] = d
+    flip = np.zeros(m, dtype=bool)
+    seen = np.zeros(m, dtype=bool)
+    for root in range(m):
+        if seen[root]:
+            continue
+        walk, parent = scipy.sparse.csgraph.breadth_first_order(graph, root, directed=False, return_predecessors=True)
+        seen[walk] = True
+        for face in walk[1:].tolist():
+            up = int(parent[face])
+            flip[face] = flip[up] ^ bool(lookup[(face, up)])
+    out = f.copy()
+    out[flip] = out[flip][:, [0, 2, 1]]
+    return out
 
 
 def _edge_counts(faces: np.ndarray) -> tuple[int, int]:

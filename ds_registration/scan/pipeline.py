@@ -392,7 +392,10 @@ def register_partial_scan_mesh(
     timings.update({f"partial_fit.{k}": v for k, v in fit.timings.items()})
     ratio = vector_area_ratio(scan_mesh.vertices, scan_mesh.faces)
     completion = None
-    if cfg.scan.partial_completion and (camera_locations is not None or ratio >= DESCRIPTOR_CHECK_MIN_RATIO):
+    # Point clouds only: on meshes cut by a plane (front and back halves, tools/partial_bench.py --cuts) the completion
+    # made four of sixteen right fits wrong (flagged), and none better.
+    if (cfg.scan.partial_completion and scan_mesh.report.get("input") != "mesh"
+            and (camera_locations is not None or ratio >= DESCRIPTOR_CHECK_MIN_RATIO)):
         t = time.perf_counter()
         say("completing the scan with the fitted template, then the complete path")
         completion = _completed_registration(points[kept], np.asarray(normals)[kept], fit, prepared, basis.faces,

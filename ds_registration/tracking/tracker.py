@@ -310,8 +310,11 @@ class DeformableTracker:
         mesh = mesh_point_cloud(cloud.points, cloud.normals, depth=cfg.scan.poisson_depth, density_quantile=cfg.scan.density_quantile,
                                 camera_locations=cloud.camera_locations, target_vertices=cfg.remesh.target_vertices, seed=cfg.seed)
         meshing = time.perf_counter() - t
-        result = register_scan_mesh(mesh, cloud.points, self.template, known_pose=self.known_pose, config=cfg, weights=self.weights,
-                                    normals=cloud.normals, camera_locations=cloud.camera_locations)  # partial views take the partial path
+        # Partial views take the partial path, without its completion (scan.partial_completion): as the start of warm frames it
+        # cost the one-camera hard recording 5.20 -> 5.89 mean error (worst frame 7.2 -> 9.4) and 6 s a re-initialisation.
+        scratch = cfg.replace(scan={"partial_completion": False})
+        result = register_scan_mesh(mesh, cloud.points, self.template, known_pose=self.known_pose, config=scratch, weights=self.weights,
+                                    normals=cloud.normals, camera_locations=cloud.camera_locations)
         # Polish the Deep Shells result on the points themselves: the two finest warm levels, a tight cut-off.
         start = state_from_vertices(self.basis, result.deformed_template_vertices)
         polish = dataclasses.replace(self.params, levels=(min(64, self.basis.k_max), self.basis.k_max), iterations=(3, 3),
