@@ -392,7 +392,8 @@ def _orient_outward(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray
 
 def _consistent_winding(faces: np.ndarray) -> np.ndarray:
     """``faces`` with each face flipped or not so that neighbours across a manifold edge traverse it in opposite
-    directions: a breadth-first walk over the face graph from one face per connected piece. trimesh's
+    directions, each connected piece keeping the winding most of its faces have: a breadth-first walk over the face
+    graph from one face per piece. trimesh's
     ``repair.fix_winding`` does the same through networkx and took 1.7 s on a 10k-face mesh (a completed partial scan);
     this takes milliseconds."""
     f = np.asarray(faces, dtype=np.int64)
@@ -424,6 +425,8 @@ def _consistent_winding(faces: np.ndarray) -> np.ndarray:
         for face in walk[1:].tolist():
             up = int(parent[face])
             flip[face] = flip[up] ^ bool(lookup[(face, up)])
+        if 2 * flip[walk].sum() > len(walk):  # keep the winding most of the piece has (an open piece has no outside)
+            flip[walk] = ~flip[walk]
     out = f.copy()
     out[flip] = out[flip][:, [0, 2, 1]]
     return out

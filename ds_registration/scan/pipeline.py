@@ -94,6 +94,11 @@ PARTIAL_MIN_AREA_RATIO = 0.2
 
 #: Poisson depth of a completed partial scan: finer than its 5000-vertex mesh needs, 4x faster than depth 8.
 COMPLETION_POISSON_DEPTH = 7
+#: A partial fit whose deformed template's descriptors disagree with the template's by less than this (of chance) is not
+#: completed. Measured (one- and two-camera views): FAUST_r fits at 0.095 and 0.102 had 2.7 / 3.6 on the seen part alone
+#: and 3.2 / 4.4 completed, the CC0 body's own views at 0.076-0.086 1.0-1.5 (median) alone and 1.9-3.1 completed; fits
+#: at 0.13-0.17 went from 4.4-6.7 to 2.5-3.6.
+COMPLETION_MIN_FEATURE_COST = 0.12
 #: The completed registration's deformation is projected onto this many of the template's eigenfunctions: its
 #: stretched-edge fraction 1.6-3.5 % -> 0.7-1.6 % on the right one-camera fits, the error on the seen part within ±0.15.
 COMPLETION_SMOOTH_K = 100
@@ -391,16 +396,6 @@ def register_partial_scan_mesh(
     timings["partial_fit"] = time.perf_counter() - t
     timings.update({f"partial_fit.{k}": v for k, v in fit.timings.items()})
     ratio = vector_area_ratio(scan_mesh.vertices, scan_mesh.faces)
-    completion = None
-    # Point clouds only: on meshes cut by a plane (front and back halves, tools/partial_bench.py --cuts) the completion
-    # made four of sixteen right fits wrong (flagged), and none better.
-    if (cfg.scan.partial_completion and scan_mesh.report.get("input") != "mesh"
-            and (camera_locations is not None or ratio >= DESCRIPTOR_CHECK_MIN_RATIO)):
-        t = time.perf_counter()
-        say("completing the scan with the fitted template, then the complete path")
-        completion = _completed_registration(points[kept], np.asarray(normals)[kept], fit, prepared, basis.faces,
-                                             camera_locations, cfg, weights)
-        timings["completion"] = time.perf_counter() - t
 
     t = time.perf_counter()
     deformed = fit.vertices
@@ -413,6 +408,20 @@ def register_partial_scan_mesh(
     if figures.get("weights") == "human" and ratio >= DESCRIPTOR_CHECK_MIN_RATIO:
         figures["deformed_feature_cost"] = deformed_feature_cost(prepared, deformed, model, cfg)
     timings["deformed_features"] = time.perf_counter() - t
+    completion = None
+    # Point clouds only: on meshes cut by a plane (front and back halves, tools/partial_bench.py --cuts) the completion
+    # made four of sixteen right fits wrong (flagged), and none better.
+    # And not when the fit is already excellent (its deformed template's descriptors within COMPLETION_MIN_FEATURE_COST of
+    # the template's): there the complete path's own error, about 3 at 5000 vertices, is the worse of the two.
+    if (cfg.scan.partial_completion and scan_mesh.report.get("input") != "mesh"
+            and (camera_locations is not None or ratio >= DESCRIPTOR_CHECK_MIN_RATIO)
+            and not figures.get("deformed_feature_cost", np.inf) < COMPLETION_MIN_FEATURE_COST):
+        t = time.perf_counter()
+        say("completing the scan with the fitted template, then the complete path")
+        completion = _completed_registration(points[kept], np.asarray(normals)[kept], fit, prepared, basis.faces,
+                                             camera_locations, cfg, weights)
+        timings["completion"] = time.perf_counter() - t
+    figures["completed"] = completion is not None
 
     t = time.perf_counter()
     observed, template_to_point, residuals = fit.observed, fit.template_to_point, fit.residuals
