@@ -64,8 +64,11 @@ def test_a_flat_object_keeps_its_faces_and_a_scan_of_nothing_but_floor_is_refuse
         register_scan_to_template(points, (blob.vertices, blob.faces))
 
 
-def test_the_node_and_the_batch_meshing_drop_the_floor(body_on_a_floor, tmp_path):
+def test_the_node_and_the_batch_meshing_drop_the_floor(body_on_a_floor, tmp_path, monkeypatch):
     import open3d as o3d
+    import torch
+
+    from ds_registration.batch.task import THREAD_VARIABLES
 
     from ds_registration.batch.jobs import ScanJob
     from ds_registration.batch.task import mesh_job
@@ -84,7 +87,11 @@ def test_the_node_and_the_batch_meshing_drop_the_floor(body_on_a_floor, tmp_path
 
     path = tmp_path / "scan.ply"
     o3d.io.write_point_cloud(str(path), o3d.geometry.PointCloud(o3d.utility.Vector3dVector(scan.points)))
-    meshed = mesh_job(ScanJob("scan", str(path)), cfg, 1, largest_flat_area(v, f))
+    # A batch task sets its process's thread counts: keep this process's (later tests' numbers depend on them).
+    threads = torch.get_num_threads()
+    for name in THREAD_VARIABLES:
+        monkeypatch.setenv(name, str(threads))
+    meshed = mesh_job(ScanJob("scan", str(path)), cfg, threads, largest_flat_area(v, f))
     assert len(meshed.points) == scan.n_points  # the outputs index the cloud as given
     assert scan.is_background[meshed.kept].mean() < 0.01
     body_area = Shape(posed, f).area
