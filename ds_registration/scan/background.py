@@ -44,7 +44,7 @@ from ds_registration.scan.meshing import ScanError
 
 logger = logging.getLogger(__name__)
 
-__all__ = ["SupportPlanes", "find_support_planes", "without_support_planes", "planes_still_support", "largest_flat_area", "flat_area"]
+__all__ = ["SupportPlanes", "find_support_planes", "without_support_planes", "rows_kept", "planes_still_support", "largest_flat_area", "flat_area"]
 
 #: Slab half-thickness of a plane's points, × √(template area): noise of a structured-light scanner is ~0.1 %.
 PLANE_DISTANCE = 0.008
@@ -124,12 +124,13 @@ def find_support_planes(points: np.ndarray, template_vertices: np.ndarray, templ
         rest = np.flatnonzero(keep)
         if len(rest) < 100:
             break
-        normal, offset = _plane(pts[rest], distance, seed + attempt)
-        signed = pts[rest] @ normal + offset
+        left = pts[rest]
+        normal, offset = _plane(left, distance, seed + attempt)
+        signed = left @ normal + offset
         on = np.abs(signed) < distance
         if on.sum() < MIN_PLANE_FRACTION * len(pts):
             break
-        area = flat_area(pts[rest][on], normal, cell)
+        area = flat_area(left[on], normal, cell)
         above, below = int((signed >= distance).sum()), int((signed <= -distance).sum())
         one_sided = max(above, below) / max(above + below, 1)
         if area <= AREA_FACTOR * template_area or one_sided < ONE_SIDED:
@@ -160,11 +161,18 @@ def without_support_planes(points: np.ndarray, normals: np.ndarray | None, camer
     if len(kept) < 0.05 * len(points):
         raise ScanError(f"the scan is almost all plane: {len(found.planes)} plane(s) far flatter than the template hold "
                         f"{len(points) - len(kept)} of its {len(points)} points; if the object is flat, set scan.support_planes: keep")
-    if normals is not None and np.shape(normals) == points.shape:
-        normals = np.asarray(normals)[kept]
-    if camera_locations is not None and np.ndim(camera_locations) == 2 and len(camera_locations) == len(points) > 3:
-        camera_locations = np.asarray(camera_locations)[kept]
+    normals, camera_locations = rows_kept(kept, len(points), normals, camera_locations)
     return points[kept], normals, camera_locations, kept, found.planes
+
+
+def rows_kept(kept: np.ndarray, n: int, normals: np.ndarray | None, camera_locations: np.ndarray | None):
+    """``(normals, camera_locations)`` of the ``kept`` points of a cloud of ``n``: normals per point, camera rows only
+    when there is one per point (a few rows are the sensors themselves and stay)."""
+    if normals is not None and len(normals) == n:
+        normals = np.asarray(normals)[kept]
+    if camera_locations is not None and np.ndim(camera_locations) == 2 and len(camera_locations) == n > 3:
+        camera_locations = np.asarray(camera_locations)[kept]
+    return normals, camera_locations
 
 
 def planes_still_support(points: np.ndarray, planes: list) -> np.ndarray | None:

@@ -68,12 +68,16 @@ def behind_the_scan(samples: np.ndarray, points: np.ndarray, camera: np.ndarray,
     probe = angles[:: max(1, len(angles) // 5000)]
     spacing = float(np.median(scipy.spatial.cKDTree(angles).query(probe, k=2)[0][:, 1]))
     pixel = PIXEL_SPACINGS * max(spacing, 1e-9)
-    cells, inverse = np.unique(np.floor(angles / pixel).astype(np.int64), axis=0, return_inverse=True)
+    sample_angles, sample_depth, in_front = project(np.asarray(samples, dtype=np.float64))
+    # One int64 key per pixel, over the scan's and the samples' pixels together.
+    pixels = np.floor(np.vstack([angles, sample_angles]) / pixel).astype(np.int64)
+    pixels -= pixels.min(axis=0)
+    keys = pixels[:, 0] * (int(pixels[:, 1].max()) + 1) + pixels[:, 1]
+    cells, inverse = np.unique(keys[: len(angles)], return_inverse=True)
     nearest = np.full(len(cells), np.inf)
     np.minimum.at(nearest, inverse.ravel(), depth)
-    lookup = {tuple(c): z for c, z in zip(cells.tolist(), nearest)}
-    sample_angles, sample_depth, in_front = project(np.asarray(samples, dtype=np.float64))
-    seen_depth = np.array([lookup.get(tuple(c), np.nan) for c in np.floor(sample_angles / pixel).astype(np.int64).tolist()])
+    where = np.minimum(np.searchsorted(cells, keys[len(angles):]), len(cells) - 1)
+    seen_depth = np.where(cells[where] == keys[len(angles):], nearest[where], np.nan)
     return in_front & np.isfinite(seen_depth) & (sample_depth > seen_depth + margin)
 
 

@@ -39,7 +39,7 @@ from ds_registration.display import CompactRepr
 from ds_registration.matching.weights import DEFAULT_WEIGHTS
 from ds_registration.config import Config, load_config
 from ds_registration.geometry.preprocess import PreparedShape, preprocess
-from ds_registration.scan.background import find_support_planes, largest_flat_area, planes_still_support
+from ds_registration.scan.background import find_support_planes, largest_flat_area, planes_still_support, rows_kept
 from ds_registration.scan.meshing import ScanMesh, mesh_point_cloud
 from ds_registration.scan.pipeline import ScanError, ScanRegistrationResult, register_scan_mesh
 from ds_registration.matching.template_basis import TemplateBasis, WarmState, extrapolate, state_from_vertices, template_basis
@@ -348,10 +348,9 @@ class DeformableTracker:
             return cloud
         if keep.sum() < 10:
             raise ScanError(f"the frame is all floor or wall: {int((~keep).sum())} of its {len(keep)} points lie on support planes")
-        cameras = cloud.camera_locations
-        if cameras is not None and len(cameras) == len(keep) > 3:
-            cameras = cameras[keep]
-        return Cloud(cloud.points[keep], None if cloud.normals is None else cloud.normals[keep], cameras, cloud.kept[keep])
+        kept = np.flatnonzero(keep)
+        normals, cameras = rows_kept(kept, len(keep), cloud.normals, cloud.camera_locations)
+        return Cloud(cloud.points[kept], normals, cameras, cloud.kept[kept])
 
     def _track_points(self, cloud, index: int) -> TrackedFrame:
         tc = self.config.tracking
