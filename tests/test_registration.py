@@ -149,6 +149,33 @@ def test_local_search_equals_brute_force_on_its_candidates():
     assert torch.equal(best, neighbours[start].gather(1, brute.argmin(1, keepdim=True))[:, 0])
 
 
+def test_updated_least_squares_solve_the_levels_as_afresh():
+    """The refinement's normal equations, updated level to level for the changed pairs only, give the solution of
+    solving each level afresh — through growing bases, repeated levels and 10 % of the pairs changing each time."""
+    import torch
+
+    from ds_registration.matching.shells import HardLeastSquares, solve_deformation_hard
+
+    g = torch.Generator().manual_seed(0)
+    n, k_max = 2000, 160
+    phi_x = torch.linalg.qr(torch.randn(n, k_max, generator=g))[0] * n**0.5
+    phi_y = torch.linalg.qr(torch.randn(n, k_max, generator=g))[0] * n**0.5
+    weights = (torch.rand(n, generator=g) + 0.5, torch.rand(n, generator=g) + 0.5)
+    updated = HardLeastSquares(phi_x, phi_y, 1e-6, weights, k_max=k_max)
+    updated.from_k = 0  # every level by updates (the refinement starts them at FROM_K)
+    map_xy, map_yx = torch.randint(0, n, (n,), generator=g), torch.randint(0, n, (n,), generator=g)
+    for k in [6, 6, 10, 40, 40, 100, 160]:
+        map_xy = torch.where(torch.rand(n, generator=g) < 0.1, torch.randint(0, n, (n,), generator=g), map_xy)
+        map_yx = torch.where(torch.rand(n, generator=g) < 0.1, torch.randint(0, n, (n,), generator=g), map_yx)
+        x_k, y_k = torch.randn(n, 3, generator=g), torch.randn(n, 3, generator=g)
+        C, tau = updated.solve(x_k, y_k, map_xy, map_yx, k)
+        C0, tau0 = solve_deformation_hard(phi_x[:, :k], phi_y[:, :k], x_k, y_k, map_xy, map_yx, 1e-6, weights)
+        assert float((C - C0).abs().max()) < 1e-4 * float(C0.abs().max())
+        assert float((tau - tau0).abs().max()) < 1e-4 * float(tau0.abs().max())
+    with pytest.raises(ValueError, match="must not decrease"):
+        updated.solve(x_k, y_k, map_xy, map_yx, 100)
+
+
 def test_weights_round_trip_and_version_check(tmp_path):
     import torch
 

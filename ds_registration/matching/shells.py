@@ -45,6 +45,7 @@ __all__ = [
     "vertex_normals_torch",
     "solve_deformation",
     "solve_deformation_hard",
+    "HardLeastSquares",
     "ot_shells",
     "OTShellsResult",
     "refine_hard",
@@ -232,6 +233,102 @@ def solve_deformation_hard(
     normal = normal + (ridge * normal.diagonal().mean()) * torch.eye(k, dtype=normal.dtype)
     sol = torch.linalg.solve(normal, rhs).to(phi_x.dtype)
     return sol[:, :k], sol[:, k:]
+
+
+def transposed_product(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """:math:`a^\top b` for a tall ``a`` and a narrow ``b``, as :math:`(b^\top a)^\top`: the same product, but torch's
+    kernel for a transposed tall left factor is slow when ``b`` has few columns (measured, 5000 × 398 by 5000 × 3 at two
+    threads: 2.5 against 0.7 ms; 120 columns: about the same)."""
+    return (b.T @ a).T
+
+
+class HardLeastSquares:
+    r""":func:`solve_deformation_hard` over the levels of one refinement, updated instead of recomputed.
+
+    Between two levels the basis grows from :math:`k'` to :math:`k` and a few pairs change (measured on FAUST_r: 30 %
+    of the points at :math:`k \approx 70`, 4–6 % near :math:`k = 500`). Both :math:`k \times k` products of the
+    normal equations are sums over pairs,
+
+    .. math::
+        G = \Phi_x^\top \mathrm{diag}(c)\,\Phi_x, \qquad
+        R = \Phi_x^\top W_x \Phi_y[\pi_{xy}] + \Phi_x[\pi_{yx}]^\top W_y \Phi_y,
+
+    with :math:`c = w_x + \sum_{j:\pi_{yx}(j)=i} w_j`: the block of the previous level is corrected by the rows of the
+    changed pairs only (old pair out, new pair in), and only the new rows and columns of the grown basis are computed
+    in full. The geometric right-hand side (three columns, the smoothed shapes change with :math:`k`) is recomputed.
+    Per level :math:`O(m k^2 + n k (k - k'))` for :math:`m` changed pairs instead of :math:`O(n k^2)`; the sums are kept
+    in float64, each product is float32 as in :func:`solve_deformation_hard`, whose solution it matches to float32
+    rounding (``tests/test_shells.py``).
+
+    Below :attr:`FROM_K` each level is solved afresh: there the products are small and a third of the pairs change, so
+    the updates cost more than they save (measured in the run-off's races to k = 60: 0.45 → 0.58 s).
+    """
+
+    FROM_K = 100
+
+    def __init__(self, phi_x: torch.Tensor, phi_y: torch.Tensor, ridge: float,
+                 row_weights: tuple[torch.Tensor, torch.Tensor] | None = None, k_max: int | None = None):
+        # Only the columns the levels reach: a race to k = 60 would otherwise move 500-column rows at every level.
+        self.phi_x, self.phi_y, self.ridge = phi_x[:, :k_max], phi_y[:, :k_max], ridge
+        if row_weights is None:
+            row_weights = (torch.ones(phi_x.shape[0], dtype=phi_x.dtype), torch.ones(phi_y.shape[0], dtype=phi_x.dtype))
+        self.w_x, self.w_y = row_weights
+        self.k = 0
+        self.from_k = self.FROM_K
+        self.map_xy = self.map_yx = self.counts = self.paired = self.G = self.R = None
+
+    def _changed(self, map_xy: torch.Tensor, map_yx: torch.Tensor, k: int) -> None:
+        """Replace the changed pairs' terms: in the first ``k`` rows and columns of G and R, and in every column of
+        ``paired``, :math:`P = W_x \Phi_y[\pi_{xy}] + \sum_j e_{\pi_{yx}(j)} w_j \Phi_{y,j}` (so that
+        :math:`R = \Phi_x^\top P`)."""
+        i = torch.nonzero(map_xy != self.map_xy).squeeze(1)
+        j = torch.nonzero(map_yx != self.map_yx).squeeze(1)
+        old_yx, new_yx = self.map_yx[j], map_yx[j]
+        delta = torch.zeros(self.phi_x.shape[0], dtype=self.w_y.dtype).index_add(0, new_yx, self.w_y[j]).index_add(0, old_yx, -self.w_y[j])
+        rows = torch.nonzero(delta).squeeze(1)
+        self.counts += delta.double()
+        px, py = self.phi_x[:, :k], self.phi_y[:, :k]
+        self.G[:k, :k] += (px[rows].T @ (delta[rows, None] * px[rows])).double()
+        step = self.w_x[i, None] * (self.phi_y[map_xy[i]] - self.phi_y[self.map_xy[i]])
+        seen = self.w_y[j, None] * self.phi_y[j]
+        self.R[:k, :k] += (px[i].T @ step[:, :k]).double() + ((px[new_yx] - px[old_yx]).T @ seen[:, :k]).double()
+        self.paired.index_add_(0, i, step).index_add_(0, new_yx, seen).index_add_(0, old_yx, -seen)
+
+    def _grown(self, k: int) -> None:
+        """Rows and columns ``self.k:k`` of G and R, in full."""
+        k0 = self.k
+        G = torch.zeros((k, k), dtype=torch.float64)
+        R = torch.zeros((k, k), dtype=torch.float64)
+        if k0:
+            G[:k0, :k0], R[:k0, :k0] = self.G, self.R
+        px, new = self.phi_x[:, :k], self.phi_x[:, k0:k]
+        column = transposed_product(px, self.counts.to(px.dtype)[:, None] * new).double()
+        G[:, k0:k], G[k0:k, :k0] = column, column[:k0].T
+        R[:, k0:k] = transposed_product(px, self.paired[:, k0:k]).double()
+        R[k0:k, :k0] = (new.T @ self.paired[:, :k0]).double()
+        self.G, self.R = G, R
+
+    def solve(self, x_k: torch.Tensor, y_k: torch.Tensor, map_xy: torch.Tensor, map_yx: torch.Tensor, k: int) -> tuple[torch.Tensor, torch.Tensor]:
+        """(C, τ) of level ``k`` for the pairs ``map_xy``, ``map_yx`` (as :func:`solve_deformation_hard`)."""
+        if k < self.k:
+            raise ValueError(f"the levels' k must not decrease ({self.k} -> {k})")
+        if k < self.from_k:
+            return solve_deformation_hard(self.phi_x[:, :k], self.phi_y[:, :k], x_k, y_k, map_xy, map_yx, self.ridge,
+                                          (self.w_x, self.w_y))
+        if self.counts is None:
+            self.counts = (self.w_x + torch.zeros_like(self.w_x).index_add(0, map_yx, self.w_y)).double()
+            self.paired = (self.w_x[:, None] * self.phi_y[map_xy]).index_add_(0, map_yx, self.w_y[:, None] * self.phi_y)
+        else:
+            self._changed(map_xy, map_yx, self.k)
+        if k > self.k:
+            self._grown(k)
+        self.k, self.map_xy, self.map_yx = k, map_xy.clone(), map_yx.clone()
+        px = self.phi_x[:, :k]
+        geometric = (self.w_x[:, None] * (y_k[map_xy] - x_k)).index_add(0, map_yx, self.w_y[:, None] * (y_k - x_k[map_yx]))
+        rhs = torch.cat([self.R, transposed_product(px, geometric).double()], dim=1)
+        normal = self.G + (self.ridge * self.G.diagonal().mean()) * torch.eye(k, dtype=torch.float64)
+        sol = torch.linalg.solve(normal, rhs).to(px.dtype)
+        return sol[:, :k], sol[:, k:]
 
 
 def _plan_maps(plan: TransportPlan):
@@ -436,11 +533,12 @@ def refine_hard(
     neighbours_y, neighbours_x = shape_neighbours(y, local_candidates), shape_neighbours(x, local_candidates)
     C = tau = None
     cand_d = cand_i = None
+    least_squares = HardLeastSquares(x.evecs, y.evecs, ridge, rw, k_max=max(schedule))
     for k in schedule:
         phi_x, phi_y = x.evecs[:, :k], y.evecs[:, :k]
         x_k = smooth_source(x, k)
         y_k, n_y, alpha, beta, e_y_sq = _target_level(y, k, fac_spec, fac_norm)
-        C, tau = solve_deformation_hard(phi_x, phi_y, x_k, y_k, map_xy, map_yx, ridge, rw)
+        C, tau = least_squares.solve(x_k, y_k, map_xy, map_yx, k)
         x_star = x_k + phi_x @ tau
         n_x = vertex_normals_torch(x_star, x.faces)
         e_x = _embedding(x_star, phi_x @ C, n_x, alpha, beta).to(dtype)
