@@ -18,6 +18,7 @@ preprocess:
 cache:
   enabled: true              # store preprocessing results on disk, keyed by a content hash
   directory: ""              # "" = $DS_REGISTRATION_CACHE, else ~/.cache/ds_registration
+  max_gigabytes: 10          # least recently used entries deleted above this size (0: no limit)
 
 features:
   num_eigenpairs: 200        # spectral basis of the feature filter (reference)

@@ -11,6 +11,7 @@ that, so its eigenvalue-valued constants are halved here (see METHOD.md §1–2)
 from __future__ import annotations
 
 import dataclasses
+import math
 import os
 import types
 import typing
@@ -66,6 +67,13 @@ class PreprocessConfig:
 class CacheConfig:
     enabled: bool = True
     directory: str = ""  # "" = $DS_REGISTRATION_CACHE, else ~/.cache/ds_registration
+    # Least recently used entries are deleted once the preprocessing entries pass this size (0: no limit). A scan
+    # registration writes one or two entries of ~20 MB (5000 vertices): unbounded, a scanning workflow fills the disk.
+    max_gigabytes: float = 10.0
+
+    def validate(self):
+        if not (isinstance(self.max_gigabytes, (int, float)) and math.isfinite(self.max_gigabytes) and self.max_gigabytes >= 0):
+            raise ConfigError(f"cache.max_gigabytes must be a non-negative number (0: no limit), got {self.max_gigabytes!r}")
 
     def resolved_directory(self) -> Path:
         if self.directory:

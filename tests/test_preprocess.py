@@ -71,6 +71,35 @@ def test_unwritable_cache_does_not_fail(mesh, tmp_path):
     assert p.evals.shape == (60,)
 
 
+def test_cache_keeps_to_its_size_limit_by_last_use(mesh, tmp_path):
+    """Past cache.max_gigabytes the least recently used entries go (a hit renews an entry), the entry just written
+    stays, and files that are not preprocessing entries are left alone."""
+    import os
+
+    from ds_registration import ConfigError, load_config
+
+    other = tmp_path / "scape_remeshed"
+    other.mkdir()
+    (other / "keep.npz").write_bytes(b"x" * 10)
+    shapes = [(mesh[0] * s, mesh[1]) for s in (1.0, 1.1, 1.2)]  # a scale changes nothing but the key
+    first = preprocess(shapes[0], CONFIG, cache=tmp_path)
+    size = _cache_path(tmp_path, first.key).stat().st_size
+    limited = {**CONFIG, "cache": {"max_gigabytes": 2.5 * size / 1e9}}
+    second = preprocess(shapes[1], limited, cache=tmp_path)
+    for path, age in ((_cache_path(tmp_path, first.key), 200), (_cache_path(tmp_path, second.key), 100)):
+        os.utime(path, (path.stat().st_atime - age, path.stat().st_mtime - age))
+    assert preprocess(shapes[0], limited, cache=tmp_path).cache_hit  # now the most recently used
+    third = preprocess(shapes[2], limited, cache=tmp_path)
+    assert _cache_path(tmp_path, first.key).is_file() and _cache_path(tmp_path, third.key).is_file()
+    assert not _cache_path(tmp_path, second.key).exists()
+    assert (other / "keep.npz").is_file()
+    tiny = {**CONFIG, "cache": {"max_gigabytes": 1e-12}}
+    newest = preprocess((mesh[0] * 1.3, mesh[1]), tiny, cache=tmp_path)
+    assert [p.name for p in tmp_path.glob("??/*.npz")] == [_cache_path(tmp_path, newest.key).name]
+    with pytest.raises(ConfigError, match="max_gigabytes"):
+        load_config({"cache": {"max_gigabytes": -1}})
+
+
 def test_too_few_vertices_named(tmp_path):
     with pytest.raises(ValueError, match="num_eigenpairs"):
         preprocess(synthetic.blob(1), CONFIG, cache=False)

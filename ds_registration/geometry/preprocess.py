@@ -26,7 +26,7 @@ from ds_registration.geometry.shape import CleanupReport, Shape, ShapeError, Sim
 
 logger = logging.getLogger(__name__)
 
-__all__ = ["PreparedShape", "preprocess", "cache_key", "check_size", "MAX_VERTICES"]
+__all__ = ["PreparedShape", "preprocess", "cache_key", "check_size", "prune_cache", "MAX_VERTICES"]
 
 # Bump when the stored arrays or their meaning change: old cache files then read as stale.
 CACHE_FORMAT = 2
@@ -103,13 +103,15 @@ def _resolve_config(config: Any) -> PreprocessConfig:
     return load_config(config).preprocess
 
 
-def _resolve_cache(cache: Any, config: Any) -> Path | None:
-    if cache is False or cache is None:
-        return None
-    if isinstance(cache, (str, os.PathLike)):
-        return Path(cache)
+def _resolve_cache(cache: Any, config: Any) -> tuple[Path | None, float]:
+    """(the cache directory or None, its size limit in bytes: ``cache.max_gigabytes``, inf for no limit)."""
     cache_config = CacheConfig() if isinstance(config, PreprocessConfig) else load_config(config).cache
-    return cache_config.resolved_directory() if cache_config.enabled else None
+    limit = cache_config.max_gigabytes * 1e9 if cache_config.max_gigabytes > 0 else float("inf")
+    if cache is False or cache is None:
+        return None, limit
+    if isinstance(cache, (str, os.PathLike)):
+        return Path(cache), limit
+    return (cache_config.resolved_directory() if cache_config.enabled else None), limit
 
 
 def preprocess(mesh: Any, config: Any = None, cache: "bool | str | os.PathLike" = True) -> PreparedShape:
@@ -135,7 +137,7 @@ def preprocess(mesh: Any, config: Any = None, cache: "bool | str | os.PathLike" 
         With ``evals`` (K,), ``evecs`` (n, K), ``mass`` (n,), ``shot`` (n, 352) and ``transform``.
     """
     pconfig = _resolve_config(config)
-    cache_dir = _resolve_cache(cache, config)
+    cache_dir, cache_limit = _resolve_cache(cache, config)
     t0 = time.perf_counter()
     cleaned, report = as_shape(mesh, on_components=pconfig.on_components, on_non_manifold=pconfig.on_non_manifold)
     check_size(cleaned.n_vertices, pconfig.num_eigenpairs)
@@ -154,6 +156,7 @@ def preprocess(mesh: Any, config: Any = None, cache: "bool | str | os.PathLike" 
         arrays = _compute(shape, pconfig, timings)
         if cache_dir is not None:
             _write_cache(cache_dir, key, arrays)
+            prune_cache(cache_dir, cache_limit, keep=_cache_path(cache_dir, key))
     input_vertices, input_faces = _input_arrays(mesh, cleaned, report)
     return PreparedShape(
         shape=shape, transform=transform, report=report, timings=timings, cache_hit=hit, key=key,
@@ -234,7 +237,48 @@ def _read_cache(cache_dir: Path, key: str, n: int, config: PreprocessConfig) -> 
         logger.warning("cache file %s unusable (%s); recomputing", path, exc)
         return None
     logger.debug("cache hit %s", path)
+    try:  # the entry's time of last use, which the size limit evicts by
+        os.utime(path)
+    except OSError:
+        pass
     return arrays
+
+
+def prune_cache(cache_dir: Path, max_bytes: float, keep: Path | None = None) -> int:
+    """Delete the least recently used preprocessing entries (``<2 hex>/<key>.npz``, by modification time, which a cache
+    hit renews) until those left take at most ``max_bytes``; ``keep`` is never deleted. Other files in the directory
+    are not touched. Returns the number of entries deleted."""
+    if not np.isfinite(max_bytes):
+        return 0
+    entries = []
+    try:
+        for folder in os.scandir(cache_dir):
+            if not (folder.is_dir() and len(folder.name) == 2):
+                continue
+            for entry in os.scandir(folder.path):
+                if entry.name.endswith(".npz") and not entry.name.startswith("."):
+                    info = entry.stat()
+                    entries.append((info.st_mtime, info.st_size, entry.path))
+    except OSError as exc:
+        logger.warning("could not list cache directory %s: %s", cache_dir, exc)
+        return 0
+    total = sum(size for _, size, _ in entries)
+    deleted = 0
+    for _, size, path in sorted(entries):
+        if total <= max_bytes:
+            break
+        if keep is not None and Path(path) == Path(keep):
+            continue
+        try:
+            os.remove(path)
+        except OSError:
+            continue
+        total -= size
+        deleted += 1
+    if deleted:
+        logger.info("cache %s: %d least recently used entries deleted (limit %.1f GB, cache.max_gigabytes)",
+                    cache_dir, deleted, max_bytes / 1e9)
+    return deleted
 
 
 def _write_cache(cache_dir: Path, key: str, arrays: dict[str, np.ndarray]) -> None:
