@@ -13,7 +13,9 @@ Per scan: the error on the seen part — for every ground-truth template vertex 
 subject lies within 1 % of sqrt(area) of a noise-free scan hit, the distance ×100 (over sqrt(subject area)) between
 the scan point it was matched to and that true position —, the deformed template's distance to the truth on the rest
 (``error_unseen_x100``: where the template's unseen part went), whether the partial path ran, the verdict, the
-stretched-edge fraction of the deformed template, the observed fraction, and the seconds. Research data
+stretched-edge fraction of the deformed template, the observed fraction, and the seconds (also without the template's
+preparation, which a cached template skips; time a scan without its own cached preprocessing by pointing
+``DS_REGISTRATION_CACHE`` at an empty folder: a rerun would read the completed scan's eigenpairs from the cache). Research data
 (``$DS_REGISTRATION_DATA`` or ../shared/data) is read, never written.
 """
 
@@ -55,7 +57,8 @@ def summary(rows: list, key: str, value) -> str:
             f"(unflagged {sum(r['error_seen_x100'] > 10 and r['ok'] for r in sel)}), flagged {sum(not r['ok'] for r in sel)}, "
             f"ok mean {np.mean([r['error_seen_x100'] for r in sel if r['ok']] or [np.nan]):.2f}, "
             f"partial path {sum(r['partial'] for r in sel)}/{len(sel)}, stretched edges max {max(r['stretched_edge_fraction'] for r in sel):.3f}, "
-            f"seconds max {max(r['seconds'] for r in sel):.1f}")
+            f"seconds max {max(r['seconds'] for r in sel):.1f} "
+            f"(without the template's preparation {max(r['seconds'] - r.get('template_seconds', 0.0) for r in sel):.1f})")
 
 
 def row_figures(result, error: np.ndarray, seen: np.ndarray, gt: np.ndarray, seconds: float) -> dict:
@@ -66,6 +69,7 @@ def row_figures(result, error: np.ndarray, seen: np.ndarray, gt: np.ndarray, sec
             "observed_fraction": None if result.observed is None else round(float(result.observed.mean()), 3),
             "observed_precision": None if result.observed is None else round(float(np.mean(seen[result.observed[gt]])) if result.observed[gt].any() else 0.0, 3),
             "vector_area_ratio": round(float(q["view_vector_area_ratio"]), 3), "seconds": round(seconds, 1),
+            "template_seconds": round(float(result.timings.get("template", 0.0)), 2),
             "figures": {k: round(v, 4) for k, v in q.items() if isinstance(v, float)}}
 
 

@@ -23,7 +23,7 @@ from ds_registration.matching.weights import DEFAULT_WEIGHTS
 from ds_registration.config import Config, load_config
 from ds_registration.geometry.preprocess import PreparedShape
 from ds_registration.geometry.rigid import weighted_kabsch
-from ds_registration.matching.inputs import prepared_input
+from ds_registration.matching.inputs import eigenpairs_needed, prepared_input
 from ds_registration.matching.quality import RegistrationQuality, cycle_error, stretched_edge_fraction
 from ds_registration.matching.template_basis import state_from_vertices, template_basis
 from ds_registration.matching.registration import DeepShellsResult, feature_model, registration_deep_shells
@@ -102,6 +102,10 @@ COMPLETION_MIN_FEATURE_COST = 0.12
 #: The completed registration's deformation is projected onto this many of the template's eigenfunctions: its
 #: stretched-edge fraction 1.6-3.5 % -> 0.7-1.6 % on the right one-camera fits, the error on the seen part within ±0.15.
 COMPLETION_SMOOTH_K = 100
+#: The completed registration's refinement stops at this k, and the completed scan is prepared with only the eigenpairs
+#: that needs (the learned features' 200 included): what the result keeps of it is the deformation's first
+#: COMPLETION_SMOOTH_K coefficients and which part of the completed scan each template vertex reached.
+COMPLETION_K_MAX = 200
 
 #: Scan and template bounding-box diagonals further apart than this factor are a units mismatch.
 UNITS_RATIO = 20.0
@@ -511,7 +515,8 @@ def _completed_registration(points: np.ndarray, normals: np.ndarray, fit, templa
     mesh = mesh_point_cloud(cloud, cloud_normals, depth=COMPLETION_POISSON_DEPTH, density_quantile=cfg.scan.density_quantile,
                             target_vertices=cfg.remesh.target_vertices, seed=cfg.seed)
     _, start = scipy.spatial.cKDTree(mesh.vertices).query(fit.vertices)
-    complete = cfg.replace(scan={"partial": "never"})
+    complete = cfg.replace(scan={"partial": "never"}, refinement={"k_max": min(COMPLETION_K_MAX, cfg.refinement.k_max)})
+    complete = complete.replace(preprocess={"num_eigenpairs": min(cfg.preprocess.num_eigenpairs, eigenpairs_needed(complete) + 2)})
     return register_scan_mesh(mesh, cloud, template, init_correspondence=start, config=complete, weights=weights), n_scan
 
 
