@@ -2,7 +2,7 @@
 cameras stand 45° apart), registered with the default ``register_scan_to_template`` (partial path chosen
 automatically) onto another FAUST_r shape.
 
-    python tools/partial_bench.py [--scans 5] [--views 1 2 4 8] [--points 40000] [--config YAML] [--out rows.json]
+    python tools/partial_bench.py [--scans 5] [--views 1 2 4 8] [--points 40000] [--config YAML] [--cold-cache] [--out rows.json]
     python tools/partial_bench.py --cuts left right front back top [--scans 5] [--out rows.json]
 
 With ``--cuts`` the "scans" are the posed subjects' own meshes cut by a plane through their median along one of the
@@ -14,16 +14,19 @@ subject lies within 1 % of sqrt(area) of a noise-free scan hit, the distance ×1
 the scan point it was matched to and that true position —, the deformed template's distance to the truth on the rest
 (``error_unseen_x100``: where the template's unseen part went), whether the partial path ran, the verdict, the
 stretched-edge fraction of the deformed template, the observed fraction, and the seconds (also without the template's
-preparation, which a cached template skips; time a scan without its own cached preprocessing by pointing
-``DS_REGISTRATION_CACHE`` at an empty folder: a rerun would read the completed scan's eigenpairs from the cache). Research data
+preparation, which a cached template skips). ``--cold-cache`` times every scan as a new one (a rerun would otherwise read
+the completed scan's eigenpairs from the preprocessing cache). Research data
 (``$DS_REGISTRATION_DATA`` or ../shared/data) is read, never written.
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import logging
+import os
+import tempfile
 import time
 
 import numpy as np
@@ -36,6 +39,24 @@ from ds_registration.evaluation.scan_simulation import simulate_scan
 RING = {1: (0,), 2: (0, 1), 4: (0, 2, 4, 6), 8: tuple(range(8))}
 # FAUST's axes: x across the body (its +x side called "left" here), y up, z to the front; the cut keeps the named side.
 CUTS = {"left": (0, 1.0), "right": (0, -1.0), "top": (1, 1.0), "front": (2, 1.0), "back": (2, -1.0)}
+
+
+@contextlib.contextmanager
+def cold_cache(enabled: bool):
+    """With ``enabled``: ``DS_REGISTRATION_CACHE`` pointed at a new, empty temporary folder for the block (removed after)."""
+    if not enabled:
+        yield
+        return
+    previous = os.environ.get("DS_REGISTRATION_CACHE")
+    with tempfile.TemporaryDirectory(prefix="partial_bench_cache_") as folder:
+        os.environ["DS_REGISTRATION_CACHE"] = folder
+        try:
+            yield
+        finally:
+            if previous is None:
+                os.environ.pop("DS_REGISTRATION_CACHE", None)
+            else:
+                os.environ["DS_REGISTRATION_CACHE"] = previous
 
 
 def cut_by_plane(vertices: np.ndarray, faces: np.ndarray, axis: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -84,6 +105,8 @@ def main() -> None:
     p.add_argument("--cuts", nargs="+", default=None, choices=sorted(CUTS), help="plane-cut meshes instead of camera views")
     p.add_argument("--config", default=None, help="a configuration file (default: the shipped defaults)")
     p.add_argument("--out", default=None)
+    p.add_argument("--cold-cache", action="store_true",
+                   help="time every scan as a new one: the preprocessing cache in a fresh temporary folder per scan")
     args = p.parse_args()
     logging.basicConfig(level=logging.ERROR)
     ds = evaluation_dataset("faust_r")
@@ -105,9 +128,10 @@ def main() -> None:
             clean = clean[np.isfinite(clean).all(axis=1)]  # floor points are not the subject
             outliers = rng.uniform(posed.min(0) - 0.1, posed.max(0) + 0.1, size=(int(0.01 * keep.size), 3))
             points = np.vstack([ring.points[keep], outliers])
-            t = time.perf_counter()
-            result = dsr.register_scan_to_template(points, (vt, ft), config=args.config, camera_locations=None if args.no_cameras else ring.camera_locations[list(RING[views])])
-            seconds = time.perf_counter() - t
+            with cold_cache(args.cold_cache):
+                t = time.perf_counter()
+                result = dsr.register_scan_to_template(points, (vt, ft), config=args.config, camera_locations=None if args.no_cameras else ring.camera_locations[list(RING[views])])
+                seconds = time.perf_counter() - t
             seen = scipy.spatial.cKDTree(clean).query(posed[gs])[0] < 0.01 * scale
             matched = points[result.template_to_scan_point[gt[seen]]]
             error = 100 * np.linalg.norm(matched - posed[gs[seen]], axis=1) / scale
