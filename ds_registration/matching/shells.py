@@ -258,13 +258,15 @@ class HardLeastSquares:
     in full. The geometric right-hand side (three columns, the smoothed shapes change with :math:`k`) is recomputed.
     Per level :math:`O(m k^2 + n k (k - k'))` for :math:`m` changed pairs instead of :math:`O(n k^2)`; the sums are kept
     in float64, each product is float32 as in :func:`solve_deformation_hard`, whose solution it matches to float32
-    rounding (``tests/test_shells.py``).
+    rounding (``tests/test_registration.py``).
 
-    Below :attr:`FROM_K` each level is solved afresh: there the products are small and a third of the pairs change, so
-    the updates cost more than they save (measured in the run-off's races to k = 60: 0.45 → 0.58 s).
+    Below :attr:`FROM_K` each level is solved afresh: there the products are small and up to half the pairs change, so
+    the updates cost more than they save (measured in the run-off's races, levels 6 to 58: 0.45 → 0.58 s). From it — the
+    winner's levels after the run-off, 65 to 499 — updating is faster (FAUST_r, whole calls: 0.06–0.17 s less
+    refinement than from k = 100).
     """
 
-    FROM_K = 100
+    FROM_K = 60
 
     def __init__(self, phi_x: torch.Tensor, phi_y: torch.Tensor, ridge: float,
                  row_weights: tuple[torch.Tensor, torch.Tensor] | None = None, k_max: int | None = None):
