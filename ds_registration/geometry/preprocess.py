@@ -96,16 +96,17 @@ def cache_key(shape: Shape, config: PreprocessConfig) -> str:
     return h.hexdigest()
 
 
-def _resolve_config(config: Any) -> PreprocessConfig:
+def _resolve_config(config: Any) -> tuple[PreprocessConfig, CacheConfig]:
+    """The preprocessing and cache sections of ``config``, read once (a bare PreprocessConfig: the default cache)."""
     if isinstance(config, PreprocessConfig):
         config.validate()
-        return config
-    return load_config(config).preprocess
+        return config, CacheConfig()
+    full = load_config(config)
+    return full.preprocess, full.cache
 
 
-def _resolve_cache(cache: Any, config: Any) -> tuple[Path | None, float]:
+def _resolve_cache(cache: Any, cache_config: CacheConfig) -> tuple[Path | None, float]:
     """(the cache directory or None, its size limit in bytes: ``cache.max_gigabytes``, inf for no limit)."""
-    cache_config = CacheConfig() if isinstance(config, PreprocessConfig) else load_config(config).cache
     limit = cache_config.max_gigabytes * 1e9 if cache_config.max_gigabytes > 0 else float("inf")
     if cache is False or cache is None:
         return None, limit
@@ -136,8 +137,8 @@ def preprocess(mesh: Any, config: Any = None, cache: "bool | str | os.PathLike" 
     PreparedShape
         With ``evals`` (K,), ``evecs`` (n, K), ``mass`` (n,), ``shot`` (n, 352) and ``transform``.
     """
-    pconfig = _resolve_config(config)
-    cache_dir, cache_limit = _resolve_cache(cache, config)
+    pconfig, cache_config = _resolve_config(config)
+    cache_dir, cache_limit = _resolve_cache(cache, cache_config)
     t0 = time.perf_counter()
     cleaned, report = as_shape(mesh, on_components=pconfig.on_components, on_non_manifold=pconfig.on_non_manifold)
     check_size(cleaned.n_vertices, pconfig.num_eigenpairs)
