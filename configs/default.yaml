@@ -101,6 +101,7 @@ scan:
   partial: auto              # auto: a scan seen from one side (scan mesh vector area / area > 0.15) takes the partial path; always, never
   mesh_vertices: 8000        # a point-cloud scan's mesh for registration (register, batch, meshing node); 5000 -> 8000: 16 FAUST_r scans 2.51 -> 2.31 (docs/global_matching.md, sessions 16-17)
   partial_completion: true   # a one-sided partial scan completed by the fitted template where no camera saw it, then the complete path (scan/completion.py); false: the partial fit alone
+  partial_articulated: true  # a partial scan's fit first turns the template's limbs about their joints onto the scan (scan/articulated.py; human templates); false: rigid starts alone
   support_planes: remove     # remove: a point cloud loses planes far flatter than the template (floor, walls, a table) before meshing; keep: a flat object
 
 adaptation:

@@ -237,6 +237,9 @@ class ScanConfig:
     # A partial scan seen from one side (or with known cameras) is completed by the partial fit's template where no
     # camera saw it and registered again by the complete path (scan/completion.py); false: the partial fit alone.
     partial_completion: bool = True
+    # A partial scan's fit first turns the template's limbs about their joints onto the scan (scan/articulated.py; the
+    # template rigged from the shipped CC0 body, with the human weights only); false: from rigid poses alone.
+    partial_articulated: bool = True
 
     def validate(self):
         if self.mesh_vertices < 100:

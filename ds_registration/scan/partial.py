@@ -18,6 +18,13 @@ the rest template (:func:`ds_registration.scan.prealign.point_to_plane_icp`, cor
 
 the fraction of scan points the rigid template explains. The poses are ranked by it.
 
+**The limbs first.** With a rig (``rig``: the template rigged from the shipped CC0 body, human templates), each
+finalist's template is first posed part by part — upper arms and legs searched over turns about their joints, then the
+whole body refined by articulated ICP (:func:`ds_registration.scan.articulated.articulated_fit`) — and the spectral
+fit below starts from that pose, in a basis re-based on it (its displacements, and their damping, are then relative to
+the posed template). A smooth deformation from the rest pose cannot carry an arm across the body, and on the
+one-camera benchmark the flagged scans were exactly such poses (docs/partial.md, session 24).
+
 **The deformation.** From each finalist, the template is deformed onto the raw points by the tracking
 warm path's spectral non-rigid ICP (:func:`ds_registration.matching.basis_icp.warm_fit`, coarse to fine up
 to :math:`k = 500`): forward pairs (vertex → nearest point, product space of positions and normals) and
@@ -91,6 +98,7 @@ from ds_registration.matching.quality import map_feature_cost
 from ds_registration.matching.result import follow_nearest_kept
 from ds_registration.scan.prealign import point_to_plane_icp
 from ds_registration.matching.template_basis import TemplateBasis, WarmState
+from ds_registration.scan.articulated import BodyRig, articulated_fit
 from ds_registration.matching.basis_icp import WarmFitParams, prepare_frame, warm_fit
 
 logger = logging.getLogger(__name__)
@@ -209,7 +217,7 @@ def partial_starts(basis: TemplateBasis, points: np.ndarray, *, rotations: int =
 
 def fit_partial(basis: TemplateBasis, points: np.ndarray, normals: np.ndarray | None = None,
                 camera_locations: np.ndarray | None = None, *, rotations: int = 64, finalists: int = 3,
-                params: WarmFitParams = FROM_SCRATCH, seed: int = 0, workers: int = 2) -> PartialFit:
+                params: WarmFitParams = FROM_SCRATCH, seed: int = 0, workers: int = 2, rig: BodyRig | None = None) -> PartialFit:
     """Register the complete template (``basis``) onto a partial scan ``points`` (n, 3), from no pose.
 
     ``normals`` (n, 3), oriented towards the sensor, are estimated (Open3D) when not given and turned
@@ -228,8 +236,7 @@ def fit_partial(basis: TemplateBasis, points: np.ndarray, normals: np.ndarray | 
     # One BLAS thread for the whole block: each fit limits BLAS to one thread on entry and restores the setting on
     # exit, a process-wide switch that fits running side by side would otherwise leave in the wrong state.
     with threadpool_limits(limits=1, user_api="blas"), concurrent.futures.ThreadPoolExecutor(max(1, int(workers))) as pool:
-        fits = list(pool.map(lambda st: warm_fit(basis, frame, WarmState(st.rotation, st.translation, np.zeros((8, 3))), params),
-                             starts))
+        fits = list(pool.map(lambda st: warm_fit(*_posed_start(basis, frame, st, rig, seed), params), starts))
     timings["deformation"] = time.perf_counter() - t
     scores = [f.figures["explained_fraction"] * st.scan_fitness for f, st in zip(fits, starts)]
     best = int(np.argmax(scores))
@@ -246,6 +253,21 @@ def fit_partial(basis: TemplateBasis, points: np.ndarray, normals: np.ndarray | 
                 100 * chosen.figures["explained_fraction"], 100 * margin, 100 * observed.mean())
     return PartialFit(chosen.vertices, observed, chosen.template_to_point, chosen.residuals, chosen.state, start,
                       candidates, figures, timings)
+
+
+def _posed_start(basis: TemplateBasis, frame, start: PartialStart, rig: BodyRig | None, seed: int):
+    """The spectral fit's ``(basis, frame, start)`` from a rigid start: the rigid pose, or with ``rig`` the template's
+    limbs first turned onto the scan (:func:`ds_registration.scan.articulated.articulated_fit`) and the basis re-based on
+    that pose — its deformations are then displacements from the posed template, whose damping keeps the pose (from the
+    rest template, the damping of the high frequencies bent the turned limbs back and stretched their joints: on
+    88→95 the fits' descriptor cost 0.14 → 0.27). Rest lengths (the stretch) stay the template's."""
+    if rig is None:
+        return basis, frame, WarmState(start.rotation, start.translation, np.zeros((8, 3)))
+    posed = articulated_fit(rig, basis.vertices, basis.faces, frame.sample_points, frame.sample_normals, start.rotation,
+                            start.translation, sqrt_area=basis.sqrt_area, seed=seed)
+    root = posed.transforms[0]
+    local = (posed.vertices - root[:3, 3]) @ root[:3, :3]
+    return dataclasses.replace(basis, vertices=local), frame, WarmState(root[:3, :3].copy(), root[:3, 3].copy(), np.zeros((8, 3)))
 
 
 def deformed_feature_cost(template: PreparedShape, deformed: np.ndarray, model, config: Config) -> float:

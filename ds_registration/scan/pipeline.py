@@ -25,8 +25,9 @@ from ds_registration.geometry.preprocess import PreparedShape
 from ds_registration.geometry.rigid import weighted_kabsch
 from ds_registration.matching.inputs import eigenpairs_needed, prepared_input
 from ds_registration.matching.quality import RegistrationQuality, cycle_error, stretched_edge_fraction
-from ds_registration.matching.template_basis import state_from_vertices, template_basis
+from ds_registration.matching.template_basis import template_basis
 from ds_registration.matching.registration import DeepShellsResult, feature_model, registration_deep_shells
+from ds_registration.scan.articulated import BodyRig, human_rig, transfer_rig
 from ds_registration.scan.background import without_support_planes
 from ds_registration.scan.completion import completed_cloud
 from ds_registration.scan.meshing import ScanError, ScanMesh, as_points, mesh_point_cloud
@@ -383,6 +384,9 @@ def register_partial_scan_mesh(
     prepared = template if isinstance(template, PreparedShape) else prepared_input(template, cfg)
     basis = template_basis(prepared, min(500, prepared.evecs.shape[1]))
     check_units(scan_mesh.vertices, basis.vertices)
+    model, weights_figures = feature_model(weights, cfg, prepared, prepared)
+    # The rig is a person's: with the human set (named, or chosen by "auto" for a human-like template) only.
+    rig = template_rig(prepared, cfg) if cfg.scan.partial_articulated and weights_figures.get("weights") == "human" else None
     timings = {"template": time.perf_counter() - t}
     say("partial fit (rigid starts scored on the scan, spectral non-rigid ICP)")
     t = time.perf_counter()
@@ -395,7 +399,7 @@ def register_partial_scan_mesh(
     if normals is None:  # the scan mesh's normals are consistently oriented (outwards): carry them to the points
         _, nearest = scan_tree.query(points)
         normals = vertex_normals(scan_mesh.vertices, scan_mesh.faces)[nearest]
-    fit = fit_partial(basis, points[kept], np.asarray(normals)[kept], camera_locations, seed=cfg.seed)
+    fit = fit_partial(basis, points[kept], np.asarray(normals)[kept], camera_locations, seed=cfg.seed, rig=rig)
     fit.template_to_point = kept[fit.template_to_point]
     timings["partial_fit"] = time.perf_counter() - t
     timings.update({f"partial_fit.{k}": v for k, v in fit.timings.items()})
@@ -403,8 +407,7 @@ def register_partial_scan_mesh(
 
     t = time.perf_counter()
     deformed = fit.vertices
-    figures = dict(fit.figures)
-    model, weights_figures = feature_model(weights, cfg, prepared, prepared)
+    figures = {**fit.figures, "articulated": rig is not None}
     figures.update(weights_figures)
     # The descriptor check's limit was measured with the human set on surfaces seen from one side (right fits of people
     # 0.05-0.18); on two-sided parts such as halves cut through the body's left-right axis (vector-area ratio 0.21-0.32)
@@ -435,8 +438,11 @@ def register_partial_scan_mesh(
         # The deformation smoothed in the template's basis (Deep Shells' own stretches some edges where the scan and the
         # fitted template meet); each vertex's partner is its nearest scan point, as for the fit, and a vertex the
         # completed registration put on the template's own surface (the unseen part) has none.
-        state = state_from_vertices(basis, result_c.deformed_template_vertices, k=COMPLETION_SMOOTH_K)
-        deformed = basis.deform(state)
+        # Smoothed as a correction of the fit (whose limbs the articulated start may have turned far from the template's
+        # rest pose, which the first eigenfunctions cannot express): the mass-weighted projection of the change.
+        phi = basis.evecs[:, :COMPLETION_SMOOTH_K]
+        change = result_c.deformed_template_vertices - fit.vertices
+        deformed = fit.vertices + phi @ (phi.T @ (basis.mass[:, None] * change))
         residuals, nearest = scipy.spatial.cKDTree(points[kept]).query(deformed)
         template_to_point = kept[nearest]
         observed = (result_c.template_to_scan_point < n_scan) & (residuals < FROM_SCRATCH.explained_distance * basis.sqrt_area)
@@ -478,8 +484,7 @@ def register_partial_scan_mesh(
         quality=verdict,
     )
     transform = np.eye(4)
-    final_state = fit.state if completion is None else state
-    transform[:3, :3], transform[:3, 3] = final_state.rotation, final_state.translation
+    transform[:3, :3], transform[:3, 3] = fit.state.rotation, fit.state.translation
     quality = {
         "partial": True,
         "fitness": registration.fitness,
@@ -502,6 +507,35 @@ def register_partial_scan_mesh(
         template_to_scan_point=template_to_point, residuals=residuals, rigid_transform=transform, scan_mesh=scan_mesh,
         registration=registration, quality=quality, timings=timings, observed=observed,
     )
+
+
+def template_rig(template: PreparedShape, cfg: Config) -> BodyRig | None:
+    """The eleven-part rig of the shipped CC0 body carried onto a human ``template`` by the complete path's map template
+    → CC0 body (human weights; :func:`ds_registration.scan.articulated.transfer_rig`); None, with a warning, when the
+    verdict does not trust that map (the partial fit then starts from rigid poses alone). Kept per process for the
+    template's geometry (a tracker's re-initialisations, a batch), so each template is rigged once (3-4 s)."""
+    key = (template.key, cfg.seed)
+    if key not in _RIGS:
+        from ds_registration.assets.template import load_human_template
+
+        body = load_human_template()
+        result = registration_deep_shells(template, prepared_input((body.vertices, body.faces), cfg), config=cfg, weights="human")
+        if not result.quality.ok:
+            logger.warning("the template could not be rigged (its map onto the CC0 body is flagged: %s); the partial fit "
+                           "starts from rigid poses only", "; ".join(result.quality.reasons))
+            rig = None
+        else:
+            to_body = np.empty(len(template.input_vertices), dtype=np.int64)
+            to_body[result.correspondence_set[:, 0]] = result.correspondence_set[:, 1]
+            rig = transfer_rig(human_rig(), to_body, template.input_vertices, template.input_faces)
+        while len(_RIGS) >= 4:
+            _RIGS.pop(next(iter(_RIGS)))
+        _RIGS[key] = rig
+    return _RIGS[key]
+
+
+# Rigs of the templates rigged in this process (template_rig), oldest first.
+_RIGS: dict = {}
 
 
 def _completed_registration(points: np.ndarray, normals: np.ndarray, fit, template: PreparedShape, faces: np.ndarray,

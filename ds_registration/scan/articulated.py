@@ -1,0 +1,340 @@
+r"""An articulated fit: the template's limbs turned about their joints onto a partial scan.
+
+The partial path's spectral fit (:mod:`ds_registration.scan.partial`) pulls the template onto the scan by nearest
+points, and a smooth deformation cannot carry an arm from the template's side to where the subject raised it: the
+nearest points of the scan's arm lie on the template's head or chest. Measured on the one-camera benchmark
+(``tools/partial_bench.py``), the four flagged scans are of that kind (arms crossed, raised, a knee lifted); no rigid
+start reaches them. A body moves by turning its parts about joints, so before the spectral fit the template is posed
+by a coarse skeleton.
+
+**The rig** (:class:`BodyRig`): eleven parts — pelvis (the root), chest, head, upper and lower arms, upper and lower
+legs — each a rigid transform :math:`T_g`, blended per vertex by weights :math:`W_{ig}` (rows sum to one: linear blend
+skinning, :math:`x_i = \sum_g W_{ig} T_g v_i`). :func:`human_rig` sums the shipped CC0 body's 163-bone skinning weights
+into the parts; :func:`transfer_rig` carries them to any human template through a correspondence (the complete path's
+map template → CC0 body), smooths them over the template's edges, and places each joint at the centroid of the
+template vertices on the seam between a part and its parent (subtree weight :math:`S_{ig} \in [0.35, 0.65]`): the ring
+round an elbow, a knee, the neck.
+
+**The fit** (:func:`articulated_fit`) minimises over the parts' rotations about their joints and the root's translation
+
+.. math::
+    E = \sum_{p} \rho\bigl(n_p^\top (x_{i(p)} - p)\bigr) + \beta \lVert x_{i(p)} - p\rVert^2
+
+with :math:`i(p)` the posed template vertex nearest to scan point :math:`p` whose normal agrees (scan → template: the
+scan is the incomplete side), by Gauss–Newton. A small turn :math:`\omega_g` of part :math:`g`'s subtree about its
+posed joint :math:`c'_g` moves vertex :math:`i` by :math:`\omega_g \times (y_{ig} - S_{ig} c'_g)` with
+:math:`y_{ig} = \sum_{h \in \mathrm{sub}(g)} W_{ih} T_h v_i`, so every iteration is one small linear least-squares
+problem (3 unknowns a part, 3 more for the translation), damped (Levenberg). Turns are applied children first, each
+about its joint as the linearisation saw it.
+
+**Capture.** Nearest points do not carry a limb across the body either, so each limb (upper arm or leg with what hangs
+from it) is searched first: a fixed set of turns about its root joint, each scored by the truncated distance of the
+scan points to the posed template (the rest of the body fixed), the best few refined by the fit of that limb alone, the
+best kept. Then the whole body is refined together.
+
+References
+----------
+J. P. Lewis, M. Cordner, N. Fong, "Pose space deformation", SIGGRAPH 2000 (linear blend skinning).
+S. Pellegrini, K. Schindler, D. Nardi, "A generalisation of the ICP algorithm for articulated bodies", BMVC 2008.
+Y. Chen, G. Medioni, "Object modelling by registration of multiple range images", IVC 10(3), 1992.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+
+import numpy as np
+import scipy.sparse
+import scipy.spatial
+from scipy.spatial.transform import Rotation
+
+from ds_registration.display import CompactRepr
+from ds_registration.geometry.shape import vertex_normals
+
+logger = logging.getLogger(__name__)
+
+__all__ = ["BodyRig", "human_rig", "transfer_rig", "pose_vertices", "articulated_fit", "ArticulatedFit"]
+
+# The parts: name -> the CC0 body's bone that starts it (with its subtree, until another part starts).
+PARTS = (("pelvis", "root"), ("chest", "spine03"), ("head", "neck01"),
+         ("upperarm.L", "upperarm01.L"), ("lowerarm.L", "lowerarm01.L"),
+         ("upperarm.R", "upperarm01.R"), ("lowerarm.R", "lowerarm01.R"),
+         ("upperleg.L", "upperleg01.L"), ("lowerleg.L", "lowerleg01.L"),
+         ("upperleg.R", "upperleg01.R"), ("lowerleg.R", "lowerleg01.R"))
+
+#: The parts searched one by one, each with what hangs from it (an elbow or a knee is then bent by the refinement).
+#: Searching the lower parts as well (eight searches) was worse on the one-camera benchmark: mean 5.70 -> 7.04, one more
+#: scan in a wrong basin (88->95), 85->91 flagged (docs/partial.md, session 24).
+LIMBS = ("upperarm.L", "upperarm.R", "upperleg.L", "upperleg.R")
+
+# The template vertices the scan points are paired with (a random subset of the template's): the residuals are
+# point-to-plane on the scan's normals, so a sparser template loses little and halves the k-d trees.
+MATCH_VERTICES = 2500
+
+# Subtree weights in this band mark the seam between a part and its parent, where its joint is.
+SEAM_BAND = (0.35, 0.65)
+
+
+@dataclasses.dataclass(frozen=True, repr=False)
+class BodyRig(CompactRepr):
+    """Parts of a body: ``names`` (G,), ``parents`` (G,) (−1 for the root, parents before children), ``weights``
+    (n, G) per-vertex blend weights (rows sum to one), ``joints`` (G, 3) rest joint centres (the root's: the body's
+    centroid)."""
+
+    names: tuple
+    parents: np.ndarray
+    weights: np.ndarray
+    joints: np.ndarray
+
+    def subtree(self) -> np.ndarray:
+        """(G, G) bool: ``[g, h]`` when part ``h`` is ``g`` or hangs from it."""
+        g = len(self.names)
+        below = np.eye(g, dtype=bool)
+        for h in range(g):
+            p = self.parents[h]
+            while p >= 0:
+                below[p, h] = True
+                p = self.parents[p]
+        return below
+
+    def part(self, name: str) -> int:
+        return self.names.index(name)
+
+
+def human_rig() -> BodyRig:
+    """The eleven-part rig of the shipped CC0 body (:func:`ds_registration.assets.template.load_human_template`)."""
+    from ds_registration.assets.template import load_human_template
+
+    body = load_human_template()
+    starts = {body.bone_index(bone): g for g, (_, bone) in enumerate(PARTS)}
+    part_of_bone = np.empty(body.n_bones, dtype=np.int64)
+    for b in range(body.n_bones):  # parents are listed before children
+        part_of_bone[b] = starts[b] if b in starts else part_of_bone[body.bone_parents[b]]
+    parents = np.array([-1 if b == 0 else part_of_bone[body.bone_parents[b]] for b in starts], dtype=np.int64)
+    weights = np.zeros((body.n_vertices, len(PARTS)))
+    for k in range(body.skin_indices.shape[1]):
+        np.add.at(weights, (np.arange(body.n_vertices), part_of_bone[body.skin_indices[:, k]]), body.skin_weights[:, k])
+    joints = np.array([body.vertices.mean(axis=0) if b == 0 else body.bone_heads[b] for b in starts])
+    return BodyRig(tuple(name for name, _ in PARTS), parents, weights / weights.sum(axis=1, keepdims=True), joints)
+
+
+def transfer_rig(rig: BodyRig, correspondence: np.ndarray, vertices: np.ndarray, faces: np.ndarray,
+                 smoothing: int = 10) -> BodyRig:
+    """``rig`` carried onto another body: ``correspondence`` (n,) gives each of its ``vertices`` a vertex of the rig's
+    body. The weights are averaged over each vertex's edge neighbours ``smoothing`` times (a map's stray vertices would
+    otherwise carry a hand's weight onto the hip); each joint is the centroid of the vertices on the seam between its
+    part and the parent (see the module docstring), the root's the body's centroid."""
+    v = np.asarray(vertices, dtype=np.float64)
+    w = rig.weights[np.asarray(correspondence, dtype=np.int64)]
+    f = np.asarray(faces, dtype=np.int64)
+    edges = np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]])
+    adjacency = scipy.sparse.coo_matrix((np.ones(2 * len(edges)), (np.r_[edges[:, 0], edges[:, 1]], np.r_[edges[:, 1], edges[:, 0]])),
+                                        shape=(len(v), len(v))).tocsr()
+    adjacency.data[:] = 1.0
+    adjacency = adjacency + scipy.sparse.identity(len(v), format="csr")
+    degree = np.asarray(adjacency.sum(axis=1)).ravel()
+    for _ in range(int(smoothing)):
+        w = (adjacency @ w) / degree[:, None]
+    w /= w.sum(axis=1, keepdims=True)
+    below = rig.subtree()
+    joints = np.empty_like(rig.joints)
+    joints[0] = v.mean(axis=0)
+    for g in range(1, len(rig.names)):
+        s = w[:, below[g]].sum(axis=1)
+        seam = (s >= SEAM_BAND[0]) & (s <= SEAM_BAND[1])
+        if seam.sum() < 3:  # a part the map did not reach: at its heaviest vertices
+            seam = s >= 0.5 * s.max()
+        joints[g] = v[seam].mean(axis=0)
+    return BodyRig(rig.names, rig.parents, w, joints)
+
+
+def _turn_about(rotation: np.ndarray, centre: np.ndarray) -> np.ndarray:
+    t = np.eye(4)
+    t[:3, :3] = rotation
+    t[:3, 3] = centre - rotation @ centre
+    return t
+
+
+def _per_part(vertices: np.ndarray, transforms: np.ndarray) -> np.ndarray:
+    """(n, G, 3): every vertex moved by every part's transform (one product)."""
+    g = transforms.shape[0]
+    stacked = transforms[:, :3, :].transpose(2, 0, 1).reshape(4, 3 * g)  # [R_g | t_g]^T side by side
+    return (vertices @ stacked[:3] + stacked[3]).reshape(len(vertices), g, 3)
+
+
+def pose_vertices(rig: BodyRig, vertices: np.ndarray, transforms: np.ndarray, rows: np.ndarray | None = None) -> np.ndarray:
+    """Linear blend skinning :math:`x_i = \\sum_g W_{ig} T_g v_i`; ``transforms`` (G, 4, 4); ``rows`` only those vertices."""
+    w = rig.weights if rows is None else rig.weights[rows]
+    v = vertices if rows is None else vertices[rows]
+    return np.einsum("ng,ngc->nc", w, _per_part(v, transforms), optimize=False)
+
+
+@dataclasses.dataclass(repr=False)
+class ArticulatedFit(CompactRepr):
+    """``vertices`` (n, 3) the posed template; ``transforms`` (G, 4, 4) its parts' transforms; ``cost`` the truncated
+    distance of the scan points to it (mean, over the truncation); ``figures``."""
+
+    vertices: np.ndarray
+    transforms: np.ndarray
+    cost: float
+    figures: dict
+
+
+class _Problem:
+    """The scan and the rig, with what every evaluation needs."""
+
+    def __init__(self, rig: BodyRig, vertices: np.ndarray, faces: np.ndarray, points: np.ndarray, normals: np.ndarray,
+                 sqrt_area: float):
+        self.rig, self.rest, self.faces = rig, np.asarray(vertices, dtype=np.float64), np.asarray(faces, dtype=np.int64)
+        self.points, self.normals = np.asarray(points, dtype=np.float64), np.asarray(normals, dtype=np.float64)
+        self.sqrt_area = float(sqrt_area)
+        self.below = rig.subtree()
+        rng = np.random.default_rng(0)
+        n = len(self.rest)
+        self.rows = np.arange(n) if n <= MATCH_VERTICES else np.sort(rng.choice(n, size=MATCH_VERTICES, replace=False))
+        self.rest_normals = vertex_normals(self.rest, self.faces)[self.rows]
+
+    def joints(self, transforms: np.ndarray) -> np.ndarray:
+        """Posed joint centres: each joint moves with its parent part (the root's with the root)."""
+        j = self.rig.joints
+        owner = np.where(self.rig.parents < 0, 0, self.rig.parents)
+        return np.einsum("gab,gb->ga", transforms[owner, :3, :3], j) + transforms[owner, :3, 3]
+
+    def cost(self, posed: np.ndarray, truncation: float) -> float:
+        """The scan points' truncated squared distance to the posed template, over the truncation's square (mean)."""
+        d, _ = scipy.spatial.cKDTree(posed).query(self.points, distance_upper_bound=truncation)
+        return float(np.mean(np.minimum(d, truncation) ** 2) / truncation ** 2)
+
+    def pairs(self, transforms: np.ndarray, distance: float):
+        """Scan points paired with their nearest posed vertex (of ``rows``) if its normal agrees (cosine > 0.3), within
+        ``distance``: (scan point ids, vertex ids). The posed normals are the rest normals turned by the blend of the
+        parts' rotations (no mesh needed)."""
+        posed = pose_vertices(self.rig, self.rest, transforms, rows=self.rows)
+        turns = transforms.copy()
+        turns[:, :3, 3] = 0.0
+        normals = np.einsum("ng,ngc->nc", self.rig.weights[self.rows], _per_part(self.rest_normals, turns))
+        d, i = scipy.spatial.cKDTree(posed).query(self.points, distance_upper_bound=distance)
+        rows = np.flatnonzero(np.isfinite(d))
+        rows = rows[np.einsum("ij,ij->i", normals[i[rows]], self.normals[rows]) > 0.3]
+        return rows, self.rows[i[rows]]
+
+    def step(self, transforms: np.ndarray, distance: float, parts: np.ndarray, damping: float,
+             point_weight: float = 0.1) -> np.ndarray:
+        """One Gauss–Newton step over ``parts`` (bool, G; the root's translation moves with the root part)."""
+        rig = self.rig
+        rows, vid = self.pairs(transforms, distance)
+        if len(rows) < 20:
+            return transforms
+        w = rig.weights[vid]
+        weighted = w[:, :, None] * _per_part(self.rest[vid], transforms)  # (pairs, G, 3)
+        p, n, x = self.points[rows], self.normals[rows], weighted.sum(axis=1)
+        joints = self.joints(transforms)
+        active = np.flatnonzero(parts)
+        below = self.below[active].astype(np.float64)
+        y = np.matmul(below, weighted)  # (pairs, active, 3): the part of x carried by each active subtree
+        s = w @ below.T  # (pairs, active): its weight
+        blocks = [y[:, c] - s[:, c, None] * joints[g] for c, g in enumerate(active)]  # d x / d omega_g = -[lever]_x
+        # Unknowns: omega per active part (3 each), then the translation if the root is active.
+        with_translation = bool(parts[0])
+        m = 3 * len(active) + (3 if with_translation else 0)
+        r_plane = np.einsum("ij,ij->i", n, x - p)
+        # Rows: point-to-plane (1 per pair) and a weak point-to-point (3 per pair).
+        a_plane = np.zeros((len(rows), m))
+        a_point = np.zeros((len(rows), 3, m))
+        for c, lever in enumerate(blocks):
+            # omega x lever: d/d omega of n.(omega x lever) = lever x n
+            a_plane[:, 3 * c:3 * c + 3] = np.cross(lever, n)
+            a_point[:, :, 3 * c:3 * c + 3] = -_skew(lever)
+        if with_translation:
+            a_plane[:, -3:] = n
+            a_point[:, :, -3:] = np.eye(3)
+        # Tukey-like robust weights on the plane residual.
+        scale = max(distance, 1e-12)
+        robust = np.clip(1.0 - (r_plane / scale) ** 2, 0.0, None) ** 2
+        sw = np.sqrt(robust)
+        a = np.vstack([a_plane * sw[:, None], (np.sqrt(point_weight) * sw[:, None, None] * a_point).reshape(-1, m)])
+        b = -np.concatenate([r_plane * sw, (np.sqrt(point_weight) * sw[:, None] * (x - p)).ravel()])
+        ata = a.T @ a
+        ata[np.diag_indices(m)] += damping * (np.trace(ata) / m + 1e-12)
+        delta = np.linalg.solve(ata, a.T @ b)
+        out = transforms.copy()
+        # Children first, each about its joint as linearised (the parents' turns carry them afterwards).
+        for c in range(len(active) - 1, -1, -1):
+            g = active[c]
+            turn = _turn_about(Rotation.from_rotvec(delta[3 * c:3 * c + 3]).as_matrix(), joints[g])
+            out[self.below[g]] = turn @ out[self.below[g]]
+        if with_translation:
+            out[:, :3, 3] += delta[-3:]
+        return out
+
+
+def _skew(v: np.ndarray) -> np.ndarray:
+    out = np.zeros(v.shape[:-1] + (3, 3))
+    out[..., 0, 1], out[..., 0, 2], out[..., 1, 2] = -v[..., 2], v[..., 1], -v[..., 0]
+    out[..., 1, 0], out[..., 2, 0], out[..., 2, 1] = v[..., 2], -v[..., 1], v[..., 0]
+    return out
+
+
+def _search_turns(count: int, max_angle_deg: float, seed: int) -> np.ndarray:
+    """The identity and ``count`` turns, angles up to ``max_angle_deg`` (deterministic)."""
+    rng = np.random.default_rng(seed)
+    axes = rng.normal(size=(count, 3))
+    axes /= np.linalg.norm(axes, axis=1, keepdims=True)
+    angles = np.deg2rad(max_angle_deg) * np.cbrt(rng.uniform(0.15, 1.0, size=count))
+    return np.concatenate([np.eye(3)[None], Rotation.from_rotvec(axes * angles[:, None]).as_matrix()])
+
+
+def articulated_fit(rig: BodyRig, vertices: np.ndarray, faces: np.ndarray, points: np.ndarray, normals: np.ndarray,
+                    rotation: np.ndarray, translation: np.ndarray, *, sqrt_area: float, search_turns: int = 48,
+                    refined: int = 3, max_points: int = 2000, seed: int = 0) -> ArticulatedFit:
+    """Pose the template (``vertices``, ``faces``, rigged by ``rig``) onto the scan's ``points`` (m, 3) with their
+    ``normals``, from the rigid pose ``rotation``, ``translation`` (template → scan). See the module docstring.
+    ``sqrt_area``: the template's; distances are fractions of it. At most ``max_points`` of the points are used (drawn
+    with ``seed``)."""
+    rng = np.random.default_rng(seed)
+    use = np.sort(rng.choice(len(points), size=min(int(max_points), len(points)), replace=False))
+    problem = _Problem(rig, vertices, faces, np.asarray(points)[use], np.asarray(normals)[use], sqrt_area)
+    g = len(rig.names)
+    transforms = np.tile(np.eye(4), (g, 1, 1))
+    transforms[:, :3, :3], transforms[:, :3, 3] = rotation, translation
+    truncation = 0.05 * sqrt_area
+    every = np.ones(g, dtype=bool)
+    for distance in (0.08, 0.05):  # the torso first, the limbs as they are
+        for _ in range(3):
+            transforms = problem.step(transforms, distance * sqrt_area, every, damping=0.05)
+    turns = _search_turns(search_turns, 150.0, seed)
+    searched = {}
+    for limb in LIMBS:
+        root = rig.part(limb)
+        parts = problem.below[root]
+        posed = pose_vertices(rig, problem.rest, transforms)
+        joint = problem.joints(transforms)[root]
+        # The rest of the body stays: the distance of each scan point to it, once.
+        others = rig.weights[:, parts].sum(axis=1) < 0.5
+        limb_rows = np.flatnonzero(~others)
+        d_rest, _ = scipy.spatial.cKDTree(posed[others]).query(problem.points, distance_upper_bound=truncation)
+        d_rest = np.minimum(d_rest, truncation)
+        scores = []
+        for turn in turns:
+            candidate = transforms.copy()
+            candidate[parts] = _turn_about(turn, joint) @ candidate[parts]
+            limb_vertices = pose_vertices(rig, problem.rest, candidate, rows=limb_rows)
+            d, _ = scipy.spatial.cKDTree(limb_vertices).query(problem.points, distance_upper_bound=truncation)
+            scores.append(float(np.mean(np.minimum(np.minimum(d, truncation), d_rest) ** 2)))
+        best = []
+        for c in np.argsort(scores)[:refined]:
+            candidate = transforms.copy()
+            candidate[parts] = _turn_about(turns[c], joint) @ candidate[parts]
+            for distance in (0.06, 0.04, 0.03):
+                for _ in range(2):
+                    candidate = problem.step(candidate, distance * sqrt_area, parts, damping=0.05)
+            best.append((problem.cost(pose_vertices(rig, problem.rest, candidate), truncation), int(c), candidate))
+        cost, chosen, transforms = min(best, key=lambda b: b[0])
+        searched[limb] = {"turn": chosen, "cost": cost}
+    for distance in (0.04, 0.03, 0.02):
+        for _ in range(3):
+            transforms = problem.step(transforms, distance * sqrt_area, every, damping=0.02)
+    posed = pose_vertices(rig, problem.rest, transforms)
+    cost = problem.cost(posed, truncation)
+    return ArticulatedFit(posed, transforms, cost, {"articulated_cost": cost, "limb_search": searched})

@@ -1,0 +1,55 @@
+"""The articulated fit: the CC0 body's limbs turned about their joints onto what one camera sees of it in another pose
+(known ground truth: vertex i is vertex i)."""
+
+import numpy as np
+import pytest
+
+from ds_registration.assets.template import load_human_template, pose_template
+from ds_registration.geometry.shape import Shape, vertex_normals
+from ds_registration.scan.articulated import LIMBS, articulated_fit, human_rig, pose_vertices, transfer_rig
+
+
+@pytest.fixture(scope="module")
+def body():
+    template = load_human_template()
+    v, f = np.asarray(template.vertices, dtype=np.float64), np.asarray(template.faces, dtype=np.int64)
+    # The left arm raised above the shoulder, the right leg lifted forwards, both a little bent: far from the rest
+    # pose's nearest points.
+    posed = pose_template(template, {"upperarm01.L": [0.0, 0.0, 1.9], "lowerarm01.L": [0.4, 0.0, 0.0],
+                                     "upperleg01.R": [-1.2, 0.0, 0.0], "lowerleg01.R": [0.4, 0.0, 0.0]})
+    return template, v, f, posed
+
+
+def test_the_rig_sums_the_skinning_into_parts_whose_joints_are_the_bones_heads(body):
+    template, v, f, _ = body
+    rig = human_rig()
+    assert rig.weights.shape == (len(v), len(rig.names)) and np.allclose(rig.weights.sum(axis=1), 1.0)
+    assert set(LIMBS) <= set(rig.names) and rig.parents[0] == -1 and (rig.parents[1:] < np.arange(1, len(rig.names))).all()
+    elbow = rig.part("lowerarm.L")
+    assert np.allclose(rig.joints[elbow], template.bone_heads[template.bone_index("lowerarm01.L")])
+    # Carried onto the same body by the identity, the joints land at the seams: within 6 cm of the bones' heads (the
+    # waist's and the hips' seams are oblique: 4-5 cm), the limbs' within 2 cm.
+    carried = transfer_rig(rig, np.arange(len(v)), v, f)
+    offset = np.linalg.norm(carried.joints - rig.joints, axis=1)
+    assert offset[1:].max() < 0.06 and max(offset[rig.part(name)] for name in LIMBS if "arm" in name) < 0.02, offset
+    # Posing with every part's transform the identity is the rest pose.
+    assert np.allclose(pose_vertices(rig, v, np.tile(np.eye(4), (len(rig.names), 1, 1))), v)
+
+
+def test_a_raised_arm_and_a_lifted_knee_are_reached_from_the_rest_pose(body):
+    _, v, f, posed = body
+    rig = human_rig()
+    normals = vertex_normals(posed, f)
+    # What a camera in front (+z) sees: the vertices facing it, with their normals.
+    front = np.flatnonzero(normals[:, 2] > 0.2)
+    scale = np.sqrt(Shape(v, f).area)
+    fit = articulated_fit(rig, v, f, posed[front], normals[front], np.eye(3), np.zeros(3), sqrt_area=scale)
+    error = np.linalg.norm(fit.vertices - posed, axis=1) / scale
+    arm = rig.weights[:, [rig.part("upperarm.L"), rig.part("lowerarm.L")]].sum(axis=1) > 0.5
+    leg = rig.weights[:, [rig.part("upperleg.R"), rig.part("lowerleg.R")]].sum(axis=1) > 0.5
+    # The rest pose leaves them 20-60 % of sqrt(area) away; the fit within 7 % (measured 5.6 %: the turn about a limb's
+    # own axis is not seen from one side, and the hand and foot have no part of their own), the body within 1 %.
+    rest = np.linalg.norm(v - posed, axis=1) / scale
+    assert np.median(rest[arm]) > 0.2 and np.median(rest[leg]) > 0.2
+    assert np.median(error[arm]) < 0.07 and np.median(error[leg]) < 0.07, (np.median(error[arm]), np.median(error[leg]))
+    assert np.median(error) < 0.01 and fit.cost < 0.05, (np.median(error), fit.cost)
