@@ -68,6 +68,14 @@ PARTS = (("pelvis", "root"), ("chest", "spine03"), ("head", "neck01"),
 #: scan in a wrong basin (88->95), 85->91 flagged (docs/partial.md, session 24).
 LIMBS = ("upperarm.L", "upperarm.R", "upperleg.L", "upperleg.R")
 
+# The refinement of a searched limb: one Gauss-Newton step at each correspondence distance (x sqrt(area)).
+LIMB_SCHEDULE = (0.06, 0.06, 0.04, 0.04, 0.03, 0.03)
+
+# A limb is turned only when that lowers the pose's cost by this fraction (of its cost not turned, after both are
+# refined): where the template's limb already lies near its place, a turn that explains a few more points puts it on
+# another part as often as on its own (the CC0 body's two-camera view: 3.5 -> 8.6 with every gain taken).
+TURN_MARGIN = 0.1
+
 # The template vertices the scan points are paired with (a random subset of the template's): the residuals are
 # point-to-plane on the scan's normals, so a sparser template loses little and halves the k-d trees.
 MATCH_VERTICES = 2500
@@ -323,15 +331,20 @@ def articulated_fit(rig: BodyRig, vertices: np.ndarray, faces: np.ndarray, point
             d, _ = scipy.spatial.cKDTree(limb_vertices).query(problem.points, distance_upper_bound=truncation)
             scores.append(float(np.mean(np.minimum(np.minimum(d, truncation), d_rest) ** 2)))
         best = []
-        for c in np.argsort(scores)[:refined]:
+        # The limb as it is (turn 0) is always refined, and kept unless a turn explains the scan clearly better.
+        for c in [0] + [c for c in np.argsort(scores) if c != 0][:refined]:
             candidate = transforms.copy()
             candidate[parts] = _turn_about(turns[c], joint) @ candidate[parts]
-            for distance in (0.06, 0.04, 0.03):
-                for _ in range(2):
-                    candidate = problem.step(candidate, distance * sqrt_area, parts, damping=0.05)
+            for distance in LIMB_SCHEDULE:
+                candidate = problem.step(candidate, distance * sqrt_area, parts, damping=0.05)
             best.append((problem.cost(pose_vertices(rig, problem.rest, candidate), truncation), int(c), candidate))
-        cost, chosen, transforms = min(best, key=lambda b: b[0])
-        searched[limb] = {"turn": chosen, "cost": cost}
+        kept = best[0]
+        rival = min(best[1:], key=lambda b: b[0])
+        if rival[0] < (1.0 - TURN_MARGIN) * kept[0]:
+            kept = rival
+        cost, chosen, transforms = kept
+        searched[limb] = {"turn": chosen, "cost": cost, "unturned_cost": best[0][0]}
+        logger.debug("articulated fit, %s: turn %d (cost %.4f; not turned %.4f)", limb, chosen, cost, best[0][0])
     for distance in (0.04, 0.03, 0.02):
         for _ in range(3):
             transforms = problem.step(transforms, distance * sqrt_area, every, damping=0.02)
