@@ -26,7 +26,8 @@ from ds_registration.geometry.shape import CleanupReport, Shape, ShapeError, Sim
 
 logger = logging.getLogger(__name__)
 
-__all__ = ["PreparedShape", "preprocess", "cache_key", "check_size", "prune_cache", "MAX_VERTICES"]
+__all__ = ["PreparedShape", "preprocess", "cache_key", "check_size", "prune_cache", "resolve_cache", "read_cache_entry",
+           "write_cache_entry", "MAX_VERTICES"]
 
 # Bump when the stored arrays or their meaning change: old cache files then read as stale.
 CACHE_FORMAT = 2
@@ -105,7 +106,7 @@ def _resolve_config(config: Any) -> tuple[PreprocessConfig, CacheConfig]:
     return full.preprocess, full.cache
 
 
-def _resolve_cache(cache: Any, cache_config: CacheConfig) -> tuple[Path | None, float]:
+def resolve_cache(cache: Any, cache_config: CacheConfig) -> tuple[Path | None, float]:
     """(the cache directory or None, its size limit in bytes: ``cache.max_gigabytes``, inf for no limit)."""
     limit = cache_config.max_gigabytes * 1e9 if cache_config.max_gigabytes > 0 else float("inf")
     if cache is False or cache is None:
@@ -138,7 +139,7 @@ def preprocess(mesh: Any, config: Any = None, cache: "bool | str | os.PathLike" 
         With ``evals`` (K,), ``evecs`` (n, K), ``mass`` (n,), ``shot`` (n, 352) and ``transform``.
     """
     pconfig, cache_config = _resolve_config(config)
-    cache_dir, cache_limit = _resolve_cache(cache, cache_config)
+    cache_dir, cache_limit = resolve_cache(cache, cache_config)
     t0 = time.perf_counter()
     cleaned, report = as_shape(mesh, on_components=pconfig.on_components, on_non_manifold=pconfig.on_non_manifold)
     check_size(cleaned.n_vertices, pconfig.num_eigenpairs)
@@ -156,8 +157,7 @@ def preprocess(mesh: Any, config: Any = None, cache: "bool | str | os.PathLike" 
     if arrays is None:
         arrays = _compute(shape, pconfig, timings)
         if cache_dir is not None:
-            _write_cache(cache_dir, key, arrays)
-            prune_cache(cache_dir, cache_limit, keep=_cache_path(cache_dir, key))
+            write_cache_entry(cache_dir, key, CACHE_FORMAT, arrays, cache_limit)
     input_vertices, input_faces = _input_arrays(mesh, cleaned, report)
     return PreparedShape(
         shape=shape, transform=transform, report=report, timings=timings, cache_hit=hit, key=key,
@@ -216,7 +216,26 @@ def _cache_path(cache_dir: Path, key: str) -> Path:
 
 
 def _read_cache(cache_dir: Path, key: str, n: int, config: PreprocessConfig) -> dict[str, np.ndarray] | None:
-    path = _cache_path(cache_dir, key)
+    arrays = read_cache_entry(cache_dir, key, CACHE_FORMAT)
+    if arrays is None:
+        return None
+    k = config.num_eigenpairs
+    expected = {"evals": (k,), "evecs": (n, k), "mass": (n,), "shot": (n, 352)}
+    problem = next((f"{name} is missing" if name not in arrays else f"{name} has shape {arrays[name].shape}, expected {shape}"
+                    for name, shape in expected.items() if name not in arrays or arrays[name].shape != shape), None)
+    if problem is None:
+        problem = next((f"{name} holds non-finite values" for name in expected if not np.isfinite(arrays[name]).all()), None)
+    if problem is not None:
+        logger.warning("cache file %s unusable (%s); recomputing", _cache_path(cache_dir, key), problem)
+        return None
+    return {name: arrays[name] for name in _CACHED_ARRAYS}
+
+
+def read_cache_entry(cache_dir: Path, key: str, version: int) -> dict[str, np.ndarray] | None:
+    """The arrays stored under ``key`` in the cache (``<2 hex>/<key>.npz``; written by :func:`write_cache_entry` with
+    the same ``version``), or None when absent, stale or damaged (then with a warning). A hit renews the entry's time of
+    last use, by which :func:`prune_cache` evicts."""
+    path = _cache_path(Path(cache_dir), key)
     try:
         if not path.is_file():
             return None
@@ -224,21 +243,14 @@ def _read_cache(cache_dir: Path, key: str, n: int, config: PreprocessConfig) -> 
         return None
     try:
         with np.load(path, allow_pickle=False) as data:
-            if str(data["key"]) != key or int(data["format"]) != CACHE_FORMAT:
+            if str(data["key"]) != key or int(data["format"]) != version:
                 raise ValueError("stale entry (key or format differs)")
-            arrays = {name: np.array(data[name]) for name in _CACHED_ARRAYS}
-        k = config.num_eigenpairs
-        expected = {"evals": (k,), "evecs": (n, k), "mass": (n,), "shot": (n, 352)}
-        for name, shape in expected.items():
-            if arrays[name].shape != shape:
-                raise ValueError(f"{name} has shape {arrays[name].shape}, expected {shape}")
-            if not np.isfinite(arrays[name]).all():
-                raise ValueError(f"{name} holds non-finite values")
+            arrays = {name: np.array(data[name]) for name in data.files if name not in ("key", "format")}
     except Exception as exc:  # any damage to the file means: recompute
         logger.warning("cache file %s unusable (%s); recomputing", path, exc)
         return None
     logger.debug("cache hit %s", path)
-    try:  # the entry's time of last use, which the size limit evicts by
+    try:
         os.utime(path)
     except OSError:
         pass
@@ -282,18 +294,23 @@ def prune_cache(cache_dir: Path, max_bytes: float, keep: Path | None = None) -> 
     return deleted
 
 
-def _write_cache(cache_dir: Path, key: str, arrays: dict[str, np.ndarray]) -> None:
-    path = _cache_path(cache_dir, key)
+def write_cache_entry(cache_dir: Path, key: str, version: int, arrays: dict[str, np.ndarray],
+                      max_bytes: float = float("inf")) -> None:
+    """Store ``arrays`` under ``key`` (``<2 hex>/<key>.npz``, written whole or not at all), then keep the cache within
+    ``max_bytes`` (:func:`prune_cache`, never deleting this entry). A read-only or full cache logs a warning: a
+    registration must not fail for it."""
+    path = _cache_path(Path(cache_dir), key)
     tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
         with open(tmp, "wb") as fh:
-            np.savez(fh, key=np.array(key), format=np.array(CACHE_FORMAT), **arrays)
+            np.savez(fh, key=np.array(key), format=np.array(version), **arrays)
         os.replace(tmp, path)
     except OSError as exc:
-        # A read-only or full cache must not fail the registration; the result is still returned.
         logger.warning("could not write cache file %s: %s", path, exc)
         try:
             tmp.unlink(missing_ok=True)
         except OSError:
             pass
+        return
+    prune_cache(Path(cache_dir), max_bytes, keep=path)

@@ -54,7 +54,7 @@ from ds_registration.geometry.shape import vertex_normals
 
 logger = logging.getLogger(__name__)
 
-__all__ = ["BodyRig", "human_rig", "transfer_rig", "pose_vertices", "articulated_fit", "ArticulatedFit"]
+__all__ = ["BodyRig", "human_rig", "transfer_rig", "rig_arrays", "rig_from_arrays", "pose_vertices", "articulated_fit", "ArticulatedFit"]
 
 # The parts: name -> the CC0 body's bone that starts it (with its subtree, until another part starts).
 PARTS = (("pelvis", "root"), ("chest", "spine03"), ("head", "neck01"),
@@ -108,6 +108,25 @@ class BodyRig(CompactRepr):
 
     def part(self, name: str) -> int:
         return self.names.index(name)
+
+
+def rig_arrays(rig: BodyRig) -> dict[str, np.ndarray]:
+    """The rig as plain arrays (to store: :func:`rig_from_arrays` reads them back)."""
+    return {"names": np.array(rig.names), "parents": rig.parents, "weights": rig.weights, "joints": rig.joints}
+
+
+def rig_from_arrays(arrays: dict) -> BodyRig | None:
+    """The rig :func:`rig_arrays` stored; None when the arrays are not one (missing or inconsistent)."""
+    try:
+        names = tuple(str(n) for n in arrays["names"])
+        rig = BodyRig(names, np.asarray(arrays["parents"], dtype=np.int64), np.asarray(arrays["weights"], dtype=np.float64),
+                      np.asarray(arrays["joints"], dtype=np.float64))
+    except KeyError:
+        return None
+    g = len(names)
+    if rig.parents.shape != (g,) or rig.joints.shape != (g, 3) or rig.weights.ndim != 2 or rig.weights.shape[1] != g:
+        return None
+    return rig
 
 
 def human_rig() -> BodyRig:
