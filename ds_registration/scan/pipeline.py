@@ -386,8 +386,14 @@ def register_partial_scan_mesh(
     basis = template_basis(prepared, min(500, prepared.evecs.shape[1]))
     check_units(scan_mesh.vertices, basis.vertices)
     model, weights_figures = feature_model(weights, cfg, prepared, prepared)
-    # The rig is a person's: with the human set (named, or chosen by "auto" for a human-like template) only.
-    rig = template_rig(prepared, cfg) if cfg.scan.partial_articulated and weights_figures.get("weights") == "human" else None
+    ratio = vector_area_ratio(scan_mesh.vertices, scan_mesh.faces)
+    # The rig is a person's: with the human set (named, or chosen by "auto" for a human-like template) only. And only on
+    # surfaces seen from one side, where the deformed template's descriptors judge the fit: the freedom of the limbs
+    # also fits wrong poses, and on halves cut through the body's left-right axis (no descriptor check) five of sixteen
+    # ended wrong and unflagged with it, one without (docs/partial.md, session 24).
+    articulate = (cfg.scan.partial_articulated and weights_figures.get("weights") == "human"
+                  and ratio >= DESCRIPTOR_CHECK_MIN_RATIO)
+    rig = template_rig(prepared, cfg) if articulate else None
     timings = {"template": time.perf_counter() - t}
     say("partial fit (rigid starts scored on the scan, spectral non-rigid ICP)")
     t = time.perf_counter()
@@ -404,7 +410,6 @@ def register_partial_scan_mesh(
     fit.template_to_point = kept[fit.template_to_point]
     timings["partial_fit"] = time.perf_counter() - t
     timings.update({f"partial_fit.{k}": v for k, v in fit.timings.items()})
-    ratio = vector_area_ratio(scan_mesh.vertices, scan_mesh.faces)
 
     t = time.perf_counter()
     deformed = fit.vertices
