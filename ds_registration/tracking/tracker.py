@@ -312,7 +312,9 @@ class DeformableTracker:
         meshing = time.perf_counter() - t
         # Partial views take the partial path, without its completion (scan.partial_completion): as the start of warm frames it
         # cost the one-camera hard recording 5.20 -> 5.89 mean error (worst frame 7.2 -> 9.4) and 6 s a re-initialisation.
-        scratch = cfg.replace(scan={"partial_completion": False})
+        # Nor with the articulated start (scan.partial_articulated): the same recording 5.20 -> 5.49 (worst 7.2 -> 8.4), and
+        # the template's rigging (7 s) at frame 0.
+        scratch = cfg.replace(scan={"partial_completion": False, "partial_articulated": False})
         result = register_scan_mesh(mesh, cloud.points, self.template, known_pose=self.known_pose, config=scratch, weights=self.weights,
                                     normals=cloud.normals, camera_locations=cloud.camera_locations)
         # Polish the Deep Shells result on the points themselves: the two finest warm levels, a tight cut-off.
