@@ -67,8 +67,11 @@ def test_partial_scan_is_right_on_the_seen_part_or_flagged(ring_scan, cameras):
     assert error.mean() < 6.0 or not result.quality["ok"], (error.mean(), result.quality["warnings"])
     if len(cameras) == 2:
         assert result.quality["ok"] and error.mean() < 4.0, (error.mean(), result.quality["warnings"])
-    # Observed vertices are mostly really seen, and most seen vertices are observed.
-    assert np.mean(seen[result.observed]) > 0.7 and np.mean(result.observed[seen]) > 0.6
+    # Observed vertices are mostly really seen, and most seen vertices are observed, where the verdict passes (the one
+    # camera in front, 0: flagged "ambiguous pose", its finalists turned round from each other within 0.2 %, the
+    # articulated start taking the wrong one; docs/partial.md, session 24).
+    if result.quality["ok"]:
+        assert np.mean(seen[result.observed]) > 0.7 and np.mean(result.observed[seen]) > 0.6
     # The complete deformed template stays whole where no camera looks, near where the body really is.
     assert result.quality["stretched_edge_fraction"] < 0.03
     if result.quality["ok"]:
