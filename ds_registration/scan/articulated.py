@@ -29,8 +29,9 @@ about its joint as the linearisation saw it.
 
 **Capture.** Nearest points do not carry a limb across the body either, so each limb (upper arm or leg with what hangs
 from it) is searched first: a fixed set of turns about its root joint, each scored by the truncated distance of the
-scan points to the posed template (the rest of the body fixed), the best few refined by the fit of that limb alone, the
-best kept. Then the whole body is refined together.
+scan points to the posed template (the rest of the body fixed); the limb as it is and the best few turns are refined by
+the fit of that limb alone, and a turn replaces the limb as it is only when it lowers the cost by :data:`TURN_MARGIN`
+(a freer fit also explains a view with wrong parts). Then the whole body is refined together.
 
 References
 ----------
@@ -71,9 +72,9 @@ LIMBS = ("upperarm.L", "upperarm.R", "upperleg.L", "upperleg.R")
 # The refinement of a searched limb: one Gauss-Newton step at each correspondence distance (x sqrt(area)).
 LIMB_SCHEDULE = (0.06, 0.06, 0.04, 0.04, 0.03, 0.03)
 
-# A limb is turned only when that lowers the pose's cost by this fraction (of its cost not turned, after both are
-# refined): where the template's limb already lies near its place, a turn that explains a few more points puts it on
-# another part as often as on its own (the CC0 body's two-camera view: 3.5 -> 8.6 with every gain taken).
+#: A limb is turned only when that lowers the pose's cost by this fraction (of its cost not turned, after both are
+#: refined): where the template's limb already lies near its place, a turn that explains a few more points puts it on
+#: another part as often as on its own (the CC0 body's two-camera view: 3.5 -> 8.6 with every gain taken).
 TURN_MARGIN = 0.1
 
 # The template vertices the scan points are paired with (a random subset of the template's): the residuals are
@@ -358,7 +359,7 @@ def articulated_fit(rig: BodyRig, vertices: np.ndarray, faces: np.ndarray, point
                 candidate = problem.step(candidate, distance * sqrt_area, parts, damping=0.05)
             best.append((problem.cost(pose_vertices(rig, problem.rest, candidate), truncation), int(c), candidate))
         kept = best[0]
-        rival = min(best[1:], key=lambda b: b[0])
+        rival = min(best[1:], key=lambda b: b[0], default=kept)
         if rival[0] < (1.0 - TURN_MARGIN) * kept[0]:
             kept = rival
         cost, chosen, transforms = kept
