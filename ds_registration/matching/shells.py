@@ -280,7 +280,7 @@ class HardLeastSquares:
         self.map_xy = self.map_yx = self.counts = self.paired = self.G = self.R = None
 
     def _changed(self, map_xy: torch.Tensor, map_yx: torch.Tensor, k: int) -> None:
-        """Replace the changed pairs' terms: in the first ``k`` rows and columns of G and R, and in every column of
+        r"""Replace the changed pairs' terms: in the first ``k`` rows and columns of G and R, and in every column of
         ``paired``, :math:`P = W_x \Phi_y[\pi_{xy}] + \sum_j e_{\pi_{yx}(j)} w_j \Phi_{y,j}` (so that
         :math:`R = \Phi_x^\top P`)."""
         i = torch.nonzero(map_xy != self.map_xy).squeeze(1)
