@@ -58,20 +58,20 @@ def test_a_raised_arm_and_a_lifted_knee_are_reached_from_the_rest_pose(body):
 def test_a_template_is_rigged_once_then_read_from_the_cache(body, tmp_path, monkeypatch):
     from ds_registration.config import load_config
     from ds_registration.matching.inputs import prepared_input
-    import ds_registration.scan.pipeline as pipeline
+    import ds_registration.scan.articulated as articulated
 
     _, v, f, _ = body
     cfg = load_config({"cache": {"directory": str(tmp_path)}})
     template = prepared_input((v, f), cfg)
-    monkeypatch.setattr(pipeline, "_RIGS", {})
-    rig = pipeline.template_rig(template, cfg)
+    monkeypatch.setattr(articulated, "_RIGS", {})
+    rig = articulated.template_rig(template, cfg)
     # The CC0 body rigged through its own registration: its parts are the CC0 rig's, up to the map's stray vertices.
     assert rig is not None and np.mean(rig.weights.argmax(axis=1) == human_rig().weights.argmax(axis=1)) > 0.95
-    monkeypatch.setattr(pipeline, "_RIGS", {})  # a new process: only the cache remembers
+    monkeypatch.setattr(articulated, "_RIGS", {})  # a new process: only the cache remembers
 
     def no_registration(*args, **kwargs):
         raise AssertionError("rigged again instead of read from the cache")
 
-    monkeypatch.setattr(pipeline, "_rig_template", no_registration)
-    again = pipeline.template_rig(template, cfg)
+    monkeypatch.setattr(articulated, "_rig_template", no_registration)
+    again = articulated.template_rig(template, cfg)
     assert again.names == rig.names and np.allclose(again.weights, rig.weights) and np.allclose(again.joints, rig.joints)

@@ -13,7 +13,9 @@ skinning, :math:`x_i = \sum_g W_{ig} T_g v_i`). :func:`human_rig` sums the shipp
 into the parts; :func:`transfer_rig` carries them to any human template through a correspondence (the complete path's
 map template → CC0 body), smooths them over the template's edges, and places each joint at the centroid of the
 template vertices on the seam between a part and its parent (subtree weight :math:`S_{ig} \in [0.35, 0.65]`): the ring
-round an elbow, a knee, the neck.
+round an elbow, a knee, the neck. :func:`template_rig` does it for a prepared template (the map by
+:func:`~ds_registration.matching.registration.registration_deep_shells`, human weights) and keeps the rig per process
+and in the preprocessing cache.
 
 **The fit** (:func:`articulated_fit`) minimises over the parts' rotations about their joints and the root's translation
 
@@ -43,6 +45,7 @@ Y. Chen, G. Medioni, "Object modelling by registration of multiple range images"
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import logging
 
 import numpy as np
@@ -50,12 +53,17 @@ import scipy.sparse
 import scipy.spatial
 from scipy.spatial.transform import Rotation
 
+from ds_registration.config import Config
 from ds_registration.display import CompactRepr
+from ds_registration.geometry.preprocess import PreparedShape, read_cache_entry, resolve_cache, write_cache_entry
 from ds_registration.geometry.shape import vertex_normals
+from ds_registration.matching.inputs import prepared_input
+from ds_registration.matching.quality import mesh_edges
+from ds_registration.matching.registration import registration_deep_shells
 
 logger = logging.getLogger(__name__)
 
-__all__ = ["BodyRig", "human_rig", "transfer_rig", "rig_arrays", "rig_from_arrays", "pose_vertices", "articulated_fit", "ArticulatedFit"]
+__all__ = ["BodyRig", "human_rig", "transfer_rig", "template_rig", "rig_arrays", "rig_from_arrays", "pose_vertices", "articulated_fit", "ArticulatedFit"]
 
 # The parts: name -> the CC0 body's bone that starts it (with its subtree, until another part starts).
 PARTS = (("pelvis", "root"), ("chest", "spine03"), ("head", "neck01"),
@@ -155,12 +163,9 @@ def transfer_rig(rig: BodyRig, correspondence: np.ndarray, vertices: np.ndarray,
     part and the parent (see the module docstring), the root's the body's centroid."""
     v = np.asarray(vertices, dtype=np.float64)
     w = rig.weights[np.asarray(correspondence, dtype=np.int64)]
-    f = np.asarray(faces, dtype=np.int64)
-    edges = np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]])
+    edges = mesh_edges(np.asarray(faces, dtype=np.int64))
     adjacency = scipy.sparse.coo_matrix((np.ones(2 * len(edges)), (np.r_[edges[:, 0], edges[:, 1]], np.r_[edges[:, 1], edges[:, 0]])),
-                                        shape=(len(v), len(v))).tocsr()
-    adjacency.data[:] = 1.0
-    adjacency = adjacency + scipy.sparse.identity(len(v), format="csr")
+                                        shape=(len(v), len(v))).tocsr() + scipy.sparse.identity(len(v), format="csr")
     degree = np.asarray(adjacency.sum(axis=1)).ravel()
     for _ in range(int(smoothing)):
         w = (adjacency @ w) / degree[:, None]
@@ -371,3 +376,48 @@ def articulated_fit(rig: BodyRig, vertices: np.ndarray, faces: np.ndarray, point
     posed = pose_vertices(rig, problem.rest, transforms)
     cost = problem.cost(posed, truncation)
     return ArticulatedFit(posed, transforms, cost, {"articulated_cost": cost, "limb_search": searched})
+
+
+def template_rig(template: PreparedShape, cfg: Config) -> BodyRig | None:
+    """The eleven-part rig of the shipped CC0 body carried onto a human ``template`` by the complete path's map template
+    → CC0 body (human weights; :func:`ds_registration.scan.articulated.transfer_rig`); None, with a warning, when the
+    verdict does not trust that map (the partial fit then starts from rigid poses alone). Rigging takes 3-4 s, so a rig
+    is kept per process and in the preprocessing cache (``cache``), by the template's geometry and the seed."""
+    key = hashlib.sha256(f"ds_registration-rig-v{RIG_FORMAT}-{template.key}-{cfg.seed}".encode()).hexdigest()
+    if key in _RIGS:
+        return _RIGS[key]
+    cache_dir, limit = resolve_cache(True, cfg.cache)
+    stored = read_cache_entry(cache_dir, key, RIG_FORMAT) if cache_dir is not None else None
+    if stored is not None and "unrigged" in stored:  # the map onto the CC0 body was flagged before: no rig
+        rig = None
+    else:
+        rig = rig_from_arrays(stored) if stored is not None else None
+        if rig is None or rig.weights.shape[0] != len(template.input_vertices):
+            rig = _rig_template(template, cfg)
+            if cache_dir is not None:
+                write_cache_entry(cache_dir, key, RIG_FORMAT, {"unrigged": np.array(True)} if rig is None else rig_arrays(rig), limit)
+    while len(_RIGS) >= 4:
+        _RIGS.pop(next(iter(_RIGS)))
+    _RIGS[key] = rig
+    return rig
+
+
+def _rig_template(template: PreparedShape, cfg: Config) -> BodyRig | None:
+    from ds_registration.assets.template import load_human_template
+
+    body = load_human_template()
+    result = registration_deep_shells(template, prepared_input((body.vertices, body.faces), cfg), config=cfg, weights="human")
+    if not result.quality.ok:
+        logger.warning("the template could not be rigged (its map onto the CC0 body is flagged: %s); the partial fit "
+                       "starts from rigid poses only", "; ".join(result.quality.reasons))
+        return None
+    to_body = np.empty(len(template.input_vertices), dtype=np.int64)
+    to_body[result.correspondence_set[:, 0]] = result.correspondence_set[:, 1]
+    return transfer_rig(human_rig(), to_body, template.input_vertices, template.input_faces)
+
+
+#: Bump when the rig or its transfer changes: stored rigs then read as stale.
+RIG_FORMAT = 1
+
+# Rigs of the templates rigged in this process (template_rig), oldest first.
+_RIGS: dict = {}

@@ -11,7 +11,6 @@ Each stage is also callable alone: :func:`ds_registration.scan.meshing.mesh_poin
 from __future__ import annotations
 
 import dataclasses
-import hashlib
 import logging
 import time
 from typing import Any, Callable
@@ -22,13 +21,13 @@ import scipy.spatial
 from ds_registration.display import CompactRepr
 from ds_registration.matching.weights import DEFAULT_WEIGHTS
 from ds_registration.config import Config, load_config
-from ds_registration.geometry.preprocess import PreparedShape, read_cache_entry, resolve_cache, write_cache_entry
+from ds_registration.geometry.preprocess import PreparedShape
 from ds_registration.geometry.rigid import weighted_kabsch
 from ds_registration.matching.inputs import eigenpairs_needed, prepared_input
 from ds_registration.matching.quality import RegistrationQuality, cycle_error, stretched_edge_fraction
 from ds_registration.matching.template_basis import template_basis
 from ds_registration.matching.registration import DeepShellsResult, feature_model, registration_deep_shells
-from ds_registration.scan.articulated import BodyRig, human_rig, rig_arrays, rig_from_arrays, transfer_rig
+from ds_registration.scan.articulated import template_rig
 from ds_registration.scan.background import without_support_planes
 from ds_registration.scan.completion import completed_cloud
 from ds_registration.scan.meshing import ScanError, ScanMesh, as_points, mesh_point_cloud
@@ -513,51 +512,6 @@ def register_partial_scan_mesh(
         template_to_scan_point=template_to_point, residuals=residuals, rigid_transform=transform, scan_mesh=scan_mesh,
         registration=registration, quality=quality, timings=timings, observed=observed,
     )
-
-
-def template_rig(template: PreparedShape, cfg: Config) -> BodyRig | None:
-    """The eleven-part rig of the shipped CC0 body carried onto a human ``template`` by the complete path's map template
-    → CC0 body (human weights; :func:`ds_registration.scan.articulated.transfer_rig`); None, with a warning, when the
-    verdict does not trust that map (the partial fit then starts from rigid poses alone). Rigging takes 3-4 s, so a rig
-    is kept per process and in the preprocessing cache (``cache``), by the template's geometry and the seed."""
-    key = hashlib.sha256(f"ds_registration-rig-v{RIG_FORMAT}-{template.key}-{cfg.seed}".encode()).hexdigest()
-    if key in _RIGS:
-        return _RIGS[key]
-    cache_dir, limit = resolve_cache(True, cfg.cache)
-    stored = read_cache_entry(cache_dir, key, RIG_FORMAT) if cache_dir is not None else None
-    if stored is not None and "unrigged" in stored:  # the map onto the CC0 body was flagged before: no rig
-        rig = None
-    else:
-        rig = rig_from_arrays(stored) if stored is not None else None
-        if rig is None or rig.weights.shape[0] != len(template.input_vertices):
-            rig = _rig_template(template, cfg)
-            if cache_dir is not None:
-                write_cache_entry(cache_dir, key, RIG_FORMAT, {"unrigged": np.array(True)} if rig is None else rig_arrays(rig), limit)
-    while len(_RIGS) >= 4:
-        _RIGS.pop(next(iter(_RIGS)))
-    _RIGS[key] = rig
-    return rig
-
-
-def _rig_template(template: PreparedShape, cfg: Config) -> BodyRig | None:
-    from ds_registration.assets.template import load_human_template
-
-    body = load_human_template()
-    result = registration_deep_shells(template, prepared_input((body.vertices, body.faces), cfg), config=cfg, weights="human")
-    if not result.quality.ok:
-        logger.warning("the template could not be rigged (its map onto the CC0 body is flagged: %s); the partial fit "
-                       "starts from rigid poses only", "; ".join(result.quality.reasons))
-        return None
-    to_body = np.empty(len(template.input_vertices), dtype=np.int64)
-    to_body[result.correspondence_set[:, 0]] = result.correspondence_set[:, 1]
-    return transfer_rig(human_rig(), to_body, template.input_vertices, template.input_faces)
-
-
-#: Bump when the rig or its transfer changes: stored rigs then read as stale.
-RIG_FORMAT = 1
-
-# Rigs of the templates rigged in this process (template_rig), oldest first.
-_RIGS: dict = {}
 
 
 def _completed_registration(points: np.ndarray, normals: np.ndarray, fit, template: PreparedShape, faces: np.ndarray,
