@@ -75,3 +75,25 @@ def test_a_template_is_rigged_once_then_read_from_the_cache(body, tmp_path, monk
     monkeypatch.setattr(articulated, "_rig_template", no_registration)
     again = articulated.template_rig(template, cfg)
     assert again.names == rig.names and np.allclose(again.weights, rig.weights) and np.allclose(again.joints, rig.joints)
+
+
+@pytest.mark.parametrize("pose, limb, limit", [
+    # The forearm folded up against the raised upper arm: turning the upper arm with the forearm as it hangs at rest
+    # leaves the hand pointing away (measured 12.5 % of sqrt(area) off before the lower parts were aimed, 0.2 % after).
+    ({"upperarm01.L": [0.0, 0.0, 1.2], "lowerarm01.L": [0.0, 0.0, 2.0]}, ("upperarm.L", "lowerarm.L"), 0.03),
+    # The knee lifted and the shin folded back under it (30.6 % -> 9.0 %: the shin is half hidden behind the thigh).
+    ({"upperleg01.R": [-1.6, 0.0, 0.0], "lowerleg01.R": [1.9, 0.0, 0.0]}, ("upperleg.R", "lowerleg.R"), 0.15),
+], ids=["elbow folded", "knee folded"])
+def test_a_folded_elbow_or_knee_is_reached_by_aiming_the_lower_part_too(pose, limb, limit):
+    template = load_human_template()
+    v, f = np.asarray(template.vertices, dtype=np.float64), np.asarray(template.faces, dtype=np.int64)
+    posed = pose_template(template, pose)
+    rig = human_rig()
+    normals = vertex_normals(posed, f)
+    front = np.flatnonzero(normals[:, 2] > 0.2)
+    scale = np.sqrt(Shape(v, f).area)
+    fit = articulated_fit(rig, v, f, posed[front], normals[front], np.eye(3), np.zeros(3), sqrt_area=scale)
+    moved = rig.weights[:, [rig.part(name) for name in limb]].sum(axis=1) > 0.5
+    rest = np.linalg.norm(v - posed, axis=1)[moved] / scale
+    error = np.linalg.norm(fit.vertices - posed, axis=1)[moved] / scale
+    assert np.median(rest) > 0.25 and np.median(error) < limit, (np.median(rest), np.median(error))

@@ -30,10 +30,18 @@ problem (3 unknowns a part, 3 more for the translation), damped (Levenberg). Tur
 about its joint as the linearisation saw it.
 
 **Capture.** Nearest points do not carry a limb across the body either, so each limb (upper arm or leg with what hangs
-from it) is searched first: a fixed set of turns about its root joint, each scored by the truncated distance of the
-scan points to the posed template (the rest of the body fixed); the limb as it is and the best few turns are refined by
-the fit of that limb alone, and a turn replaces the limb as it is only when it lowers the cost by :data:`TURN_MARGIN`
-(a freer fit also explains a view with wrong parts). Then the whole body is refined together.
+from it) is searched first, the rest of the body fixed: the limb is *aimed* about its joint along each of
+:data:`AIMS` directions spread over the sphere (the least rotation taking the upper part's axis, joint to elbow or knee,
+onto the direction; its twist is left to the refinement), and for the :data:`UPPER_KEPT` best aims the lower part is
+aimed again about the elbow or knee — a forearm folded against its upper arm, a shin folded under a lifted knee are
+otherwise out of reach (the elbow's bend is not the rest pose's). Every aim is scored by the truncated distance of
+:data:`SEARCH_POINTS` scan points to the posed template; the limb as it is and the ``refined`` best aims are refined by
+the fit of that limb alone, and an aim replaces the limb as it is only when it lowers the cost by :data:`TURN_MARGIN`
+(a freer fit also explains a view with wrong parts). The two arms, then the two legs, are searched in turn; where
+both limbs of a pair moved, the pair is searched again in the other order and the cheaper pose kept — the first limb
+searched can take its twin's points (arms crossed in front of the chest: the left arm on the right forearm). Then the
+whole body is refined together. :attr:`ArticulatedFit.figures` holds the posed template's scan fitness (the fraction of
+the scan points within :data:`FITNESS_DISTANCE` of it), which ranks the partial path's finalists.
 
 References
 ----------
@@ -72,10 +80,11 @@ PARTS = (("pelvis", "root"), ("chest", "spine03"), ("head", "neck01"),
          ("upperleg.L", "upperleg01.L"), ("lowerleg.L", "lowerleg01.L"),
          ("upperleg.R", "upperleg01.R"), ("lowerleg.R", "lowerleg01.R"))
 
-#: The parts searched one by one, each with what hangs from it (an elbow or a knee is then bent by the refinement).
-#: Searching the lower parts as well (eight searches) was worse on the one-camera benchmark: mean 5.70 -> 7.04, one more
-#: scan in a wrong basin (88->95), 85->91 flagged (docs/partial.md, session 24).
-LIMBS = ("upperarm.L", "upperarm.R", "upperleg.L", "upperleg.R")
+#: The limbs searched, in pairs, each with what hangs from it (its lower part aimed within the same search: searched on
+#: their own after the upper parts, as eight limbs, the lower parts were worse on the one-camera benchmark, mean 5.70 ->
+#: 7.04; docs/partial.md, session 24).
+LIMB_PAIRS = (("upperarm.L", "upperarm.R"), ("upperleg.L", "upperleg.R"))
+LIMBS = tuple(limb for pair in LIMB_PAIRS for limb in pair)
 
 # The refinement of a searched limb: one Gauss-Newton step at each correspondence distance (x sqrt(area)).
 LIMB_SCHEDULE = (0.06, 0.06, 0.04, 0.04, 0.03, 0.03)
@@ -88,6 +97,18 @@ TURN_MARGIN = 0.1
 # The template vertices the scan points are paired with (a random subset of the template's): the residuals are
 # point-to-plane on the scan's normals, so a sparser template loses little and halves the k-d trees.
 MATCH_VERTICES = 2500
+
+#: Directions each limb is aimed along (a Fibonacci lattice on the sphere: about 36° apart).
+AIMS = 32
+
+#: The best aims of an upper part whose lower part is aimed as well (4 x 32 more scores a limb).
+UPPER_KEPT = 4
+
+#: Scan points the aims are scored on (a fixed random subset of the fit's; the refinement uses them all).
+SEARCH_POINTS = 800
+
+# A scan point within this distance (x sqrt(area)) of the posed template counts towards its fitness.
+FITNESS_DISTANCE = 0.03
 
 # Subtree weights in this band mark the seam between a part and its parent, where its joint is.
 SEAM_BAND = (0.35, 0.65)
@@ -227,6 +248,8 @@ class _Problem:
         n = len(self.rest)
         self.rows = np.arange(n) if n <= MATCH_VERTICES else np.sort(rng.choice(n, size=MATCH_VERTICES, replace=False))
         self.rest_normals = vertex_normals(self.rest, self.faces)[self.rows]
+        m = len(self.points)
+        self.search_points = np.arange(m) if m <= SEARCH_POINTS else np.sort(rng.choice(m, size=SEARCH_POINTS, replace=False))
 
     def joints(self, transforms: np.ndarray) -> np.ndarray:
         """Posed joint centres: each joint moves with its parent part (the root's with the root)."""
@@ -238,6 +261,12 @@ class _Problem:
         """The scan points' truncated squared distance to the posed template, over the truncation's square (mean)."""
         d, _ = scipy.spatial.cKDTree(posed).query(self.points, distance_upper_bound=truncation)
         return float(np.mean(np.minimum(d, truncation) ** 2) / truncation ** 2)
+
+    def fitness(self, posed: np.ndarray) -> float:
+        """The fraction of the scan points within :data:`FITNESS_DISTANCE` of the posed template (the rigid starts'
+        scan fitness, :func:`ds_registration.scan.partial.partial_starts`, for this pose)."""
+        d, _ = scipy.spatial.cKDTree(posed).query(self.points, distance_upper_bound=FITNESS_DISTANCE * self.sqrt_area)
+        return float(np.mean(np.isfinite(d)))
 
     def pairs(self, transforms: np.ndarray, distance: float):
         """Scan points paired with their nearest posed vertex (of ``rows``) if its normal agrees (cosine > 0.3), within
@@ -309,17 +338,82 @@ def _skew(v: np.ndarray) -> np.ndarray:
     return out
 
 
-def _search_turns(count: int, max_angle_deg: float, seed: int) -> np.ndarray:
-    """The identity and ``count`` turns, angles up to ``max_angle_deg`` (deterministic)."""
-    rng = np.random.default_rng(seed)
-    axes = rng.normal(size=(count, 3))
-    axes /= np.linalg.norm(axes, axis=1, keepdims=True)
-    angles = np.deg2rad(max_angle_deg) * np.cbrt(rng.uniform(0.15, 1.0, size=count))
-    return np.concatenate([np.eye(3)[None], Rotation.from_rotvec(axes * angles[:, None]).as_matrix()])
+def _sphere_directions(count: int) -> np.ndarray:
+    """``count`` unit vectors spread evenly over the sphere (a Fibonacci lattice; deterministic)."""
+    k = np.arange(count) + 0.5
+    z = 1.0 - 2.0 * k / count
+    phi = np.pi * (1.0 + 5 ** 0.5) * k
+    r = np.sqrt(1.0 - z ** 2)
+    return np.c_[r * np.cos(phi), r * np.sin(phi), z]
+
+
+def _aiming(current: np.ndarray, targets: np.ndarray) -> np.ndarray:
+    """(m, 3, 3): the least rotations taking the direction ``current`` onto each of ``targets`` (unit)."""
+    a = current / max(np.linalg.norm(current), 1e-12)
+    axes = np.cross(a, targets)
+    sin = np.linalg.norm(axes, axis=1)
+    angle = np.arctan2(sin, targets @ a)
+    fallback = np.cross(a, np.eye(3)[np.argmin(np.abs(a))])  # a half turn about any axis across ``current``
+    axes = np.where(sin[:, None] > 1e-9, axes / np.maximum(sin, 1e-12)[:, None], fallback / np.linalg.norm(fallback))
+    return Rotation.from_rotvec(axes * angle[:, None]).as_matrix()
+
+
+def _search_limb(problem, transforms, limb, directions, refined, truncation):
+    """The limb ``limb`` (an upper arm or leg with what hangs from it) aimed along each of ``directions`` about its
+    joint, and for the best aims its lower part aimed along each again about its own joint; the unturned limb and the
+    ``refined`` best-scoring aims refined, the best kept by :data:`TURN_MARGIN`."""
+    rig, rest = problem.rig, problem.rest
+    root = rig.part(limb)
+    child = int(np.flatnonzero(rig.parents == root)[0])
+    parts, lower = problem.below[root], problem.below[child]
+    posed = pose_vertices(rig, rest, transforms)
+    others = rig.weights[:, parts].sum(axis=1) < 0.5
+    limb_rows = np.flatnonzero(~others)
+    lower_rows = np.flatnonzero(rig.weights[:, lower].sum(axis=1) >= 0.5)
+    probe = problem.points[problem.search_points]
+    d_rest, _ = scipy.spatial.cKDTree(posed[others]).query(probe, distance_upper_bound=truncation)
+    d_rest = np.minimum(d_rest, truncation)
+
+    def score(candidate):
+        d, _ = scipy.spatial.cKDTree(pose_vertices(rig, rest, candidate, rows=limb_rows)).query(
+            probe, distance_upper_bound=truncation)
+        return float(np.mean(np.minimum(np.minimum(d, truncation), d_rest) ** 2))
+
+    def aimed(candidate, part, turn):
+        joints = problem.joints(candidate)
+        out = candidate.copy()
+        out[problem.below[part]] = _turn_about(turn, joints[part]) @ out[problem.below[part]]
+        return out
+
+    joints = problem.joints(transforms)
+    upper_axis = joints[child] - joints[root]
+    scored = [(score(transforms), transforms)]
+    upper = [aimed(transforms, root, r) for r in _aiming(upper_axis, directions)]
+    upper_scores = [score(c) for c in upper]
+    scored += list(zip(upper_scores, upper))
+    for c in np.argsort(upper_scores)[:UPPER_KEPT]:
+        base = upper[c]
+        j = problem.joints(base)
+        lower_axis = pose_vertices(rig, rest, base, rows=lower_rows).mean(axis=0) - j[child]
+        for r in _aiming(lower_axis, directions):
+            candidate = aimed(base, child, r)
+            scored.append((score(candidate), candidate))
+    order = [0] + [i for i in np.argsort([s for s, _ in scored]) if i != 0][:refined]
+    best = []
+    for i in order:
+        candidate = scored[i][1]
+        for distance in LIMB_SCHEDULE:
+            candidate = problem.step(candidate, distance * problem.sqrt_area, parts, damping=0.05)
+        best.append((problem.cost(pose_vertices(rig, rest, candidate), truncation), int(i), candidate))
+    kept = best[0]
+    rival = min(best[1:], key=lambda b: b[0], default=kept)
+    if rival[0] < (1.0 - TURN_MARGIN) * kept[0]:
+        kept = rival
+    return kept[2], {"turn": kept[1], "cost": kept[0], "unturned_cost": best[0][0]}
 
 
 def articulated_fit(rig: BodyRig, vertices: np.ndarray, faces: np.ndarray, points: np.ndarray, normals: np.ndarray,
-                    rotation: np.ndarray, translation: np.ndarray, *, sqrt_area: float, search_turns: int = 48,
+                    rotation: np.ndarray, translation: np.ndarray, *, sqrt_area: float, aims: int = AIMS,
                     refined: int = 3, max_points: int = 2000, seed: int = 0) -> ArticulatedFit:
     """Pose the template (``vertices``, ``faces``, rigged by ``rig``) onto the scan's ``points`` (m, 3) with their
     ``normals``, from the rigid pose ``rotation``, ``translation`` (template → scan). See the module docstring.
@@ -336,46 +430,27 @@ def articulated_fit(rig: BodyRig, vertices: np.ndarray, faces: np.ndarray, point
     for distance in (0.08, 0.05):  # the torso first, the limbs as they are
         for _ in range(3):
             transforms = problem.step(transforms, distance * sqrt_area, every, damping=0.05)
-    turns = _search_turns(search_turns, 150.0, seed)
+    directions = _sphere_directions(aims)
     searched = {}
-    for limb in LIMBS:
-        root = rig.part(limb)
-        parts = problem.below[root]
-        posed = pose_vertices(rig, problem.rest, transforms)
-        joint = problem.joints(transforms)[root]
-        # The rest of the body stays: the distance of each scan point to it, once.
-        others = rig.weights[:, parts].sum(axis=1) < 0.5
-        limb_rows = np.flatnonzero(~others)
-        d_rest, _ = scipy.spatial.cKDTree(posed[others]).query(problem.points, distance_upper_bound=truncation)
-        d_rest = np.minimum(d_rest, truncation)
-        scores = []
-        for turn in turns:
-            candidate = transforms.copy()
-            candidate[parts] = _turn_about(turn, joint) @ candidate[parts]
-            limb_vertices = pose_vertices(rig, problem.rest, candidate, rows=limb_rows)
-            d, _ = scipy.spatial.cKDTree(limb_vertices).query(problem.points, distance_upper_bound=truncation)
-            scores.append(float(np.mean(np.minimum(np.minimum(d, truncation), d_rest) ** 2)))
-        best = []
-        # The limb as it is (turn 0) is always refined, and kept unless a turn explains the scan clearly better.
-        for c in [0] + [c for c in np.argsort(scores) if c != 0][:refined]:
-            candidate = transforms.copy()
-            candidate[parts] = _turn_about(turns[c], joint) @ candidate[parts]
-            for distance in LIMB_SCHEDULE:
-                candidate = problem.step(candidate, distance * sqrt_area, parts, damping=0.05)
-            best.append((problem.cost(pose_vertices(rig, problem.rest, candidate), truncation), int(c), candidate))
-        kept = best[0]
-        rival = min(best[1:], key=lambda b: b[0], default=kept)
-        if rival[0] < (1.0 - TURN_MARGIN) * kept[0]:
-            kept = rival
-        cost, chosen, transforms = kept
-        searched[limb] = {"turn": chosen, "cost": cost, "unturned_cost": best[0][0]}
-        logger.debug("articulated fit, %s: turn %d (cost %.4f; not turned %.4f)", limb, chosen, cost, best[0][0])
+    for pair in LIMB_PAIRS:
+        tries = []
+        for order in (pair, pair[::-1]):
+            candidate, found = transforms, {}
+            for limb in order:
+                candidate, found[limb] = _search_limb(problem, candidate, limb, directions, refined, truncation)
+            tries.append((problem.cost(pose_vertices(rig, problem.rest, candidate), truncation), candidate, found))
+            if not all(f["turn"] for f in found.values()):
+                break  # the order matters only when both limbs moved (one took the other's points)
+        cost, transforms, found = min(tries, key=lambda t: t[0])
+        searched.update(found)
+        logger.debug("articulated fit, %s: %s (costs in either order %s)", pair, found, [t[0] for t in tries])
     for distance in (0.04, 0.03, 0.02):
         for _ in range(3):
             transforms = problem.step(transforms, distance * sqrt_area, every, damping=0.02)
     posed = pose_vertices(rig, problem.rest, transforms)
     cost = problem.cost(posed, truncation)
-    return ArticulatedFit(posed, transforms, cost, {"articulated_cost": cost, "limb_search": searched})
+    return ArticulatedFit(posed, transforms, cost, {"articulated_cost": cost, "scan_fitness": problem.fitness(posed),
+                                                    "limb_search": searched})
 
 
 def template_rig(template: PreparedShape, cfg: Config) -> BodyRig | None:

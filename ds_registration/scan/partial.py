@@ -19,8 +19,9 @@ the rest template (:func:`ds_registration.scan.prealign.point_to_plane_icp`, cor
 the fraction of scan points the rigid template explains. The poses are ranked by it.
 
 **The limbs first.** With a rig (``rig``: the template rigged from the shipped CC0 body, human templates), each
-finalist's template is first posed part by part — upper arms and legs searched over turns about their joints, then the
-whole body refined by articulated ICP (:func:`ds_registration.scan.articulated.articulated_fit`) — and the spectral
+finalist's template is first posed part by part — each upper arm and leg aimed about its joint, and the elbow or knee
+below it aimed again, then the whole body refined by articulated ICP
+(:func:`ds_registration.scan.articulated.articulated_fit`) — and the spectral
 fit below starts from that pose, in a basis re-based on it (its displacements, and their damping, are then relative to
 the posed template). A smooth deformation from the rest pose cannot carry an arm across the body, and on the
 one-camera benchmark the flagged scans were exactly such poses (docs/partial.md, session 24).
@@ -35,11 +36,13 @@ current one and damped in the basis, i.e. the unseen part follows the seen part 
 with :math:`W_i = 0` off the observed part.
 
 **The choice.** The best ``finalists`` (3) rigid starts, at least 30° apart, are each deformed; the winner has
-the highest score :math:`s \cdot e`, its rigid scan fitness times its fit's ``explained_fraction`` (scan points
-within 1.5 % of √area of the deformed template). Measured on 1- and 2-view scans of eight FAUST_r subjects (16
+the highest score :math:`s \cdot e`, the scan fitness of its start times its fit's ``explained_fraction`` (scan
+points within 1.5 % of √area of the deformed template). Measured on 1- and 2-view scans of eight FAUST_r subjects (16
 scans, three finalists each, ``tools/partial_bench.py``'s scans): the product picked the best of the three fits in
 14, the rigid fitness alone in 10, the explained fraction alone in 15 but with near ties between right and wrong
-fits. ``partial_margin`` is the relative shortfall of the best finalist that ended in another basin (deformed
+fits. After an articulated start :math:`s` is the posed template's fitness (same definition): the rigid one measures
+the rest pose, and with it a right fit explaining 96 % of a two-camera scan lost to a wrong one explaining 87 %
+(88→95; docs/partial.md, session 25). ``partial_margin`` is the relative shortfall of the best finalist that ended in another basin (deformed
 templates more than :data:`SAME_BASIN` × √area apart, median); below ``quality.min_partial_margin`` the verdict
 says "ambiguous pose" — two readings of the scan that its geometry cannot tell apart.
 
@@ -236,19 +239,24 @@ def fit_partial(basis: TemplateBasis, points: np.ndarray, normals: np.ndarray | 
     # One BLAS thread for the whole block: each fit limits BLAS to one thread on entry and restores the setting on
     # exit, a process-wide switch that fits running side by side would otherwise leave in the wrong state.
     with threadpool_limits(limits=1, user_api="blas"), concurrent.futures.ThreadPoolExecutor(max(1, int(workers))) as pool:
-        fits = list(pool.map(lambda st: warm_fit(*_posed_start(basis, frame, st, rig, seed), params), starts))
+        def fit_from(start: PartialStart):
+            fit_basis, fit_frame, state, fitness = _posed_start(basis, frame, start, rig, seed)
+            return warm_fit(fit_basis, fit_frame, state, params), fitness
+
+        fits, start_fitness = zip(*pool.map(fit_from, starts))
     timings["deformation"] = time.perf_counter() - t
-    scores = [f.figures["explained_fraction"] * st.scan_fitness for f, st in zip(fits, starts)]
+    scores = [f.figures["explained_fraction"] * fitness for f, fitness in zip(fits, start_fitness)]
     best = int(np.argmax(scores))
     chosen, start = fits[best], starts[best]
     # The closest rival that ended in another basin (deformed templates apart): its score's shortfall.
     margin = min((1.0 - score / max(scores[best], 1e-12) for f, score in zip(fits, scores)
                   if np.median(np.linalg.norm(f.vertices - chosen.vertices, axis=1)) > SAME_BASIN * basis.sqrt_area), default=1.0)
     observed = _observed(basis, frame, chosen.vertices, params.explained_distance * basis.sqrt_area)
-    figures = {**chosen.figures, "scan_fitness": start.scan_fitness, "partial_score": float(scores[best]),
+    figures = {**chosen.figures, "scan_fitness": start_fitness[best], "partial_score": float(scores[best]),
                "partial_margin": float(margin), "observed_fraction": float(observed.mean())}
-    candidates = [{"scan_fitness": st.scan_fitness, "explained_fraction": f.figures["explained_fraction"], "score": score,
-                   "angle_to_chosen_deg": rotation_angle_deg(st.rotation.T @ start.rotation)} for st, f, score in zip(starts, fits, scores)]
+    candidates = [{"scan_fitness": fitness, "rigid_scan_fitness": st.scan_fitness, "explained_fraction": f.figures["explained_fraction"],
+                   "score": score, "angle_to_chosen_deg": rotation_angle_deg(st.rotation.T @ start.rotation)}
+                  for st, f, score, fitness in zip(starts, fits, scores, start_fitness)]
     logger.info("partial fit: explains %.0f %% of the scan (closest other basin's score %.1f %% lower), %.0f %% of the template observed",
                 100 * chosen.figures["explained_fraction"], 100 * margin, 100 * observed.mean())
     return PartialFit(chosen.vertices, observed, chosen.template_to_point, chosen.residuals, chosen.state, start,
@@ -256,18 +264,21 @@ def fit_partial(basis: TemplateBasis, points: np.ndarray, normals: np.ndarray | 
 
 
 def _posed_start(basis: TemplateBasis, frame, start: PartialStart, rig: BodyRig | None, seed: int):
-    """The spectral fit's ``(basis, frame, start)`` from a rigid start: the rigid pose, or with ``rig`` the template's
-    limbs first turned onto the scan (:func:`ds_registration.scan.articulated.articulated_fit`) and the basis re-based on
-    that pose — its deformations are then displacements from the posed template, whose damping keeps the pose (from the
-    rest template, the damping of the high frequencies bent the turned limbs back and stretched their joints: on
-    88→95 the fits' descriptor cost 0.14 → 0.27). Rest lengths (the stretch) stay the template's."""
+    """The spectral fit's ``(basis, frame, start)`` from a rigid start, and the scan fitness of that start's pose: the
+    rigid pose, or with ``rig`` the template's limbs first turned onto the scan
+    (:func:`ds_registration.scan.articulated.articulated_fit`) and the basis re-based on that pose — its deformations
+    are then displacements from the posed template, whose damping keeps the pose (from the rest template, the damping
+    of the high frequencies bent the turned limbs back and stretched their joints: on 88→95 the fits' descriptor cost
+    0.14 → 0.27). Rest lengths (the stretch) stay the template's. The posed template's fitness replaces the rigid
+    one's, which measured the rest pose the articulated fit has left."""
     if rig is None:
-        return basis, frame, WarmState(start.rotation, start.translation, np.zeros((8, 3)))
+        return basis, frame, WarmState(start.rotation, start.translation, np.zeros((8, 3))), start.scan_fitness
     posed = articulated_fit(rig, basis.vertices, basis.faces, frame.sample_points, frame.sample_normals, start.rotation,
                             start.translation, sqrt_area=basis.sqrt_area, seed=seed)
     root = posed.transforms[0]
     local = (posed.vertices - root[:3, 3]) @ root[:3, :3]
-    return dataclasses.replace(basis, vertices=local), frame, WarmState(root[:3, :3].copy(), root[:3, 3].copy(), np.zeros((8, 3)))
+    state = WarmState(root[:3, :3].copy(), root[:3, 3].copy(), np.zeros((8, 3)))
+    return dataclasses.replace(basis, vertices=local), frame, state, posed.figures["scan_fitness"]
 
 
 def deformed_feature_cost(template: PreparedShape, deformed: np.ndarray, model, config: Config) -> float:
