@@ -361,7 +361,9 @@ def _aiming(current: np.ndarray, targets: np.ndarray) -> np.ndarray:
 def _search_limb(problem, transforms, limb, directions, refined, truncation):
     """The limb ``limb`` (an upper arm or leg with what hangs from it) aimed along each of ``directions`` about its
     joint, and for the best aims its lower part aimed along each again about its own joint; the unturned limb and the
-    ``refined`` best-scoring aims refined, the best kept by :data:`TURN_MARGIN`."""
+    ``refined`` best-scoring aims refined, the best kept by :data:`TURN_MARGIN`. Returns the transforms and the
+    search's figures: ``turn`` the kept pose's index among those scored (0: the limb as it was), its ``cost`` and the
+    unturned limb's."""
     rig, rest = problem.rig, problem.rest
     root = rig.part(limb)
     child = int(np.flatnonzero(rig.parents == root)[0])

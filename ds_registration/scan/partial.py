@@ -42,9 +42,10 @@ scans, three finalists each, ``tools/partial_bench.py``'s scans): the product pi
 14, the rigid fitness alone in 10, the explained fraction alone in 15 but with near ties between right and wrong
 fits. After an articulated start :math:`s` is the posed template's fitness (same definition): the rigid one measures
 the rest pose, and with it a right fit explaining 96 % of a two-camera scan lost to a wrong one explaining 87 %
-(88→95; docs/partial.md, session 25). ``partial_margin`` is the relative shortfall of the best finalist that ended in another basin (deformed
-templates more than :data:`SAME_BASIN` × √area apart, median); below ``quality.min_partial_margin`` the verdict
-says "ambiguous pose" — two readings of the scan that its geometry cannot tell apart.
+(88→95; docs/partial.md, session 25). ``partial_margin`` is the relative shortfall of the best finalist that ended
+in another basin (deformed templates more than :data:`SAME_BASIN` × √area apart, median); below
+``quality.min_partial_margin`` the verdict says "ambiguous pose" — two readings of the scan that its geometry cannot
+tell apart.
 
 **Outputs.** ``observed``: template vertices within ``explained_distance`` of a scan point whose normal
 agrees (cosine > 0.5) — those that have a partner on the scan; correspondences for them; the complete deformed template.
