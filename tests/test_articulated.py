@@ -97,3 +97,20 @@ def test_a_folded_elbow_or_knee_is_reached_by_aiming_the_lower_part_too(pose, li
     rest = np.linalg.norm(v - posed, axis=1)[moved] / scale
     error = np.linalg.norm(fit.vertices - posed, axis=1)[moved] / scale
     assert np.median(rest) > 0.25 and np.median(error) < limit, (np.median(rest), np.median(error))
+
+
+@pytest.mark.parametrize("offset", [0.15, 0.2])
+def test_a_torso_slid_along_the_body_by_the_rigid_start_is_put_back(offset):
+    # Arms raised above the head, the rigid start slid towards them along the body's long axis (as the rigid ICP does
+    # when the template's head and hands explain the raised arms): measured 11-19 % of sqrt(area) off (median) without
+    # the root's shifts, 0.2 % with them.
+    template = load_human_template()
+    v, f = np.asarray(template.vertices, dtype=np.float64), np.asarray(template.faces, dtype=np.int64)
+    posed = pose_template(template, {"upperarm01.L": [0.0, 0.0, 2.6], "upperarm01.R": [0.0, 0.0, -2.6]})
+    normals = vertex_normals(posed, f)
+    front = np.flatnonzero(normals[:, 2] > 0.2)
+    scale = np.sqrt(Shape(v, f).area)
+    axis = np.linalg.svd(v - v.mean(axis=0), full_matrices=False)[2][0]
+    fit = articulated_fit(human_rig(), v, f, posed[front], normals[front], np.eye(3), offset * scale * axis, sqrt_area=scale)
+    error = np.linalg.norm(fit.vertices - posed, axis=1) / scale
+    assert np.median(error) < 0.02 and fit.figures["root_shift"] != 0.0, (np.median(error), fit.figures["root_shift"])

@@ -40,7 +40,14 @@ the fit of that limb alone, and an aim replaces the limb as it is only when it l
 (a freer fit also explains a view with wrong parts). The two arms, then the two legs, are searched in turn; where
 both limbs of a pair moved, the pair is searched again in the other order and the cheaper pose kept — the first limb
 searched can take its twin's points (arms crossed in front of the chest: the left arm on the right forearm). Then the
-whole body is refined together. :attr:`ArticulatedFit.figures` holds the posed template's scan fitness (the fraction of
+whole body is refined together.
+
+**The torso.** Where the scan's limbs are held otherwise than the template's, the rigid start can leave the torso slid
+along the body (arms raised above the head taken by the template's head and hands), and no limb search repairs a
+torso. The pose is therefore also searched — quickly, with :data:`QUICK_AIMS` aims and one refined — from the root
+shifted by each of :data:`ROOT_SHIFTS` along the template's long axis; the best shift, if clearly cheaper
+(:data:`TURN_MARGIN`), is searched fully and kept when its cost is lower. :attr:`ArticulatedFit.figures` holds the
+shift kept (``root_shift``) and the posed template's scan fitness (the fraction of
 the scan points within :data:`FITNESS_DISTANCE` of it), which ranks the partial path's finalists.
 
 References
@@ -106,6 +113,11 @@ UPPER_KEPT = 4
 
 #: Scan points the aims are scored on (a fixed random subset of the fit's; the refinement uses them all).
 SEARCH_POINTS = 800
+
+#: Shifts of the root along the body's long axis (x sqrt(area)) from which the pose is also searched, quickly (with
+#: :data:`QUICK_AIMS` aims, one refined), and then fully where clearly cheaper than from the rigid start.
+ROOT_SHIFTS = (-0.2, 0.2)
+QUICK_AIMS = 16
 
 # A scan point within this distance (x sqrt(area)) of the posed template counts towards its fitness.
 FITNESS_DISTANCE = 0.03
@@ -358,9 +370,9 @@ def _aiming(current: np.ndarray, targets: np.ndarray) -> np.ndarray:
     return Rotation.from_rotvec(axes * angle[:, None]).as_matrix()
 
 
-def _search_limb(problem, transforms, limb, directions, refined, truncation):
+def _search_limb(problem, transforms, limb, directions, refined, upper_kept, truncation):
     """The limb ``limb`` (an upper arm or leg with what hangs from it) aimed along each of ``directions`` about its
-    joint, and for the best aims its lower part aimed along each again about its own joint; the unturned limb and the
+    joint, and for the ``upper_kept`` best aims its lower part aimed along each again about its own joint; the unturned limb and the
     ``refined`` best-scoring aims refined, the best kept by :data:`TURN_MARGIN`. Returns the transforms and the
     search's figures: ``turn`` the kept pose's index among those scored (0: the limb as it was), its ``cost`` and the
     unturned limb's."""
@@ -393,7 +405,7 @@ def _search_limb(problem, transforms, limb, directions, refined, truncation):
     upper = [aimed(transforms, root, r) for r in _aiming(upper_axis, directions)]
     upper_scores = [score(c) for c in upper]
     scored += list(zip(upper_scores, upper))
-    for c in np.argsort(upper_scores)[:UPPER_KEPT]:
+    for c in np.argsort(upper_scores)[:upper_kept]:
         base = upper[c]
         j = problem.joints(base)
         lower_axis = pose_vertices(rig, rest, base, rows=lower_rows).mean(axis=0) - j[child]
@@ -425,34 +437,59 @@ def articulated_fit(rig: BodyRig, vertices: np.ndarray, faces: np.ndarray, point
     use = np.sort(rng.choice(len(points), size=min(int(max_points), len(points)), replace=False))
     problem = _Problem(rig, vertices, faces, np.asarray(points)[use], np.asarray(normals)[use], sqrt_area)
     g = len(rig.names)
-    transforms = np.tile(np.eye(4), (g, 1, 1))
-    transforms[:, :3, :3], transforms[:, :3, 3] = rotation, translation
+    start = np.tile(np.eye(4), (g, 1, 1))
+    start[:, :3, :3], start[:, :3, 3] = rotation, translation
     truncation = 0.05 * sqrt_area
-    every = np.ones(g, dtype=bool)
+    transforms, cost, searched = _pose(problem, start, _sphere_directions(aims), refined, UPPER_KEPT, truncation)
+    shift = 0.0
+    if ROOT_SHIFTS:
+        # The rigid start may have slid the torso along the body towards limbs held otherwise than the template's (arms
+        # raised above the head explained by the template's head and hands): the pose from the root shifted along the
+        # body's long axis, by a quicker search first, taken when clearly cheaper.
+        rest = problem.rest - problem.rest.mean(axis=0)
+        axis = rotation @ np.linalg.svd(rest, full_matrices=False)[2][0]
+        quick = []
+        for offset in ROOT_SHIFTS:
+            shifted = start.copy()
+            shifted[:, :3, 3] += offset * sqrt_area * axis
+            quick.append((_pose(problem, shifted, _sphere_directions(QUICK_AIMS), 1, 1, truncation)[1], offset, shifted))
+        quick_cost, offset, shifted = min(quick, key=lambda q: q[0])
+        if quick_cost < (1.0 - TURN_MARGIN) * cost:
+            moved, moved_cost, moved_searched = _pose(problem, shifted, _sphere_directions(aims), refined, UPPER_KEPT, truncation)
+            if moved_cost < cost:
+                transforms, cost, searched, shift = moved, moved_cost, moved_searched, offset
+        logger.debug("articulated fit: root shifts %s, kept %.2f", [(q[1], round(q[0], 4)) for q in quick], shift)
+    posed = pose_vertices(rig, problem.rest, transforms)
+    return ArticulatedFit(posed, transforms, cost, {"articulated_cost": cost, "scan_fitness": problem.fitness(posed),
+                                                    "root_shift": shift, "limb_search": searched})
+
+
+def _pose(problem: _Problem, transforms: np.ndarray, directions: np.ndarray, refined: int, upper_kept: int,
+          truncation: float):
+    """From ``transforms``: the torso fitted first, the limbs searched in pairs, the whole body refined. Returns
+    (transforms, cost, the limbs' search figures)."""
+    rig, sqrt_area = problem.rig, problem.sqrt_area
+    every = np.ones(len(rig.names), dtype=bool)
     for distance in (0.08, 0.05):  # the torso first, the limbs as they are
         for _ in range(3):
             transforms = problem.step(transforms, distance * sqrt_area, every, damping=0.05)
-    directions = _sphere_directions(aims)
     searched = {}
     for pair in LIMB_PAIRS:
         tries = []
         for order in (pair, pair[::-1]):
             candidate, found = transforms, {}
             for limb in order:
-                candidate, found[limb] = _search_limb(problem, candidate, limb, directions, refined, truncation)
+                candidate, found[limb] = _search_limb(problem, candidate, limb, directions, refined, upper_kept, truncation)
             tries.append((problem.cost(pose_vertices(rig, problem.rest, candidate), truncation), candidate, found))
             if not all(f["turn"] for f in found.values()):
                 break  # the order matters only when both limbs moved (one took the other's points)
-        cost, transforms, found = min(tries, key=lambda t: t[0])
+        _, transforms, found = min(tries, key=lambda t: t[0])
         searched.update(found)
         logger.debug("articulated fit, %s: %s (costs in either order %s)", pair, found, [t[0] for t in tries])
     for distance in (0.04, 0.03, 0.02):
         for _ in range(3):
             transforms = problem.step(transforms, distance * sqrt_area, every, damping=0.02)
-    posed = pose_vertices(rig, problem.rest, transforms)
-    cost = problem.cost(posed, truncation)
-    return ArticulatedFit(posed, transforms, cost, {"articulated_cost": cost, "scan_fitness": problem.fitness(posed),
-                                                    "limb_search": searched})
+    return transforms, problem.cost(pose_vertices(rig, problem.rest, transforms), truncation), searched
 
 
 def template_rig(template: PreparedShape, cfg: Config) -> BodyRig | None:
