@@ -72,9 +72,10 @@ def test_partial_scan_is_right_on_the_seen_part_or_flagged(ring_scan, cameras):
     # articulated start taking the wrong one; docs/partial.md, sessions 24-25).
     if result.quality["ok"]:
         assert np.mean(seen[result.observed]) > 0.7 and np.mean(result.observed[seen]) > 0.6
-    # The complete deformed template stays whole where no camera looks, near where the body really is (a flagged fit may
-    # be torn more: the front camera's, wrong and flagged, measured 5.4 % with the limbs' lower parts aimed, session 25).
-    assert result.quality["stretched_edge_fraction"] < (0.03 if result.quality["ok"] else 0.08)
+    # The complete deformed template stays whole where no camera looks, near where the body really is (the front
+    # camera's view, wrong and flagged, measured 5.4 % before the completion left folded limbs at the fit's place, 0.4 %
+    # after; session 25).
+    assert result.quality["stretched_edge_fraction"] < 0.03
     if result.quality["ok"]:
         unseen = ~seen
         assert 100 * np.median(np.linalg.norm(result.deformed_template_vertices[unseen] - posed[unseen], axis=1)) / scale < 8.0

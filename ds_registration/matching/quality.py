@@ -157,8 +157,14 @@ def stretched_edge_fraction(rest: np.ndarray, deformed: np.ndarray, faces: np.nd
     limb matched to the wrong part of the target has to tear the surface and shows as a jump (measured on
     the walk recording: 1 % for good frames, 7–12 % for frames with a leg on the wrong leg), while the
     residuals stay small because the torn source still lies on the target."""
-    _, ratio = _edge_log_ratios(rest, deformed, faces)
-    return float(np.mean(np.abs(ratio) > np.log(factor)))
+    return float(np.mean(stretched_edges(rest, deformed, faces, factor)[1]))
+
+
+def stretched_edges(rest: np.ndarray, deformed: np.ndarray, faces: np.ndarray, factor: float = 2.0) -> tuple[np.ndarray, np.ndarray]:
+    """The mesh's edges of nonzero rest length (e, 2) and whether the deformation changes each one's length by more
+    than ``factor`` (either way), (e,) bool: what :func:`stretched_edge_fraction` averages."""
+    edges, ratio = _edge_log_ratios(rest, deformed, faces)
+    return edges, np.abs(ratio) > np.log(factor)
 
 
 #: A map "jumps" across a source edge whose image is this much longer than the edge (over sqrt(area)): the largest jump

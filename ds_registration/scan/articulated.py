@@ -73,12 +73,13 @@ from ds_registration.display import CompactRepr
 from ds_registration.geometry.preprocess import PreparedShape, read_cache_entry, resolve_cache, write_cache_entry
 from ds_registration.geometry.shape import vertex_normals
 from ds_registration.matching.inputs import prepared_input
-from ds_registration.matching.quality import mesh_edges
+from ds_registration.matching.quality import mesh_edges, stretched_edges
 from ds_registration.matching.registration import registration_deep_shells
 
 logger = logging.getLogger(__name__)
 
-__all__ = ["BodyRig", "human_rig", "transfer_rig", "template_rig", "rig_arrays", "rig_from_arrays", "pose_vertices", "articulated_fit", "ArticulatedFit"]
+__all__ = ["BodyRig", "human_rig", "transfer_rig", "template_rig", "rig_arrays", "rig_from_arrays", "pose_vertices", "articulated_fit", "ArticulatedFit",
+           "part_stretch"]
 
 # The parts: name -> the CC0 body's bone that starts it (with its subtree, until another part starts).
 PARTS = (("pelvis", "root"), ("chest", "spine03"), ("head", "neck01"),
@@ -490,6 +491,14 @@ def _pose(problem: _Problem, transforms: np.ndarray, directions: np.ndarray, ref
         for _ in range(3):
             transforms = problem.step(transforms, distance * sqrt_area, every, damping=0.02)
     return transforms, problem.cost(pose_vertices(rig, problem.rest, transforms), truncation), searched
+
+
+def part_stretch(rig: BodyRig, rest: np.ndarray, deformed: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """(G,): each part's share of stretched edges (length changed more than 2x either way,
+    :func:`ds_registration.matching.quality.stretched_edges`), the edges weighted by their first vertex's blend weights."""
+    edges, bad = stretched_edges(rest, deformed, faces)
+    w = rig.weights[edges[:, 0]]
+    return (w * bad[:, None]).sum(axis=0) / np.maximum(w.sum(axis=0), 1e-12)
 
 
 def template_rig(template: PreparedShape, cfg: Config) -> BodyRig | None:

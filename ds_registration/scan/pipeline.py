@@ -27,7 +27,7 @@ from ds_registration.matching.inputs import eigenpairs_needed, prepared_input
 from ds_registration.matching.quality import RegistrationQuality, cycle_error, stretched_edge_fraction
 from ds_registration.matching.template_basis import template_basis
 from ds_registration.matching.registration import DeepShellsResult, feature_model, registration_deep_shells
-from ds_registration.scan.articulated import template_rig
+from ds_registration.scan.articulated import part_stretch, template_rig
 from ds_registration.scan.background import without_support_planes
 from ds_registration.scan.completion import completed_cloud
 from ds_registration.scan.meshing import ScanError, ScanMesh, as_points, mesh_point_cloud
@@ -107,6 +107,11 @@ COMPLETION_SMOOTH_K = 100
 #: that needs (the learned features' 200 included): what the result keeps of it is the deformation's first
 #: COMPLETION_SMOOTH_K coefficients and which part of the completed scan each template vertex reached.
 COMPLETION_K_MAX = 200
+#: With a rig, a part whose share of stretched edges the completed registration's correction raises by more than this
+#: keeps the fit's place (the correction faded out by the part's blend weights before the smoothing): the completed
+#: scan's registration folds unseen limbs onto the completion's copy of them (one-camera 88->95: the unseen left arm
+#: 2 % -> 34 % of its edges, the template 1.1 % -> 4.2 %; with the arm kept 1.5 %, the seen part's error the same).
+COMPLETION_PART_STRETCH_RISE = 0.05
 
 #: Scan and template bounding-box diagonals further apart than this factor are a units mismatch.
 UNITS_RATIO = 20.0
@@ -448,6 +453,14 @@ def register_partial_scan_mesh(
         phi = basis.evecs[:, :COMPLETION_SMOOTH_K]
         change = result_c.deformed_template_vertices - fit.vertices
         deformed = fit.vertices + phi @ (phi.T @ (basis.mass[:, None] * change))
+        if rig is not None:
+            rise = (part_stretch(rig, basis.vertices, deformed, basis.faces)
+                    - part_stretch(rig, basis.vertices, fit.vertices, basis.faces))
+            folded = rise > COMPLETION_PART_STRETCH_RISE
+            figures["completion_parts_kept_from_fit"] = [rig.names[g] for g in np.flatnonzero(folded)]
+            if folded.any():
+                keep = 1.0 - rig.weights[:, folded].sum(axis=1)
+                deformed = fit.vertices + phi @ (phi.T @ (basis.mass[:, None] * change * keep[:, None]))
         residuals, nearest = scipy.spatial.cKDTree(points[kept]).query(deformed)
         template_to_point = kept[nearest]
         observed = (result_c.template_to_scan_point < n_scan) & (residuals < FROM_SCRATCH.explained_distance * basis.sqrt_area)
