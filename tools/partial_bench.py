@@ -4,6 +4,10 @@ automatically) onto another FAUST_r shape.
 
     python tools/partial_bench.py [--scans 5] [--views 1 2 4 8] [--points 40000] [--config YAML] [--cold-cache] [--out rows.json]
     python tools/partial_bench.py --cuts left right front back top [--scans 5] [--out rows.json]
+    python tools/partial_bench.py --first 8 --scans 8 --pairs 83-90,86-92,87-94,89-95,91-85,94-80,98-87,96-81
+
+``--pairs`` appends subject-template pairs to the default eight (each scan's pose is seeded by its position, so the
+appended ones get poses of their own): a second set, for figures that were not looked at while tuning.
 
 With ``--cuts`` the "scans" are the posed subjects' own meshes cut by a plane through their median along one of the
 body's axes (turned with it: left/right, front/back, top = the upper half), every vertex of the remaining part
@@ -33,7 +37,7 @@ import numpy as np
 import scipy.spatial
 
 import ds_registration as dsr
-from ds_registration.evaluation.datasets import evaluation_dataset, posed_scan_pairs
+from ds_registration.evaluation.datasets import SCAN_PAIRS, evaluation_dataset, posed_scan_pairs
 from ds_registration.evaluation.scan_simulation import simulate_scan
 
 RING = {1: (0,), 2: (0, 1), 4: (0, 2, 4, 6), 8: tuple(range(8))}
@@ -104,6 +108,7 @@ def main() -> None:
     p.add_argument("--floor", type=float, default=0.0, help="a floor under the subject, side × its height (0: none), seen by the cameras")
     p.add_argument("--cuts", nargs="+", default=None, choices=sorted(CUTS), help="plane-cut meshes instead of camera views")
     p.add_argument("--config", default=None, help="a configuration file (default: the shipped defaults)")
+    p.add_argument("--pairs", default=None, help="subject-template pairs appended to the default eight, 'A-B,C-D'")
     p.add_argument("--out", default=None)
     p.add_argument("--cold-cache", action="store_true",
                    help="time every scan as a new one: the preprocessing cache in a fresh temporary folder per scan")
@@ -111,7 +116,8 @@ def main() -> None:
     logging.basicConfig(level=logging.ERROR)
     ds = evaluation_dataset("faust_r")
     rows = []
-    for n, subject, template, posed, fs, (vt, ft), rotation in posed_scan_pairs(args.first, args.scans):
+    pairs = SCAN_PAIRS + ([tuple(int(i) for i in pair.split("-")) for pair in args.pairs.split(",")] if args.pairs else [])
+    for n, subject, template, posed, fs, (vt, ft), rotation in posed_scan_pairs(args.first, args.scans, pairs=pairs):
         if args.cuts:
             rows += cut_rows(ds, n, subject, template, posed, fs, (vt, ft), rotation, args.cuts, args.config)
             continue

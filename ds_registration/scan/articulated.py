@@ -48,7 +48,7 @@ torso. The pose is therefore also searched — quickly, with :data:`QUICK_AIMS` 
 shifted by each of :data:`ROOT_SHIFTS` along the template's long axis; the best shift, if clearly cheaper
 (:data:`TURN_MARGIN`), is searched fully and kept when its cost is lower. :attr:`ArticulatedFit.figures` holds the
 shift kept (``root_shift``) and the posed template's scan fitness (the fraction of
-the scan points within :data:`FITNESS_DISTANCE` of it), which ranks the partial path's finalists.
+the scan points within :data:`FITNESS_DISTANCE` of it).
 
 References
 ----------

@@ -36,13 +36,12 @@ current one and damped in the basis, i.e. the unseen part follows the seen part 
 with :math:`W_i = 0` off the observed part.
 
 **The choice.** The best ``finalists`` (3) rigid starts, at least 30° apart, are each deformed; the winner has
-the highest score :math:`s \cdot e`, the scan fitness of its start times its fit's ``explained_fraction`` (scan
-points within 1.5 % of √area of the deformed template). Measured on 1- and 2-view scans of eight FAUST_r subjects (16
+the highest score :math:`s \cdot e`, its rigid scan fitness times its fit's ``explained_fraction`` (scan points
+within 1.5 % of √area of the deformed template). Measured on 1- and 2-view scans of eight FAUST_r subjects (16
 scans, three finalists each, ``tools/partial_bench.py``'s scans): the product picked the best of the three fits in
 14, the rigid fitness alone in 10, the explained fraction alone in 15 but with near ties between right and wrong
-fits. After an articulated start :math:`s` is the posed template's fitness (same definition): the rigid one measures
-the rest pose, and with it a right fit explaining 96 % of a two-camera scan lost to a wrong one explaining 87 %
-(88→95; docs/partial.md, session 25). ``partial_margin`` is the relative shortfall of the best finalist that ended
+fits. The posed template's fitness after an articulated start (``posed_scan_fitness``, reported) ranked as well but
+widened the margins of wrong basins too (docs/partial.md, session 25). ``partial_margin`` is the relative shortfall of the best finalist that ended
 in another basin (deformed templates more than :data:`SAME_BASIN` × √area apart, median); below
 ``quality.min_partial_margin`` the verdict says "ambiguous pose" — two readings of the scan that its geometry cannot
 tell apart.
@@ -246,16 +245,20 @@ def fit_partial(basis: TemplateBasis, points: np.ndarray, normals: np.ndarray | 
 
         fits, start_fitness = zip(*pool.map(fit_from, starts))
     timings["deformation"] = time.perf_counter() - t
-    scores = [f.figures["explained_fraction"] * fitness for f, fitness in zip(fits, start_fitness)]
+    # Scored with the rigid start's fitness, also after an articulated start: the posed template's fitness ranked the
+    # finalists as well on the benchmark's scans but widened the margin of a wrong basin as much as of the right one (a
+    # body turned round, 91->85, then passed "ambiguous pose" unflagged at 24 x100; docs/partial.md, session 25).
+    scores = [f.figures["explained_fraction"] * st.scan_fitness for f, st in zip(fits, starts)]
     best = int(np.argmax(scores))
     chosen, start = fits[best], starts[best]
     # The closest rival that ended in another basin (deformed templates apart): its score's shortfall.
     margin = min((1.0 - score / max(scores[best], 1e-12) for f, score in zip(fits, scores)
                   if np.median(np.linalg.norm(f.vertices - chosen.vertices, axis=1)) > SAME_BASIN * basis.sqrt_area), default=1.0)
     observed = _observed(basis, frame, chosen.vertices, params.explained_distance * basis.sqrt_area)
-    figures = {**chosen.figures, "scan_fitness": start_fitness[best], "partial_score": float(scores[best]),
+    figures = {**chosen.figures, "scan_fitness": start.scan_fitness, "posed_scan_fitness": start_fitness[best],
+               "partial_score": float(scores[best]),
                "partial_margin": float(margin), "observed_fraction": float(observed.mean())}
-    candidates = [{"scan_fitness": fitness, "rigid_scan_fitness": st.scan_fitness, "explained_fraction": f.figures["explained_fraction"],
+    candidates = [{"scan_fitness": st.scan_fitness, "posed_scan_fitness": fitness, "explained_fraction": f.figures["explained_fraction"],
                    "score": score, "angle_to_chosen_deg": rotation_angle_deg(st.rotation.T @ start.rotation)}
                   for st, f, score, fitness in zip(starts, fits, scores, start_fitness)]
     logger.info("partial fit: explains %.0f %% of the scan (closest other basin's score %.1f %% lower), %.0f %% of the template observed",
@@ -270,8 +273,8 @@ def _posed_start(basis: TemplateBasis, frame, start: PartialStart, rig: BodyRig 
     (:func:`ds_registration.scan.articulated.articulated_fit`) and the basis re-based on that pose — its deformations
     are then displacements from the posed template, whose damping keeps the pose (from the rest template, the damping
     of the high frequencies bent the turned limbs back and stretched their joints: on 88→95 the fits' descriptor cost
-    0.14 → 0.27). Rest lengths (the stretch) stay the template's. The posed template's fitness replaces the rigid
-    one's, which measured the rest pose the articulated fit has left."""
+    0.14 → 0.27). Rest lengths (the stretch) stay the template's. The fitness is the rigid start's, or the posed
+    template's after an articulated start (reported, not scored)."""
     if rig is None:
         return basis, frame, WarmState(start.rotation, start.translation, np.zeros((8, 3))), start.scan_fitness
     posed = articulated_fit(rig, basis.vertices, basis.faces, frame.sample_points, frame.sample_normals, start.rotation,

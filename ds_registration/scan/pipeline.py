@@ -107,6 +107,11 @@ COMPLETION_SMOOTH_K = 100
 #: that needs (the learned features' 200 included): what the result keeps of it is the deformation's first
 #: COMPLETION_SMOOTH_K coefficients and which part of the completed scan each template vertex reached.
 COMPLETION_K_MAX = 200
+#: After an articulated start the "ambiguous pose" check asks for at least this margin between basins (the configured
+#: ``quality.min_partial_margin``, 0.05, elsewhere): on a second set of eight FAUST_r pairs a two-camera view of a
+#: body turned round (91->85, 22.9 x100) passed at 6.6 %; the right fits of both sets' 32 scans lay at 5.0 % or more,
+#: all but one above 7.5 %.
+ARTICULATED_MIN_PARTIAL_MARGIN = 0.07
 #: With a rig, a part whose share of stretched edges the completed registration's correction raises by more than this
 #: keeps the fit's place (the correction faded out by the part's blend weights before the smoothing): the completed
 #: scan's registration folds unseen limbs onto the completion's copy of them (one-camera 88->95: the unseen left arm
@@ -480,9 +485,12 @@ def register_partial_scan_mesh(
     if figures["explained_fraction"] < qc.min_explained_fraction:
         reasons.append(f"the deformed template explains only {100 * figures['explained_fraction']:.0f} % of the scan's points "
                        f"(need {100 * qc.min_explained_fraction:.0f} %): a wrong pose, or another object")
-    if figures["partial_margin"] < qc.min_partial_margin:
+    # Limbs turned freely explain more of any reading of the view, so after an articulated start two basins lie closer by
+    # their scores: there the margin must be wider (docs/partial.md, session 25: a body turned round passed at 6.6 %).
+    min_margin = max(qc.min_partial_margin, ARTICULATED_MIN_PARTIAL_MARGIN) if rig is not None else qc.min_partial_margin
+    if figures["partial_margin"] < min_margin:
         reasons.append(f"ambiguous pose on a partial scan: a fit from another pose explains the scan almost as well (score "
-                       f"{100 * figures['partial_margin']:.1f} % lower, need {100 * qc.min_partial_margin:.0f} %): this view "
+                       f"{100 * figures['partial_margin']:.1f} % lower, need {100 * min_margin:.0f} %): this view "
                        "cannot tell the two apart")
     if figures.get("deformed_feature_cost", 0.0) > qc.max_partial_feature_cost:
         reasons.append(f"the deformed template's descriptors disagree with the template's ({figures['deformed_feature_cost']:.2f} of "
