@@ -40,9 +40,9 @@ the highest score :math:`s \cdot e`, its rigid scan fitness times its fit's ``ex
 within 1.5 % of √area of the deformed template). Measured on 1- and 2-view scans of eight FAUST_r subjects (16
 scans, three finalists each, ``tools/partial_bench.py``'s scans): the product picked the best of the three fits in
 14, the rigid fitness alone in 10, the explained fraction alone in 15 but with near ties between right and wrong
-fits. The posed template's fitness after an articulated start (``posed_scan_fitness``, reported) ranked as well but
-widened the margins of wrong basins too (docs/partial.md, session 25). ``partial_margin`` is the relative shortfall of the best finalist that ended
-in another basin (deformed templates more than :data:`SAME_BASIN` × √area apart, median); below
+fits. The posed template's fitness after an articulated start ranked as well but widened the margins of wrong basins
+too, and was not kept (docs/partial.md, session 25). ``partial_margin`` is the relative shortfall of the best finalist
+that ended in another basin (deformed templates more than :data:`SAME_BASIN` × √area apart, median); below
 ``quality.min_partial_margin`` the verdict says "ambiguous pose" — two readings of the scan that its geometry cannot
 tell apart.
 
@@ -239,11 +239,7 @@ def fit_partial(basis: TemplateBasis, points: np.ndarray, normals: np.ndarray | 
     # One BLAS thread for the whole block: each fit limits BLAS to one thread on entry and restores the setting on
     # exit, a process-wide switch that fits running side by side would otherwise leave in the wrong state.
     with threadpool_limits(limits=1, user_api="blas"), concurrent.futures.ThreadPoolExecutor(max(1, int(workers))) as pool:
-        def fit_from(start: PartialStart):
-            fit_basis, fit_frame, state, fitness = _posed_start(basis, frame, start, rig, seed)
-            return warm_fit(fit_basis, fit_frame, state, params), fitness
-
-        fits, start_fitness = zip(*pool.map(fit_from, starts))
+        fits = list(pool.map(lambda st: warm_fit(*_posed_start(basis, frame, st, rig, seed), params), starts))
     timings["deformation"] = time.perf_counter() - t
     # Scored with the rigid start's fitness, also after an articulated start: the posed template's fitness ranked the
     # finalists as well on the benchmark's scans but widened the margin of a wrong basin as much as of the right one (a
@@ -255,12 +251,10 @@ def fit_partial(basis: TemplateBasis, points: np.ndarray, normals: np.ndarray | 
     margin = min((1.0 - score / max(scores[best], 1e-12) for f, score in zip(fits, scores)
                   if np.median(np.linalg.norm(f.vertices - chosen.vertices, axis=1)) > SAME_BASIN * basis.sqrt_area), default=1.0)
     observed = _observed(basis, frame, chosen.vertices, params.explained_distance * basis.sqrt_area)
-    figures = {**chosen.figures, "scan_fitness": start.scan_fitness, "posed_scan_fitness": start_fitness[best],
-               "partial_score": float(scores[best]),
+    figures = {**chosen.figures, "scan_fitness": start.scan_fitness, "partial_score": float(scores[best]),
                "partial_margin": float(margin), "observed_fraction": float(observed.mean())}
-    candidates = [{"scan_fitness": st.scan_fitness, "posed_scan_fitness": fitness, "explained_fraction": f.figures["explained_fraction"],
-                   "score": score, "angle_to_chosen_deg": rotation_angle_deg(st.rotation.T @ start.rotation)}
-                  for st, f, score, fitness in zip(starts, fits, scores, start_fitness)]
+    candidates = [{"scan_fitness": st.scan_fitness, "explained_fraction": f.figures["explained_fraction"], "score": score,
+                   "angle_to_chosen_deg": rotation_angle_deg(st.rotation.T @ start.rotation)} for st, f, score in zip(starts, fits, scores)]
     logger.info("partial fit: explains %.0f %% of the scan (closest other basin's score %.1f %% lower), %.0f %% of the template observed",
                 100 * chosen.figures["explained_fraction"], 100 * margin, 100 * observed.mean())
     return PartialFit(chosen.vertices, observed, chosen.template_to_point, chosen.residuals, chosen.state, start,
@@ -268,21 +262,20 @@ def fit_partial(basis: TemplateBasis, points: np.ndarray, normals: np.ndarray | 
 
 
 def _posed_start(basis: TemplateBasis, frame, start: PartialStart, rig: BodyRig | None, seed: int):
-    """The spectral fit's ``(basis, frame, start)`` from a rigid start, and the scan fitness of that start's pose: the
-    rigid pose, or with ``rig`` the template's limbs first turned onto the scan
+    """The spectral fit's ``(basis, frame, start)`` from a rigid start: the rigid pose, or with ``rig`` the template's
+    limbs first turned onto the scan
     (:func:`ds_registration.scan.articulated.articulated_fit`) and the basis re-based on that pose — its deformations
     are then displacements from the posed template, whose damping keeps the pose (from the rest template, the damping
     of the high frequencies bent the turned limbs back and stretched their joints: on 88→95 the fits' descriptor cost
-    0.14 → 0.27). Rest lengths (the stretch) stay the template's. The fitness is the rigid start's, or the posed
-    template's after an articulated start (reported, not scored)."""
+    0.14 → 0.27). Rest lengths (the stretch) stay the template's."""
     if rig is None:
-        return basis, frame, WarmState(start.rotation, start.translation, np.zeros((8, 3))), start.scan_fitness
+        return basis, frame, WarmState(start.rotation, start.translation, np.zeros((8, 3)))
     posed = articulated_fit(rig, basis.vertices, basis.faces, frame.sample_points, frame.sample_normals, start.rotation,
                             start.translation, sqrt_area=basis.sqrt_area, seed=seed)
     root = posed.transforms[0]
     local = (posed.vertices - root[:3, 3]) @ root[:3, :3]
     state = WarmState(root[:3, :3].copy(), root[:3, 3].copy(), np.zeros((8, 3)))
-    return dataclasses.replace(basis, vertices=local), frame, state, posed.figures["scan_fitness"]
+    return dataclasses.replace(basis, vertices=local), frame, state
 
 
 def deformed_feature_cost(template: PreparedShape, deformed: np.ndarray, model, config: Config) -> float:
