@@ -21,7 +21,7 @@ subject is not.
 
 **Cameras.** Given (``camera_locations``; a cloud in its sensor's frame has the sensor at the origin), or a stand-in far
 along the mean of the scan's sensor-facing normals (the direction of its vector area; nearly orthographic rays, so the
-carving is approximate near the silhouette).
+carving is approximate near the silhouette). The cameras' geometry is :mod:`ds_registration.scan.visibility`'s.
 """
 
 from __future__ import annotations
@@ -30,7 +30,9 @@ import numpy as np
 import scipy.spatial
 import trimesh
 
-__all__ = ["viewpoint_from_normals", "behind_the_scan", "completed_cloud"]
+from ds_registration.scan.visibility import behind_the_scan, viewpoint_from_normals
+
+__all__ = ["completed_cloud"]
 
 #: Depth margin of the carving, × √(deformed template area).
 CARVE_MARGIN = 0.02
@@ -38,47 +40,6 @@ CARVE_MARGIN = 0.02
 PIXEL_SPACINGS = 3.0
 #: Samples drawn on the deformed template (about the scan's own density for a 40k-point view).
 SAMPLES = 40_000
-
-
-def viewpoint_from_normals(points: np.ndarray, normals: np.ndarray) -> np.ndarray:
-    """A stand-in sensor for a one-sided view whose cameras are not known: far out (ten times the scan's extent) along
-    the mean of its sensor-facing normals, so that its rays are nearly parallel (orthographic)."""
-    p = np.asarray(points, dtype=np.float64)
-    direction = np.asarray(normals, dtype=np.float64).mean(axis=0)
-    direction /= max(np.linalg.norm(direction), 1e-12)
-    return p.mean(axis=0) + 10.0 * float(np.linalg.norm(np.ptp(p, axis=0))) * direction
-
-
-def behind_the_scan(samples: np.ndarray, points: np.ndarray, camera: np.ndarray, margin: float) -> np.ndarray:
-    """(m,) bool: ``samples`` that lie more than ``margin`` behind the nearest scan point along the same pixel's ray
-    from ``camera``; False where the pixel holds no scan point (see the module docstring)."""
-    camera = np.asarray(camera, dtype=np.float64)
-    forward = points.mean(axis=0) - camera
-    forward /= np.linalg.norm(forward)
-    side = np.cross(forward, [0.0, 1.0, 0.0] if abs(forward[1]) < 0.9 else [1.0, 0.0, 0.0])
-    side /= np.linalg.norm(side)
-    up = np.cross(forward, side)
-
-    def project(x: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        d = x - camera
-        z = d @ forward
-        return np.stack([d @ side, d @ up], axis=1) / np.maximum(z, 1e-12)[:, None], np.linalg.norm(d, axis=1), z > 0
-
-    angles, depth, _ = project(points)
-    probe = angles[:: max(1, len(angles) // 5000)]
-    spacing = float(np.median(scipy.spatial.cKDTree(angles).query(probe, k=2)[0][:, 1]))
-    pixel = PIXEL_SPACINGS * max(spacing, 1e-9)
-    sample_angles, sample_depth, in_front = project(np.asarray(samples, dtype=np.float64))
-    # One int64 key per pixel, over the scan's and the samples' pixels together.
-    pixels = np.floor(np.vstack([angles, sample_angles]) / pixel).astype(np.int64)
-    pixels -= pixels.min(axis=0)
-    keys = pixels[:, 0] * (int(pixels[:, 1].max()) + 1) + pixels[:, 1]
-    cells, inverse = np.unique(keys[: len(angles)], return_inverse=True)
-    nearest = np.full(len(cells), np.inf)
-    np.minimum.at(nearest, inverse.ravel(), depth)
-    where = np.minimum(np.searchsorted(cells, keys[len(angles):]), len(cells) - 1)
-    seen_depth = np.where(cells[where] == keys[len(angles):], nearest[where], np.nan)
-    return in_front & np.isfinite(seen_depth) & (sample_depth > seen_depth + margin)
 
 
 def completed_cloud(points: np.ndarray, normals: np.ndarray, deformed_vertices: np.ndarray, faces: np.ndarray,
@@ -96,6 +57,6 @@ def completed_cloud(points: np.ndarray, normals: np.ndarray, deformed_vertices: 
     # point in its pixel while lying on the seen surface itself: the scan covers whatever lies within the margin of it.
     hidden = ~np.isfinite(scipy.spatial.cKDTree(points).query(samples, distance_upper_bound=margin)[0])
     for camera in cameras:
-        hidden &= behind_the_scan(samples, points, camera, margin)
+        hidden &= behind_the_scan(samples, points, camera, margin, PIXEL_SPACINGS)
     return (np.vstack([points, samples[hidden]]), np.vstack([np.asarray(normals, dtype=np.float64), mesh.face_normals[face[hidden]]]),
             len(points))

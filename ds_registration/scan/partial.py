@@ -102,6 +102,7 @@ from ds_registration.matching.result import follow_nearest_kept
 from ds_registration.scan.prealign import point_to_plane_icp
 from ds_registration.matching.template_basis import TemplateBasis, WarmState
 from ds_registration.scan.articulated import BodyRig, articulated_fit
+from ds_registration.scan.visibility import free_space_fraction, viewpoint_from_normals
 from ds_registration.matching.basis_icp import WarmFitParams, prepare_frame, warm_fit
 
 logger = logging.getLogger(__name__)
@@ -115,6 +116,14 @@ PARTIAL_RATIO = 0.15
 #: Partial scans with a ``vector_area_ratio`` of at least this (seen from one side: camera views measured 0.38–0.87) are
 #: judged by the deformed template's descriptors (:func:`deformed_feature_cost`, ``quality.max_partial_feature_cost``).
 DESCRIPTOR_CHECK_MIN_RATIO = 0.35
+
+#: The finalists' scores are lowered by ``FREE_SPACE_WEIGHT`` × the fraction of their deformed template's surface more
+#: than ``FREE_SPACE_DISTANCE`` × sqrt(area) outside the scan's silhouette (:func:`~ds_registration.scan.visibility.
+#: free_space_fraction`). Measured on 24 one- and two-camera scans of a second and a third set of FAUST_r pairs (three
+#: finalists each, fitted and compared with the truth, docs/partial.md, session 26): fits in the right basin 0-1.2 %,
+#: wrong ones up to 13 %; weights 2, 4, 8, 16 at 2 % picked a wrong finalist on 7, 5, 5, 6 scans (7 without).
+FREE_SPACE_DISTANCE = 0.02
+FREE_SPACE_WEIGHT = 4.0
 
 # Two finalists' fits are one basin when their deformed templates lie this close (median vertex distance / sqrt(area)).
 SAME_BASIN = 0.05
@@ -244,17 +253,27 @@ def fit_partial(basis: TemplateBasis, points: np.ndarray, normals: np.ndarray | 
     # Scored with the rigid start's fitness, also after an articulated start: the posed template's fitness ranked the
     # finalists as well on the benchmark's scans but widened the margin of a wrong basin as much as of the right one (a
     # body turned round, 91->85, then passed "ambiguous pose" unflagged at 24 x100; docs/partial.md, session 25).
-    scores = [f.figures["explained_fraction"] * st.scan_fitness for f, st in zip(fits, starts)]
+    # A limb held out where the cameras saw nothing costs the fit nothing (it pulls the template onto the scan's points
+    # only), but contradicts the view: a body turned round keeps its limbs where the subject's are not.
+    cameras = (np.asarray(camera_locations, dtype=np.float64).reshape(-1, 3) if camera_locations is not None
+               else viewpoint_from_normals(frame.sample_points, frame.sample_normals)[None])
+    t = time.perf_counter()
+    free = [free_space_fraction(f.vertices, basis.faces, frame.points, cameras, FREE_SPACE_DISTANCE * basis.sqrt_area, seed=seed)
+            for f in fits]
+    timings["free_space"] = time.perf_counter() - t
+    scores = [f.figures["explained_fraction"] * st.scan_fitness * max(0.0, 1.0 - FREE_SPACE_WEIGHT * v)
+              for f, st, v in zip(fits, starts, free)]
     best = int(np.argmax(scores))
     chosen, start = fits[best], starts[best]
     # The closest rival that ended in another basin (deformed templates apart): its score's shortfall.
     margin = min((1.0 - score / max(scores[best], 1e-12) for f, score in zip(fits, scores)
                   if np.median(np.linalg.norm(f.vertices - chosen.vertices, axis=1)) > SAME_BASIN * basis.sqrt_area), default=1.0)
     observed = _observed(basis, frame, chosen.vertices, params.explained_distance * basis.sqrt_area)
-    figures = {**chosen.figures, "scan_fitness": start.scan_fitness, "partial_score": float(scores[best]),
+    figures = {**chosen.figures, "scan_fitness": start.scan_fitness, "free_space_fraction": free[best], "partial_score": float(scores[best]),
                "partial_margin": float(margin), "observed_fraction": float(observed.mean())}
-    candidates = [{"scan_fitness": st.scan_fitness, "explained_fraction": f.figures["explained_fraction"], "score": score,
-                   "angle_to_chosen_deg": rotation_angle_deg(st.rotation.T @ start.rotation)} for st, f, score in zip(starts, fits, scores)]
+    candidates = [{"scan_fitness": st.scan_fitness, "explained_fraction": f.figures["explained_fraction"], "free_space_fraction": v,
+                   "score": score, "angle_to_chosen_deg": rotation_angle_deg(st.rotation.T @ start.rotation)}
+                  for st, f, v, score in zip(starts, fits, free, scores)]
     logger.info("partial fit: explains %.0f %% of the scan (closest other basin's score %.1f %% lower), %.0f %% of the template observed",
                 100 * chosen.figures["explained_fraction"], 100 * margin, 100 * observed.mean())
     return PartialFit(chosen.vertices, observed, chosen.template_to_point, chosen.residuals, chosen.state, start,
