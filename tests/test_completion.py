@@ -6,7 +6,7 @@ import pytest
 import trimesh
 
 from ds_registration.scan.completion import SAMPLES, completed_cloud
-from ds_registration.scan.visibility import free_space_fraction, silhouette_distance, viewpoint_from_normals
+from ds_registration.scan.visibility import free_space_fraction, silhouette, silhouette_distance, viewpoint_from_normals
 
 
 @pytest.fixture(scope="module")
@@ -45,11 +45,12 @@ def test_a_surface_held_out_of_the_silhouette_is_in_free_space(half_seen_sphere,
     sphere, camera, points, normals = half_seen_sphere
     cameras = camera[None] if known_camera else viewpoint_from_normals(points, normals)[None]
     # The whole sphere behind its seen half: inside the silhouette everywhere, whatever the camera cannot see.
-    assert free_space_fraction(sphere.vertices, sphere.faces, points, cameras, 0.05) < 0.005
+    outside = silhouette(points, cameras)
+    assert free_space_fraction(sphere.vertices, sphere.faces, outside, 0.05) < 0.005
     # Moved sideways by half its radius: the part beyond the seen disc lies where the camera saw nothing.
     across = np.cross(camera - points.mean(0), [0.0, 1.0, 0.0])
     moved = sphere.vertices + 0.5 * across / np.linalg.norm(across)
-    assert 0.15 < free_space_fraction(moved, sphere.faces, points, cameras, 0.05) < 0.5
+    assert 0.15 < free_space_fraction(moved, sphere.faces, outside, 0.05) < 0.5
     # The distance is lateral, at the sample's depth: a point 0.3 beside the sphere's rim, at its centre's depth.
     rim = np.array([[0.0, 1.3, 0.0]])
     np.testing.assert_allclose(silhouette_distance(rim, points, camera[None]), 0.3, atol=0.03)

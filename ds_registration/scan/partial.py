@@ -102,7 +102,7 @@ from ds_registration.matching.result import follow_nearest_kept
 from ds_registration.scan.prealign import point_to_plane_icp
 from ds_registration.matching.template_basis import TemplateBasis, WarmState
 from ds_registration.scan.articulated import BodyRig, articulated_fit
-from ds_registration.scan.visibility import free_space_fraction, viewpoint_from_normals
+from ds_registration.scan.visibility import free_space_fraction, silhouette, viewpoint_from_normals
 from ds_registration.matching.basis_icp import WarmFitParams, prepare_frame, warm_fit
 
 logger = logging.getLogger(__name__)
@@ -240,6 +240,9 @@ def fit_partial(basis: TemplateBasis, points: np.ndarray, normals: np.ndarray | 
     t = time.perf_counter()
     frame = prepare_frame(basis, points, normals, params, camera_locations=camera_locations)
     timings["prepare"] = time.perf_counter() - t
+    cameras = (np.asarray(camera_locations, dtype=np.float64).reshape(-1, 3) if camera_locations is not None
+               else viewpoint_from_normals(frame.sample_points, frame.sample_normals)[None])
+    outside = silhouette(frame.points, cameras)
     t = time.perf_counter()
     starts = partial_starts(basis, frame.sample_points, rotations=rotations, finalists=finalists, seed=seed,
                             workers=workers)
@@ -255,11 +258,8 @@ def fit_partial(basis: TemplateBasis, points: np.ndarray, normals: np.ndarray | 
     # body turned round, 91->85, then passed "ambiguous pose" unflagged at 24 x100; docs/partial.md, session 25).
     # A limb held out where the cameras saw nothing costs the fit nothing (it pulls the template onto the scan's points
     # only), but contradicts the view: a body turned round keeps its limbs where the subject's are not.
-    cameras = (np.asarray(camera_locations, dtype=np.float64).reshape(-1, 3) if camera_locations is not None
-               else viewpoint_from_normals(frame.sample_points, frame.sample_normals)[None])
     t = time.perf_counter()
-    free = [free_space_fraction(f.vertices, basis.faces, frame.points, cameras, FREE_SPACE_DISTANCE * basis.sqrt_area, seed=seed)
-            for f in fits]
+    free = [free_space_fraction(f.vertices, basis.faces, outside, FREE_SPACE_DISTANCE * basis.sqrt_area, seed=seed) for f in fits]
     timings["free_space"] = time.perf_counter() - t
     scores = [f.figures["explained_fraction"] * st.scan_fitness * max(0.0, 1.0 - FREE_SPACE_WEIGHT * v)
               for f, st, v in zip(fits, starts, free)]

@@ -9,7 +9,7 @@ silhouette) crossed empty space. A fitted surface that lies in such space contra
 coordinates :math:`\bigl((x-c)\cdot s, (x-c)\cdot u\bigr) / (x-c)\cdot f` and depth :math:`\lVert x - c\rVert`
 (:func:`camera_projection`).
 
-**Outside the silhouette** (:func:`silhouette_distance`): a sample :math:`x` whose image position lies at angular
+**Outside the silhouette** (:func:`silhouette`): a sample :math:`x` whose image position lies at angular
 distance :math:`\alpha` from the nearest scan point's is :math:`\approx \alpha\,(x-c)\cdot f` beside the silhouette at
 its depth; over several cameras, the largest of these counts (each camera saw its own empty space).
 :func:`free_space_fraction` is the fraction of a surface's area that lies further than a distance outside the silhouette:
@@ -33,7 +33,7 @@ import numpy as np
 import scipy.spatial
 import trimesh
 
-__all__ = ["viewpoint_from_normals", "camera_projection", "behind_the_scan", "silhouette_distance", "free_space_fraction"]
+__all__ = ["viewpoint_from_normals", "camera_projection", "behind_the_scan", "silhouette", "silhouette_distance", "free_space_fraction"]
 
 #: Samples drawn on a surface for :func:`free_space_fraction`.
 FREE_SPACE_SAMPLES = 20_000
@@ -89,26 +89,37 @@ def behind_the_scan(samples: np.ndarray, points: np.ndarray, camera: np.ndarray,
     return (forward_depth > 0) & np.isfinite(seen_depth) & (sample_depth > seen_depth + margin)
 
 
-def silhouette_distance(samples: np.ndarray, points: np.ndarray, cameras: np.ndarray) -> np.ndarray:
-    """(m,) how far each of ``samples`` lies outside the silhouette of ``points`` (the scan) as seen from ``cameras``
-    (c, 3): per camera the angular distance to the nearest scan point's direction times the sample's forward depth, the
-    largest over the cameras (see the module docstring). Near 0 inside every camera's silhouette."""
-    samples = np.asarray(samples, dtype=np.float64)
-    worst = np.zeros(len(samples))
+def silhouette(points: np.ndarray, cameras: np.ndarray) -> Callable[[np.ndarray], np.ndarray]:
+    """The silhouette of ``points`` (the scan) as seen from ``cameras`` (c, 3), as a function of positions (m, 3)
+    returning how far each lies outside it: per camera the angular distance to the nearest scan point's direction times
+    the position's forward depth, the largest over the cameras (see the module docstring); near 0 inside every camera's
+    silhouette. The cameras' pictures are built once, for many queries."""
+    views = []
     for camera in np.asarray(cameras, dtype=np.float64).reshape(-1, 3):
         project = camera_projection(points, camera)
-        angles = project(points)[0]
-        sample_angles, _, forward_depth = project(samples)
-        angular, _ = scipy.spatial.cKDTree(angles).query(sample_angles)
-        worst = np.maximum(worst, angular * np.maximum(forward_depth, 0.0))
-    return worst
+        views.append((project, scipy.spatial.cKDTree(project(points)[0])))
+
+    def outside(x: np.ndarray) -> np.ndarray:
+        x = np.asarray(x, dtype=np.float64)
+        worst = np.zeros(len(x))
+        for project, tree in views:
+            angles, _, forward_depth = project(x)
+            worst = np.maximum(worst, tree.query(angles)[0] * np.maximum(forward_depth, 0.0))
+        return worst
+
+    return outside
 
 
-def free_space_fraction(vertices: np.ndarray, faces: np.ndarray, points: np.ndarray, cameras: np.ndarray,
+def silhouette_distance(samples: np.ndarray, points: np.ndarray, cameras: np.ndarray) -> np.ndarray:
+    """(m,) how far each of ``samples`` lies outside the silhouette of ``points`` seen from ``cameras``
+    (:func:`silhouette`)."""
+    return silhouette(points, cameras)(samples)
+
+
+def free_space_fraction(vertices: np.ndarray, faces: np.ndarray, outside: Callable[[np.ndarray], np.ndarray],
                         distance: float, *, samples: int = FREE_SPACE_SAMPLES, seed: int = 0) -> float:
     """The fraction of the surface (``vertices``, ``faces``; area-uniform samples) that lies more than ``distance``
-    outside the silhouette of the scan ``points`` seen from ``cameras`` (:func:`silhouette_distance`): surface where
-    the cameras saw nothing."""
+    outside a scan's silhouette (``outside``, :func:`silhouette`): surface where the cameras saw nothing."""
     mesh = trimesh.Trimesh(np.asarray(vertices, dtype=np.float64), np.asarray(faces, dtype=np.int64), process=False)
     drawn, _ = trimesh.sample.sample_surface(mesh, int(samples), seed=seed)
-    return float(np.mean(silhouette_distance(drawn, points, cameras) > distance))
+    return float(np.mean(outside(drawn) > distance))
