@@ -35,16 +35,26 @@ current one and damped in the basis, i.e. the unseen part follows the seen part 
 :math:`\min_\tau \sum_i W_i\lVert(\Phi_k\tau)_i - r_i\rVert^2 + \mu\sum_l \tfrac{\lambda_l}{\lambda_k}\lVert\tau_l\rVert^2`
 with :math:`W_i = 0` off the observed part.
 
-**The choice.** The best ``finalists`` (3) rigid starts, at least 30° apart, are each deformed; the winner has
-the highest score :math:`s \cdot e`, its rigid scan fitness times its fit's ``explained_fraction`` (scan points
-within 1.5 % of √area of the deformed template). Measured on 1- and 2-view scans of eight FAUST_r subjects (16
-scans, three finalists each, ``tools/partial_bench.py``'s scans): the product picked the best of the three fits in
-14, the rigid fitness alone in 10, the explained fraction alone in 15 but with near ties between right and wrong
-fits. The posed template's fitness after an articulated start ranked as well but widened the margins of wrong basins
-too, and was not kept (docs/partial.md, session 25). ``partial_margin`` is the relative shortfall of the best finalist
-that ended in another basin (deformed templates more than :data:`SAME_BASIN` × √area apart, median); below
-``quality.min_partial_margin`` the verdict says "ambiguous pose" — two readings of the scan that its geometry cannot
-tell apart.
+**The choice.** The best ``finalists`` (3) rigid starts, at least 30° apart, are each deformed; the winner has the highest
+score
+
+.. math::
+    s \cdot e \cdot \max(0,\ 1 - w\,v),
+
+its rigid scan fitness times its fit's ``explained_fraction`` (scan points within 1.5 % of √area of the deformed
+template) times the share of its surface the cameras could have seen and did not: :math:`v` is the fraction of the
+deformed template's surface more than :data:`FREE_SPACE_DISTANCE` × √area outside the scan's silhouette
+(:func:`~ds_registration.scan.visibility.free_space_fraction`; the cameras given, or one stood in along the scan's
+normals), :math:`w` = :data:`FREE_SPACE_WEIGHT`. The fit pulls the template onto the scan's points only, so a limb
+held where the cameras saw nothing costs it nothing; the view says it is not there. Measured on 1- and 2-view scans of
+eight FAUST_r subjects (16 scans, three finalists each, ``tools/partial_bench.py``'s scans): :math:`s \cdot e` picked
+the best of the three fits in 14, the rigid fitness alone in 10, the explained fraction alone in 15 but with near ties
+between right and wrong fits; with :math:`v` (session 26, 38 scans of three sets of pairs) a wrong finalist won on 5
+scans instead of 8, each of the five with no finalist in the right basin. The posed template's fitness after an
+articulated start ranked as well but widened the margins of wrong basins too, and was not kept (docs/partial.md,
+session 25). ``partial_margin`` is the relative shortfall of the best finalist that ended in another basin (deformed
+templates more than :data:`SAME_BASIN` × √area apart, median); below ``quality.min_partial_margin`` the verdict says
+"ambiguous pose" — two readings of the scan that its geometry cannot tell apart.
 
 **Outputs.** ``observed``: template vertices within ``explained_distance`` of a scan point whose normal
 agrees (cosine > 0.5) — those that have a partner on the scan; correspondences for them; the complete deformed template.
@@ -107,7 +117,7 @@ from ds_registration.matching.basis_icp import WarmFitParams, prepare_frame, war
 
 logger = logging.getLogger(__name__)
 
-__all__ = ["PartialFit", "PartialStart", "vector_area_ratio", "partial_starts", "fit_partial", "deformed_feature_cost",
+__all__ = ["PartialFit", "PartialStart", "vector_area_ratio", "partial_starts", "fit_partial", "deformed_feature_cost", "input_feature_cost",
            "PARTIAL_RATIO", "DESCRIPTOR_CHECK_MIN_RATIO"]
 
 #: ``vector_area_ratio`` of the scan mesh above this: the scan sees the object from one side.
@@ -309,8 +319,16 @@ def deformed_feature_cost(template: PreparedShape, deformed: np.ndarray, model, 
     except ValueError as error:  # ShapeError included
         logger.warning("the deformed template could not be prepared for its descriptors: %s", error)
         return float("nan")
-    # Both cleanings see the same faces, but compare input vertex with input vertex whatever either kept.
+    return input_feature_cost(template, moved, np.arange(len(template.input_vertices)), model, config)
+
+
+def input_feature_cost(template: PreparedShape, other: PreparedShape, template_to_other: np.ndarray, model,
+                       config: Config) -> float:
+    """The descriptors' disagreement over chance (:func:`~ds_registration.matching.quality.map_feature_cost`) of the
+    map ``template_to_other`` from the template's input vertices to ``other``'s, area-weighted on the template — input
+    vertex to input vertex, whatever either cleaning kept."""
     of_template = follow_nearest_kept(template.input_vertices, template.report.vertex_map)
-    of_moved = follow_nearest_kept(moved.input_vertices, moved.report.vertex_map)
-    return map_feature_cost(shape_features(template, config, model)[of_template], shape_features(moved, config, model)[of_moved],
+    of_other = follow_nearest_kept(other.input_vertices, other.report.vertex_map)
+    return map_feature_cost(shape_features(template, config, model)[of_template],
+                            shape_features(other, config, model)[of_other[np.asarray(template_to_other)]],
                             np.arange(len(of_template)), template.mass[of_template])

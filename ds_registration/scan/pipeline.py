@@ -31,7 +31,8 @@ from ds_registration.scan.articulated import part_stretch, template_rig
 from ds_registration.scan.background import without_support_planes
 from ds_registration.scan.completion import completed_cloud
 from ds_registration.scan.meshing import ScanError, ScanMesh, as_points, mesh_point_cloud
-from ds_registration.scan.partial import DESCRIPTOR_CHECK_MIN_RATIO, FROM_SCRATCH, PARTIAL_RATIO, deformed_feature_cost, fit_partial, vector_area_ratio
+from ds_registration.scan.partial import (DESCRIPTOR_CHECK_MIN_RATIO, FROM_SCRATCH, PARTIAL_RATIO, deformed_feature_cost, fit_partial,
+                                          input_feature_cost, vector_area_ratio)
 from ds_registration.scan.prealign import rigid_prealign
 from ds_registration.geometry.shape import Shape, as_shape, mesh_arrays, vertex_normals
 
@@ -441,8 +442,9 @@ def register_partial_scan_mesh(
         t = time.perf_counter()
         say("completing the scan with the fitted template, then the complete path")
         completion = _completed_registration(points[kept], np.asarray(normals)[kept], fit, prepared, basis.faces,
-                                             camera_locations, cfg, weights)
+                                             camera_locations, cfg, weights, model)
         timings["completion"] = time.perf_counter() - t
+        timings["completion.feature_cost"] = completion[0].timings.get("feature_cost", 0.0)
     figures["completed"] = completion is not None
 
     t = time.perf_counter()
@@ -536,7 +538,7 @@ def register_partial_scan_mesh(
 
 
 def _completed_registration(points: np.ndarray, normals: np.ndarray, fit, template: PreparedShape, faces: np.ndarray,
-                            camera_locations, cfg: Config, weights) -> tuple[ScanRegistrationResult, int]:
+                            camera_locations, cfg: Config, weights, model=None) -> tuple[ScanRegistrationResult, int]:
     """The complete path on the scan completed by the partial fit (:mod:`ds_registration.scan.completion`), warm-started
     from the fit (each template vertex on the completed mesh's vertex nearest to it: the fit's basin, the descriptors'
     correspondences): ``(its result, the number of scan points)`` — the completed cloud's first points are the scan's.
@@ -548,7 +550,15 @@ def _completed_registration(points: np.ndarray, normals: np.ndarray, fit, templa
     _, start = scipy.spatial.cKDTree(mesh.vertices).query(fit.vertices)
     complete = cfg.replace(scan={"partial": "never"}, refinement={"k_max": min(COMPLETION_K_MAX, cfg.refinement.k_max)})
     complete = complete.replace(preprocess={"num_eigenpairs": min(cfg.preprocess.num_eigenpairs, eigenpairs_needed(complete) + 2)})
-    return register_scan_mesh(mesh, cloud, template, init_correspondence=start, config=complete, weights=weights), n_scan
+    result = register_scan_mesh(mesh, cloud, template, init_correspondence=start, config=complete, weights=weights)
+    if model is not None:
+        # The learned descriptors on the completed scan — a whole body, its seen part the subject's own surface — against
+        # the template's, through the completed scan's map (the warm-started path reports no feature cost of its own).
+        t = time.perf_counter()
+        result.quality["feature_cost"] = input_feature_cost(template, prepared_input((mesh.vertices, mesh.faces), complete),
+                                                            result.template_to_scan_vertex, model, complete)
+        result.timings["feature_cost"] = time.perf_counter() - t
+    return result, n_scan
 
 
 def _inliers(points: np.ndarray, neighbours: int = 20, std_ratio: float = 2.0) -> np.ndarray:
