@@ -7,7 +7,9 @@ automatically) onto another FAUST_r shape.
     python tools/partial_bench.py --first 8 --scans 8 --pairs 83-90,86-92,87-94,89-95,91-85,94-80,98-87,96-81
 
 ``--pairs`` appends subject-template pairs to the default eight (each scan's pose is seeded by its position, so the
-appended ones get poses of their own): a second set, for figures that were not looked at while tuning.
+appended ones get poses of their own): a second set, for figures that were not looked at while tuning, and (session 26)
+a third, ``--first 16 --scans 8 --pairs 83-90,86-92,87-94,89-95,91-85,94-80,98-87,96-81,84-92,92-97,95-80,97-89,81-86,93-99,86-83,99-94``
+(``--scans 24`` from 0: all three).
 
 With ``--cuts`` the "scans" are the posed subjects' own meshes cut by a plane through their median along one of the
 body's axes (turned with it: left/right, front/back, top = the upper half), every vertex of the remaining part
@@ -74,6 +76,19 @@ def cut_by_plane(vertices: np.ndarray, faces: np.ndarray, axis: np.ndarray) -> t
     return used, vertices[used], index[kept_faces]
 
 
+def camera_view(ring, posed: np.ndarray, faces: np.ndarray, n: int, views: int, points: int) -> tuple[np.ndarray, np.ndarray]:
+    """Scan ``n``'s view by the ``views`` cameras of ``ring`` (:data:`RING`): at most ``points`` of their hits plus 1 %
+    outliers, and the noise-free hits on the subject (for the ground truth's "seen")."""
+    # A generator per view count, so that a scan's sample does not depend on which other views the command runs.
+    rng = np.random.default_rng(n)
+    hit = np.flatnonzero(np.isin(ring.camera_index, RING[views]))
+    keep = rng.choice(hit, size=min(points, hit.size), replace=False)
+    clean = ring.surface_points(posed, faces)[keep]
+    clean = clean[np.isfinite(clean).all(axis=1)]  # floor points are not the subject
+    outliers = rng.uniform(posed.min(0) - 0.1, posed.max(0) + 0.1, size=(int(0.01 * keep.size), 3))
+    return np.vstack([ring.points[keep], outliers]), clean
+
+
 def summary(rows: list, key: str, value) -> str:
     sel = [r for r in rows if r[key] == value]
     e = np.array([r["error_seen_x100"] for r in sel])
@@ -126,14 +141,7 @@ def main() -> None:
         scale = np.sqrt(dsr.Shape(posed, fs).area)
         gs, gt = ds.gt(subject), ds.gt(template)
         for views in args.views:
-            # A generator per view count, so that a scan's sample does not depend on which other views the command runs.
-            rng = np.random.default_rng(n)
-            hit = np.flatnonzero(np.isin(ring.camera_index, RING[views]))
-            keep = rng.choice(hit, size=min(args.points, hit.size), replace=False)
-            clean = ring.surface_points(posed, fs)[keep]
-            clean = clean[np.isfinite(clean).all(axis=1)]  # floor points are not the subject
-            outliers = rng.uniform(posed.min(0) - 0.1, posed.max(0) + 0.1, size=(int(0.01 * keep.size), 3))
-            points = np.vstack([ring.points[keep], outliers])
+            points, clean = camera_view(ring, posed, fs, n, views, args.points)
             with cold_cache(args.cold_cache):
                 t = time.perf_counter()
                 result = dsr.register_scan_to_template(points, (vt, ft), config=args.config, camera_locations=None if args.no_cameras else ring.camera_locations[list(RING[views])])

@@ -165,7 +165,7 @@ class PartialFit(CompactRepr):
     within ``explained_distance`` that faces their way; ``template_to_point`` (n,) nearest scan point of each vertex (meaningful
     where observed); ``residuals`` (n,) its distance; ``start`` the chosen rigid start; ``candidates`` every
     finalist's figures; ``figures`` the chosen fit's (with ``scan_fitness``, ``partial_margin``,
-    ``observed_fraction``); ``timings``.
+    ``observed_fraction``); ``timings``; ``finalists`` every finalist's deformed template (as ``candidates``).
     """
 
     vertices: np.ndarray
@@ -177,6 +177,7 @@ class PartialFit(CompactRepr):
     candidates: list
     figures: dict
     timings: dict
+    finalists: list = dataclasses.field(default_factory=list)
 
 
 def vector_area_ratio(vertices: np.ndarray, faces: np.ndarray) -> float:
@@ -287,7 +288,7 @@ def fit_partial(basis: TemplateBasis, points: np.ndarray, normals: np.ndarray | 
     logger.info("partial fit: explains %.0f %% of the scan (closest other basin's score %.1f %% lower), %.0f %% of the template observed",
                 100 * chosen.figures["explained_fraction"], 100 * margin, 100 * observed.mean())
     return PartialFit(chosen.vertices, observed, chosen.template_to_point, chosen.residuals, chosen.state, start,
-                      candidates, figures, timings)
+                      candidates, figures, timings, [f.vertices for f in fits])
 
 
 def _posed_start(basis: TemplateBasis, frame, start: PartialStart, rig: BodyRig | None, seed: int):

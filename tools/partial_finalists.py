@@ -1,0 +1,95 @@
+"""The partial path's finalists side by side: each finalist's fit compared with the truth, and how each way of
+scoring them would have chosen — the measurement behind ``scan/partial.py``'s score (docs/partial.md, session 26).
+
+    python tools/partial_finalists.py [--first 0] [--scans 8] [--views 1 2] [--pairs A-B,...] [--weights 0 2 4 8 16]
+                                      [--distances 0.02 0.04] [--out rows.json]
+
+The scans are ``tools/partial_bench.py``'s (same poses, cameras, points; ``--pairs`` appends pairs as there), registered
+by the default ``register_scan_to_template``. Per finalist: the error ×100 (over sqrt(subject area)) of its deformed
+template on the seen part (every ground-truth vertex whose true position lies within 1 % of a noise-free scan hit),
+its rigid scan fitness :math:`s`, explained fraction :math:`e` and, per distance :math:`t` (× sqrt(area)), the fraction
+:math:`v` of its surface more than :math:`t` outside the scan's silhouette. Then, per :math:`t` and weight :math:`w`,
+the finalist the score :math:`s\\,e\\,\\max(0, 1 - w v)` picks: the mean of the picked fits' errors, the scans where it
+picked one above 10, and the best that any choice could do. Research data is read, never written.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+
+import numpy as np
+import scipy.spatial
+
+import ds_registration as dsr
+import ds_registration.scan.pipeline as pipeline
+from ds_registration.evaluation.datasets import SCAN_PAIRS, evaluation_dataset, posed_scan_pairs
+from ds_registration.evaluation.scan_simulation import simulate_scan
+from ds_registration.scan.visibility import free_space_fraction, silhouette
+from partial_bench import RING, camera_view
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--first", type=int, default=0)
+    p.add_argument("--scans", type=int, default=8)
+    p.add_argument("--views", type=int, nargs="+", default=[1, 2], choices=sorted(RING))
+    p.add_argument("--points", type=int, default=40_000)
+    p.add_argument("--pairs", default=None, help="subject-template pairs appended to the default eight, 'A-B,C-D'")
+    p.add_argument("--weights", type=float, nargs="+", default=[0.0, 2.0, 4.0, 8.0, 16.0])
+    p.add_argument("--distances", type=float, nargs="+", default=[0.02, 0.04])
+    p.add_argument("--out", default=None)
+    args = p.parse_args()
+    logging.basicConfig(level=logging.ERROR)
+    fits = []
+    fit_partial = pipeline.fit_partial
+
+    def kept(*a, **k):  # the pipeline's partial fit, kept for its finalists
+        fits.append(fit_partial(*a, **k))
+        return fits[-1]
+
+    pipeline.fit_partial = kept
+    ds = evaluation_dataset("faust_r")
+    pairs = SCAN_PAIRS + ([tuple(int(i) for i in pair.split("-")) for pair in args.pairs.split(",")] if args.pairs else [])
+    rows = []
+    for n, subject, template, posed, fs, (vt, ft), rotation in posed_scan_pairs(args.first, args.scans, pairs=pairs):
+        ring = simulate_scan(posed, fs, n_cameras=8, seed=n, up=tuple(rotation[:, 1]), target_points=None, outlier_fraction=0.0,
+                             resolution=(480, 360))
+        scale = np.sqrt(dsr.Shape(posed, fs).area)
+        sqrt_area = np.sqrt(dsr.Shape(vt, ft).area)
+        gs, gt = ds.gt(subject), ds.gt(template)
+        for views in args.views:
+            points, clean = camera_view(ring, posed, fs, n, views, args.points)
+            cameras = ring.camera_locations[list(RING[views])]
+            fits.clear()
+            result = dsr.register_scan_to_template(points, (vt, ft), camera_locations=cameras)
+            if not fits:
+                continue  # not the partial path
+            fit = fits[-1]
+            seen = scipy.spatial.cKDTree(clean).query(posed[gs])[0] < 0.01 * scale
+            outside = silhouette(points, cameras)
+            finalists = [{"error_seen_x100": round(float(100 * np.linalg.norm(v[gt[seen]] - posed[gs[seen]], axis=1).mean() / scale), 2),
+                          "scan_fitness": c["scan_fitness"], "explained_fraction": c["explained_fraction"],
+                          "free_space": {str(t): free_space_fraction(v, ft, outside, t * sqrt_area) for t in args.distances}}
+                         for c, v in zip(fit.candidates, fit.finalists)]
+            row = {"subject": subject, "template": template, "views": views, "ok": bool(result.quality["ok"]), "finalists": finalists}
+            rows.append(row)
+            print(json.dumps(row), flush=True)
+    for t in args.distances:
+        for w in args.weights:
+            picked = []
+            for row in rows:
+                f = row["finalists"]
+                scores = [c["scan_fitness"] * c["explained_fraction"] * max(0.0, 1.0 - w * c["free_space"][str(t)]) for c in f]
+                picked.append(f[int(np.argmax(scores))]["error_seen_x100"])
+            best = [min(c["error_seen_x100"] for c in row["finalists"]) for row in rows]
+            print(f"distance {t} weight {w}: picked fits' error mean {np.mean(picked):.2f}, picked above 10: "
+                  f"{sum(e > 10 for e in picked)}/{len(rows)} (best possible: mean {np.mean(best):.2f}, above 10 {sum(e > 10 for e in best)})")
+    if args.out:
+        with open(args.out, "w", encoding="utf-8") as fh:
+            json.dump(rows, fh)
+
+
+if __name__ == "__main__":
+    main()
