@@ -176,3 +176,30 @@ def test_an_upper_body_is_told_partial_by_its_coverage_of_the_template():
     # upper bodies are the partial path's hardest case, docs/partial.md). A result that passes must be right.
     assert error.mean() < 6.0 or not q["ok"], (error.mean(), q["warnings"])
     assert result.observed is not None and result.observed.shape == (len(v),)
+
+
+def test_the_finalists_read_a_one_camera_view_both_ways_round():
+    # A body seen from one side reads almost as well turned round. Of this view's 64 rigid starts, the best three at
+    # least 30 degrees apart all turn the template's front towards the camera (measured: 12, 32 and 158 degrees from
+    # the truth); the finalists must hold the other reading too.
+    from ds_registration.config import load_config
+    from ds_registration.matching.inputs import prepared_input
+    from ds_registration.matching.template_basis import template_basis
+    from ds_registration.scan.articulated import human_rig
+    from ds_registration.scan.partial import partial_starts
+
+    template = load_human_template()
+    v, f = np.asarray(template.vertices, dtype=np.float64), np.asarray(template.faces, dtype=np.int64)
+    rotation = random_rotation(21)
+    posed = (pose_template(template, seed=11) - v.mean(0)) @ rotation.T + np.array([0.2, -0.1, 0.4])
+    ring = simulate_scan(posed, f, n_cameras=8, seed=3, up=tuple(rotation[:, 1]), target_points=None,
+                         resolution=(320, 240), outlier_fraction=0.0)
+    points = ring.points[_views(ring, (4,), 20_000)]
+    basis = template_basis(prepared_input((v, f), load_config(None)))
+    rig = human_rig()
+    forward = np.cross(rig.joints[rig.part("upperleg.L")] - rig.joints[rig.part("upperleg.R")],
+                       rig.joints[rig.part("head")] - rig.joints[0])
+    view = ring.camera_locations[4] - points.mean(0)
+    sides = [[bool((s.rotation @ forward) @ view > 0) for s in partial_starts(basis, points, finalists=3, facing=facing)]
+             for facing in (None, (forward, view))]
+    assert sides[0] == [True, True, True] and sides[1] == [True, True, True, False], sides

@@ -202,9 +202,11 @@ def _observed(basis: TemplateBasis, frame, vertices: np.ndarray, distance: float
 
 
 def partial_starts(basis: TemplateBasis, points: np.ndarray, *, rotations: int = 64, finalists: int = 4,
-                   sample: int = 1500, seed: int = 0, workers: int = 2) -> list[PartialStart]:
+                   sample: int = 1500, seed: int = 0, workers: int = 2, facing=None) -> list[PartialStart]:
     """Rigid starts of the template on a partial scan, best scan fitness first, poses at least 30° apart
-    (see the module docstring). ``points``: the scan (downsampled or not; ``sample`` of them are used).
+    (see the module docstring). ``points``: the scan (downsampled or not; ``sample`` of them are used). ``facing``:
+    (the template's forward direction, the direction from the scan towards its camera): where every finalist turns the
+    template's front the same way to the camera, the best start turning it the other way is added after them.
     The rotations' ICPs are independent and run on ``workers`` threads (the k-d queries release the GIL);
     the result does not depend on it."""
     rng = np.random.default_rng(seed)
@@ -235,6 +237,15 @@ def partial_starts(basis: TemplateBasis, points: np.ndarray, *, rotations: int =
             chosen.append(start)
         if len(chosen) == finalists:
             break
+    if facing is not None and chosen:
+        # A body seen from one side reads almost as well turned round, and turned readings can take every finalist's place
+        # (docs/partial.md, session 26): the best start facing the other way joins them.
+        forward, view = (np.asarray(a, dtype=np.float64) for a in facing)
+        side = [np.sign((s.rotation @ forward) @ view) for s in scored]
+        if all(np.sign((c.rotation @ forward) @ view) == side[0] for c in chosen):
+            other = next((s for s, f in zip(scored, side) if f == -np.sign((chosen[0].rotation @ forward) @ view)), None)
+            if other is not None:
+                chosen.append(other)
     return chosen
 
 
@@ -255,8 +266,13 @@ def fit_partial(basis: TemplateBasis, points: np.ndarray, normals: np.ndarray | 
                else viewpoint_from_normals(frame.sample_points, frame.sample_normals)[None])
     outside = silhouette(frame.points, cameras)
     t = time.perf_counter()
+    facing = None
+    if rig is not None:  # a person's front: across the hips and up the spine
+        hips = rig.joints[rig.part("upperleg.L")] - rig.joints[rig.part("upperleg.R")]
+        spine = rig.joints[rig.part("head")] - rig.joints[0]
+        facing = (np.cross(hips, spine), cameras.mean(axis=0) - frame.sample_points.mean(axis=0))
     starts = partial_starts(basis, frame.sample_points, rotations=rotations, finalists=finalists, seed=seed,
-                            workers=workers)
+                            workers=workers, facing=facing)
     timings["rigid_starts"] = time.perf_counter() - t
     t = time.perf_counter()
     # One BLAS thread for the whole block: each fit limits BLAS to one thread on entry and restores the setting on
