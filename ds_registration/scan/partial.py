@@ -35,8 +35,10 @@ current one and damped in the basis, i.e. the unseen part follows the seen part 
 :math:`\min_\tau \sum_i W_i\lVert(\Phi_k\tau)_i - r_i\rVert^2 + \mu\sum_l \tfrac{\lambda_l}{\lambda_k}\lVert\tau_l\rVert^2`
 with :math:`W_i = 0` off the observed part.
 
-**The choice.** The best ``finalists`` (3) rigid starts, at least 30° apart, are each deformed; the winner has the highest
-score
+**The choice.** The best ``finalists`` (3) rigid starts, at least 30° apart, are each deformed — with a rig, where all
+of them turn the template's front (across the hips and up the spine) the same way to the camera, also the best start
+that turns it the other way: a body seen from one side reads almost as well turned round, and turned readings can take
+every finalist's place (docs/partial.md, session 26) —; the winner has the highest score
 
 .. math::
     s \cdot e \cdot \max(0,\ 1 - w\,v),
