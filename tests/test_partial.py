@@ -24,15 +24,20 @@ def test_vector_area_ratio_is_zero_for_closed_and_large_for_one_sided_surfaces()
     assert vector_area_ratio(sphere.vertices, front[:0]) == 0.0
 
 
-@pytest.fixture(scope="module")
-def ring_scan():
+def _posed_ring(pose_seed: int):
+    """The CC0 body in random pose ``pose_seed``, turned and moved, seen by a ring of eight cameras."""
     template = load_human_template()
     v, f = np.asarray(template.vertices, dtype=np.float64), np.asarray(template.faces, dtype=np.int64)
     rotation = random_rotation(21)
-    posed = (pose_template(template, seed=3) - v.mean(0)) @ rotation.T + np.array([0.2, -0.1, 0.4])
+    posed = (pose_template(template, seed=pose_seed) - v.mean(0)) @ rotation.T + np.array([0.2, -0.1, 0.4])
     ring = simulate_scan(posed, f, n_cameras=8, seed=3, up=tuple(rotation[:, 1]), target_points=None,
                          resolution=(320, 240), outlier_fraction=0.0)
     return v, f, posed, ring
+
+
+@pytest.fixture(scope="module")
+def ring_scan():
+    return _posed_ring(3)
 
 
 def _views(ring, cameras, count, seed=0):
@@ -188,12 +193,7 @@ def test_the_finalists_read_a_one_camera_view_both_ways_round():
     from ds_registration.scan.articulated import human_rig
     from ds_registration.scan.partial import partial_starts
 
-    template = load_human_template()
-    v, f = np.asarray(template.vertices, dtype=np.float64), np.asarray(template.faces, dtype=np.int64)
-    rotation = random_rotation(21)
-    posed = (pose_template(template, seed=11) - v.mean(0)) @ rotation.T + np.array([0.2, -0.1, 0.4])
-    ring = simulate_scan(posed, f, n_cameras=8, seed=3, up=tuple(rotation[:, 1]), target_points=None,
-                         resolution=(320, 240), outlier_fraction=0.0)
+    v, f, _, ring = _posed_ring(11)
     points = ring.points[_views(ring, (4,), 20_000)]
     basis = template_basis(prepared_input((v, f), load_config(None)))
     rig = human_rig()

@@ -131,9 +131,10 @@ DESCRIPTOR_CHECK_MIN_RATIO = 0.35
 
 #: The finalists' scores are lowered by ``FREE_SPACE_WEIGHT`` × the fraction of their deformed template's surface more
 #: than ``FREE_SPACE_DISTANCE`` × sqrt(area) outside the scan's silhouette (:func:`~ds_registration.scan.visibility.
-#: free_space_fraction`). Measured on 24 one- and two-camera scans of a second and a third set of FAUST_r pairs (three
-#: finalists each, fitted and compared with the truth, docs/partial.md, session 26): fits in the right basin 0-1.2 %,
-#: wrong ones up to 13 %; weights 2, 4, 8, 16 at 2 % picked a wrong finalist on 7, 5, 5, 6 scans (7 without).
+#: free_space_fraction`). Measured on 38 one- and two-camera scans of three sets of FAUST_r pairs (three finalists each,
+#: fitted and compared with the truth, ``tools/partial_finalists.py``, docs/partial.md, session 26): fits in the right
+#: basin 0-1.2 %, wrong ones up to 13 %; weights 2, 4, 8, 16 at 2 % picked a wrong finalist on 7, 5, 5, 6 scans (8
+#: without).
 FREE_SPACE_DISTANCE = 0.02
 FREE_SPACE_WEIGHT = 4.0
 
@@ -243,9 +244,12 @@ def partial_starts(basis: TemplateBasis, points: np.ndarray, *, rotations: int =
         # A body seen from one side reads almost as well turned round, and turned readings can take every finalist's place
         # (docs/partial.md, session 26): the best start facing the other way joins them.
         forward, view = (np.asarray(a, dtype=np.float64) for a in facing)
-        side = [np.sign((s.rotation @ forward) @ view) for s in scored]
-        if all(np.sign((c.rotation @ forward) @ view) == side[0] for c in chosen):
-            other = next((s for s, f in zip(scored, side) if f == -np.sign((chosen[0].rotation @ forward) @ view)), None)
+
+        def side(s: PartialStart) -> float:
+            return float(np.sign((s.rotation @ forward) @ view))
+
+        if all(side(c) == side(chosen[0]) for c in chosen):
+            other = next((s for s in scored if side(s) == -side(chosen[0])), None)
             if other is not None:
                 chosen.append(other)
     return chosen
