@@ -257,12 +257,16 @@ def partial_starts(basis: TemplateBasis, points: np.ndarray, *, rotations: int =
 
 def fit_partial(basis: TemplateBasis, points: np.ndarray, normals: np.ndarray | None = None,
                 camera_locations: np.ndarray | None = None, *, rotations: int = 64, finalists: int = 3,
-                params: WarmFitParams = FROM_SCRATCH, seed: int = 0, workers: int = 2, rig: BodyRig | None = None) -> PartialFit:
+                params: WarmFitParams = FROM_SCRATCH, seed: int = 0, workers: int = 2, rig: BodyRig | None = None,
+                camera_view: bool = True) -> PartialFit:
     """Register the complete template (``basis``) onto a partial scan ``points`` (n, 3), from no pose.
 
     ``normals`` (n, 3), oriented towards the sensor, are estimated (Open3D) when not given and turned
     towards the nearest of ``camera_locations`` (c, 3) when known. See the module docstring. The rigid starts
     and the finalists' fits are independent and run on ``workers`` threads; the result does not depend on it.
+    ``camera_view``: the points are what cameras saw (at ``camera_locations``, or one stood in along the normals), so
+    the finalists are judged by the silhouette and read both ways round to the camera; False for a part that no camera
+    saw as such (a mesh cut by a plane: its cut is not a silhouette).
     """
     timings = {}
     t = time.perf_counter()
@@ -270,10 +274,10 @@ def fit_partial(basis: TemplateBasis, points: np.ndarray, normals: np.ndarray | 
     timings["prepare"] = time.perf_counter() - t
     cameras = (np.asarray(camera_locations, dtype=np.float64).reshape(-1, 3) if camera_locations is not None
                else viewpoint_from_normals(frame.sample_points, frame.sample_normals)[None])
-    outside = silhouette(frame.points, cameras)
+    outside = silhouette(frame.points, cameras) if camera_view else None
     t = time.perf_counter()
     facing = None
-    if rig is not None:  # a person's front: across the hips and up the spine
+    if rig is not None and camera_view:  # a person's front: across the hips and up the spine
         hips = rig.joints[rig.part("upperleg.L")] - rig.joints[rig.part("upperleg.R")]
         spine = rig.joints[rig.part("head")] - rig.joints[0]
         facing = (np.cross(hips, spine), cameras.mean(axis=0) - frame.sample_points.mean(axis=0))
@@ -292,7 +296,8 @@ def fit_partial(basis: TemplateBasis, points: np.ndarray, normals: np.ndarray | 
     # A limb held out where the cameras saw nothing costs the fit nothing (it pulls the template onto the scan's points
     # only), but contradicts the view: a body turned round keeps its limbs where the subject's are not.
     t = time.perf_counter()
-    free = [free_space_fraction(f.vertices, basis.faces, outside, FREE_SPACE_DISTANCE * basis.sqrt_area, seed=seed) for f in fits]
+    free = [0.0 if outside is None else free_space_fraction(f.vertices, basis.faces, outside, FREE_SPACE_DISTANCE * basis.sqrt_area, seed=seed)
+            for f in fits]
     timings["free_space"] = time.perf_counter() - t
     scores = [f.figures["explained_fraction"] * st.scan_fitness * max(0.0, 1.0 - FREE_SPACE_WEIGHT * v)
               for f, st, v in zip(fits, starts, free)]

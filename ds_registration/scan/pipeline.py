@@ -416,7 +416,11 @@ def register_partial_scan_mesh(
     if normals is None:  # the scan mesh's normals are consistently oriented (outwards): carry them to the points
         _, nearest = scan_tree.query(points)
         normals = vertex_normals(scan_mesh.vertices, scan_mesh.faces)[nearest]
-    fit = fit_partial(basis, points[kept], np.asarray(normals)[kept], camera_locations, seed=cfg.seed, rig=rig)
+    # A mesh cut by a plane is no camera's view: what lies beyond its cut is not free space (on the plane-cut benchmark
+    # the silhouette in the choice lost the one right front half, 4.6 -> 45.9; docs/partial.md, session 26).
+    camera_view = camera_locations is not None or (scan_mesh.report.get("input") != "mesh" and ratio >= DESCRIPTOR_CHECK_MIN_RATIO)
+    fit = fit_partial(basis, points[kept], np.asarray(normals)[kept], camera_locations, seed=cfg.seed, rig=rig,
+                      camera_view=camera_view)
     fit.template_to_point = kept[fit.template_to_point]
     timings["partial_fit"] = time.perf_counter() - t
     timings.update({f"partial_fit.{k}": v for k, v in fit.timings.items()})
