@@ -6,7 +6,7 @@ import pytest
 import trimesh
 
 from ds_registration.scan.completion import SAMPLES, completed_cloud
-from ds_registration.scan.visibility import free_space_fraction, silhouette, silhouette_distance, viewpoint_from_normals
+from ds_registration.scan.visibility import free_space_fraction, silhouette, viewpoint_from_normals
 
 
 @pytest.fixture(scope="module")
@@ -53,4 +53,4 @@ def test_a_surface_held_out_of_the_silhouette_is_in_free_space(half_seen_sphere,
     assert 0.15 < free_space_fraction(moved, sphere.faces, outside, 0.05) < 0.5
     # The distance is lateral, at the sample's depth: a point 0.3 beside the sphere's rim, at its centre's depth.
     rim = np.array([[0.0, 1.3, 0.0]])
-    np.testing.assert_allclose(silhouette_distance(rim, points, camera[None]), 0.3, atol=0.03)
+    np.testing.assert_allclose(silhouette(points, camera[None])(rim), 0.3, atol=0.03)

@@ -272,15 +272,16 @@ def fit_partial(basis: TemplateBasis, points: np.ndarray, normals: np.ndarray | 
     t = time.perf_counter()
     frame = prepare_frame(basis, points, normals, params, camera_locations=camera_locations)
     timings["prepare"] = time.perf_counter() - t
-    cameras = (np.asarray(camera_locations, dtype=np.float64).reshape(-1, 3) if camera_locations is not None
-               else viewpoint_from_normals(frame.sample_points, frame.sample_normals)[None])
-    outside = silhouette(frame.points, cameras) if camera_view else None
+    outside, facing = None, None
+    if camera_view:
+        cameras = (np.asarray(camera_locations, dtype=np.float64).reshape(-1, 3) if camera_locations is not None
+                   else viewpoint_from_normals(frame.sample_points, frame.sample_normals)[None])
+        outside = silhouette(frame.points, cameras)
+        if rig is not None:  # a person's front: across the hips and up the spine
+            hips = rig.joints[rig.part("upperleg.L")] - rig.joints[rig.part("upperleg.R")]
+            spine = rig.joints[rig.part("head")] - rig.joints[0]
+            facing = (np.cross(hips, spine), cameras.mean(axis=0) - frame.sample_points.mean(axis=0))
     t = time.perf_counter()
-    facing = None
-    if rig is not None and camera_view:  # a person's front: across the hips and up the spine
-        hips = rig.joints[rig.part("upperleg.L")] - rig.joints[rig.part("upperleg.R")]
-        spine = rig.joints[rig.part("head")] - rig.joints[0]
-        facing = (np.cross(hips, spine), cameras.mean(axis=0) - frame.sample_points.mean(axis=0))
     starts = partial_starts(basis, frame.sample_points, rotations=rotations, finalists=finalists, seed=seed,
                             workers=workers, facing=facing)
     timings["rigid_starts"] = time.perf_counter() - t

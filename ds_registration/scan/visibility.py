@@ -33,7 +33,7 @@ import numpy as np
 import scipy.spatial
 import trimesh
 
-__all__ = ["viewpoint_from_normals", "camera_projection", "behind_the_scan", "silhouette", "silhouette_distance", "free_space_fraction"]
+__all__ = ["viewpoint_from_normals", "camera_projection", "behind_the_scan", "silhouette", "free_space_fraction"]
 
 #: Samples drawn on a surface for :func:`free_space_fraction`.
 FREE_SPACE_SAMPLES = 20_000
@@ -108,12 +108,6 @@ def silhouette(points: np.ndarray, cameras: np.ndarray) -> Callable[[np.ndarray]
         return worst
 
     return outside
-
-
-def silhouette_distance(samples: np.ndarray, points: np.ndarray, cameras: np.ndarray) -> np.ndarray:
-    """(m,) how far each of ``samples`` lies outside the silhouette of ``points`` seen from ``cameras``
-    (:func:`silhouette`)."""
-    return silhouette(points, cameras)(samples)
 
 
 def free_space_fraction(vertices: np.ndarray, faces: np.ndarray, outside: Callable[[np.ndarray], np.ndarray],
