@@ -2,7 +2,8 @@
 scoring them would have chosen — the measurement behind ``scan/partial.py``'s score (docs/partial.md, session 26).
 
     python tools/partial_finalists.py [--first 0] [--scans 8] [--views 1 2] [--pairs A-B,...] [--weights 0 2 4 8 16]
-                                      [--distances 0.02 0.04] [--truth-start] [--parts] [--out rows.json]
+                                      [--distances 0.02 0.04] [--truth-start] [--parts] [--ideal-pose]
+                                      [--out rows.json]
 
 The scans are ``tools/partial_bench.py``'s (same poses, cameras, points; ``--pairs`` appends pairs as there), registered
 by the default ``register_scan_to_template``. Per finalist: the error ×100 (over sqrt(subject area)) of its deformed
@@ -16,6 +17,8 @@ picked one above 10, and the best that any choice could do. Research data is rea
 ground truth; scan fitness 0, so never chosen and left out of the choices above): whether the fit reaches the right
 pose when the start is right — a wrong start or a fit that cannot get there (docs/partial.md, session 27).
 ``--parts``: each finalist's error per part of the template's rig (pelvis, chest, head, upper and lower arms and legs).
+``--ideal-pose`` (implies ``--truth-start``): the articulated cost of the pose found from the true rigid pose against the
+ideal pose's (:func:`ideal_pose_costs`): whether the search or the cost is at fault.
 """
 
 from __future__ import annotations
@@ -74,9 +77,10 @@ def main() -> None:
     p.add_argument("--truth-start", action="store_true", help="also fit from the true rigid pose (never chosen)")
     p.add_argument("--parts", action="store_true", help="each finalist's error per part of the template's rig")
     p.add_argument("--ideal-pose", action="store_true",
-                   help="with --truth-start: the articulated cost of its pose against the true pose's (ideal_pose_costs)")
+                   help="the articulated cost of the pose found from the true rigid pose against the ideal pose's (implies --truth-start)")
     p.add_argument("--out", default=None)
     args = p.parse_args()
+    args.truth_start = args.truth_start or args.ideal_pose
     logging.basicConfig(level=logging.ERROR)
     fits = []
     fit_partial = pipeline.fit_partial
@@ -98,7 +102,7 @@ def main() -> None:
 
         def recorded(rig, vertices, faces, points, normals, rotation, translation, **k):  # the true start's inputs kept
             out = posed_fits(rig, vertices, faces, points, normals, rotation, translation, **k)
-            if rotation is truth["pose"][0]:
+            if rotation is truth["pose"][0]:  # the very array with_truth passed: the true start
                 truth["articulated"] = (articulated._Problem(rig, vertices, faces, points, normals, k["sqrt_area"]), out)
             return out
 
