@@ -197,8 +197,7 @@ def test_the_finalists_read_a_one_camera_view_both_ways_round():
     points = ring.points[_views(ring, (4,), 20_000)]
     basis = template_basis(prepared_input((v, f), load_config(None)))
     rig = human_rig()
-    forward = np.cross(rig.joints[rig.part("upperleg.L")] - rig.joints[rig.part("upperleg.R")],
-                       rig.joints[rig.part("head")] - rig.joints[0])
+    forward = rig.forward()
     view = ring.camera_locations[4] - points.mean(0)
     sides = [[bool((s.rotation @ forward) @ view > 0) for s in partial_starts(basis, points, finalists=3, facing=facing)]
              for facing in (None, (forward, view))]

@@ -44,8 +44,8 @@ from partial_bench import RING, camera_view
 
 
 def ideal_pose_costs(problem, found, truth: np.ndarray) -> dict:
-    """The articulated fit's cost (truncated at 5 % of sqrt(area)) of its pose ``found`` (G, 4, 4) against that of the
-    ideal pose: every part placed by Kabsch on its vertices' true positions ``truth`` (n, 3; nan where unknown), as it is
+    """The articulated fit's cost (truncated at 5 % of sqrt(area), over all of ``problem``'s points — the fit itself
+    draws 2000 of them, so its own figure differs) of its pose ``found`` (G, 4, 4) against that of the ideal pose: every part placed by Kabsch on its vertices' true positions ``truth`` (n, 3; nan where unknown), as it is
     and refined by the fit's last steps. A lower ideal cost: the search missed the pose; a higher one: the cost prefers
     another."""
     rig, rest = problem.rig, problem.rest

@@ -152,6 +152,12 @@ class BodyRig(CompactRepr):
     def part(self, name: str) -> int:
         return self.names.index(name)
 
+    def forward(self) -> np.ndarray:
+        """(3,) the body's front at rest (not normalised): across the hips (left minus right) × up the spine (root to
+        head)."""
+        hips = self.joints[self.part("upperleg.L")] - self.joints[self.part("upperleg.R")]
+        return np.cross(hips, self.joints[self.part("head")] - self.joints[0])
+
 
 def rig_arrays(rig: BodyRig) -> dict[str, np.ndarray]:
     """The rig as plain arrays (to store: :func:`rig_from_arrays` reads them back)."""

@@ -277,10 +277,8 @@ def fit_partial(basis: TemplateBasis, points: np.ndarray, normals: np.ndarray | 
         cameras = (np.asarray(camera_locations, dtype=np.float64).reshape(-1, 3) if camera_locations is not None
                    else viewpoint_from_normals(frame.sample_points, frame.sample_normals)[None])
         outside = silhouette(frame.points, cameras)
-        if rig is not None:  # a person's front: across the hips and up the spine
-            hips = rig.joints[rig.part("upperleg.L")] - rig.joints[rig.part("upperleg.R")]
-            spine = rig.joints[rig.part("head")] - rig.joints[0]
-            facing = (np.cross(hips, spine), cameras.mean(axis=0) - frame.sample_points.mean(axis=0))
+        if rig is not None:
+            facing = (rig.forward(), cameras.mean(axis=0) - frame.sample_points.mean(axis=0))
     t = time.perf_counter()
     starts = partial_starts(basis, frame.sample_points, rotations=rotations, finalists=finalists, seed=seed,
                             workers=workers, facing=facing)
