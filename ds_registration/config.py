@@ -121,6 +121,8 @@ class MatchingConfig:
     reanchor_landmarks: int = 64  # farthest-point landmarks of the re-anchoring
     reanchor_points: int = 1000  # the re-anchored races' plan and OT level run on this many farthest points (refinement: all)
     reanchor_margin: float = 0.0  # the re-anchored map replaces the winner when its feature cost is lower by this (relative)
+    limb_swaps: int = 4  # limb-swap races (matching/limb_swap.py): this many twin pairs of extremities raced exchanged; 0 = off
+    limb_swap_weights: str = "animals"  # "animals": with the shipped animal set only (people's limbs: the re-anchoring); "any"
     upright_rescue_weight: float = 60.0  # no finalist keeps orientation: the feature-guided pose races again, its coarse geometry weighted this much; 0 = off
     sigma: float = 0.1  # reference: log K = -D / (2 sigma^2) with D normalised by its mean
     sinkhorn_iterations: int = 3  # reference: 3 row/column projections (paper: 10)
@@ -145,6 +147,9 @@ class MatchingConfig:
                               f"and {self.fusion_runoff_margin}")
         if self.upright_rescue_weight < 0.0:
             raise ConfigError(f"matching.upright_rescue_weight must be >= 0 (0 = off), got {self.upright_rescue_weight}")
+        if self.limb_swaps < 0:
+            raise ConfigError(f"matching.limb_swaps must be >= 0 (0: off), got {self.limb_swaps}")
+        _choice(self, "limb_swap_weights", ("animals", "any"))
         if self.reanchor_points < 100:
             raise ConfigError(f"matching.reanchor_points must be at least 100, got {self.reanchor_points}")
         if any(not 0.0 < keep <= 1.0 for keep in self.reanchor_keep) or self.reanchor_margin < 0.0 or self.reanchor_landmarks < 4:

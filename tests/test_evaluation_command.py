@@ -108,6 +108,9 @@ def test_evaluate_one_real_anisotropic_pair(shared_data, tmp_path):
     assert rec["source_vertices"] > 2 * rec["target_vertices"]  # the refined source
     assert rec["mean_error_x100"] < 5.0 and rec["mean_error_x100"] < 0.5 * rec["nn_xyz_mean_error_x100"]
     assert rec["sym_gt_mean_error_x100"] > rec["mean_error_x100"]  # not a left-right flip
+    # The verdict's figures are recorded with it: this right map keeps orientation and is not torn.
+    figures = rec["verdict"]["figures"]
+    assert figures["chirality"] > 0.75 and figures["stretched_edge_fraction"] < 0.1
     assert errors.shape == (5000,) and np.all(np.isfinite(errors))
     finite = mips[np.isfinite(mips)]
     assert not np.isnan(mips).any() and finite.size > 0.1 * mips.size and np.all(finite >= 1.0)

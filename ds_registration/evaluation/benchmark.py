@@ -340,8 +340,12 @@ def _worker(spec_path: str) -> int:
         peak_mb = _peak_rss_mb()
         s2t = np.asarray(result.source_to_target, dtype=np.int64)
         timings = {k: float(v) for k, v in dict(result.timings).items()}
+        # The verdict's own figures (scalars only) beside it, so that a limit can be studied against the errors.
+        figures = {k: (float(v) if isinstance(v, (float, np.floating)) else v) for k, v in result.quality.figures.items()
+                   if isinstance(v, (bool, int, float, str, np.floating)) or v is None}
         verdict = {"ok": bool(result.quality.ok), "reasons": list(result.quality.reasons),
-                   "weights": result.quality.figures.get("weights")}  # the set "auto" chose (absent otherwise)
+                   "weights": result.quality.figures.get("weights"),  # the set "auto" chose (absent otherwise)
+                   "figures": figures}
     else:  # xyz_nn: the stand-in map, to exercise this code path cheaply
         baseline_mb = _peak_rss_mb()
         t = time.perf_counter()

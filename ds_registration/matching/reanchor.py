@@ -63,6 +63,7 @@ class LandmarkSignatures:
     source: np.ndarray  # (n_source, L)
     target: np.ndarray  # (n_target, L)
     inconsistency: np.ndarray  # (L,)
+    landmarks: np.ndarray | None = None  # (L,) the source vertices
 
 
 def landmark_signatures(source_vertices: np.ndarray, source_faces: np.ndarray, target_vertices: np.ndarray,
@@ -81,7 +82,7 @@ def landmark_signatures(source_vertices: np.ndarray, source_faces: np.ndarray, t
     marks = farthest_point_sampling(source_vertices, min(landmarks, source_vertices.shape[0]), seed)
     dx = landmark_geodesics(edge_graph(source_vertices, source_faces), marks, sx)
     dy = landmark_geodesics(edge_graph(target_vertices, target_faces), map_xy[marks], sy)
-    return LandmarkSignatures(dx, dy, np.median(np.abs(dx[marks] - dy[map_xy[marks]]), axis=1))
+    return LandmarkSignatures(dx, dy, np.median(np.abs(dx[marks] - dy[map_xy[marks]]), axis=1), np.asarray(marks))
 
 
 def reanchored_map(signatures: LandmarkSignatures, keep: float = 0.5) -> tuple[np.ndarray, dict]:

@@ -37,6 +37,7 @@ from ds_registration.geometry.shape import vertex_normals
 from ds_registration.matching.quality import (assess_figures, assess_map, feature_cost_ratio_exceeded, map_chirality,
                                               map_feature_cost, torn_seam_length)
 from ds_registration.matching.domains import choose_weights, spectral_signature
+from ds_registration.matching.limb_swap import swapped_limb_maps
 from ds_registration.matching.reanchor import landmark_signatures, reanchored_map
 from ds_registration.matching.result import DeepShellsResult, assemble_result
 from ds_registration.matching.fusion import AGREEMENT_TOLERANCE, fuse_halves, map_agreement, turned_half_maps
@@ -270,14 +271,22 @@ def _register(source: Any, target: Any, max_correspondence_distance: float | Non
     # the run-off's winner and run side by side.
     fuse = len(runs) > 1 and mc.half_fusion and figures["runoff_margin"] < mc.fusion_runoff_margin
     repairs = [lambda: _fuse(px, py, runs, winner, cfg, fx, fy, normals, low)] if fuse else []
-    if mc.reanchor_keep:
+    # Twin limbs exchanged with a turn keep orientation and geodesic distances; the features tell them apart by a few
+    # per cent, so they are raced exchanged (measured with the animal set: docs/global_matching.md, session 28).
+    swaps = mc.limb_swaps if mc.limb_swap_weights == "any" or weights_figures.get("weights") == "animals" else 0
+    if mc.reanchor_keep or swaps:
         t = time.perf_counter()
         signatures = landmark_signatures(px.vertices, px.shape.faces, py.vertices, py.shape.faces, winner.refined.map_xy,
                                          mc.reanchor_landmarks, cfg.seed)
+        swapped = (swapped_limb_maps(signatures, px.vertices, px.shape.faces, py.vertices, py.shape.faces,
+                                     winner.refined.map_xy, candidates=swaps) if swaps else [])
         landmark_seconds = time.perf_counter() - t
         xr, yr = reanchor_shapes()
         repairs += [lambda keep=keep: _reanchored_race(px, py, xr, yr, signatures, keep, cfg, fx, fy, normals, low)
                     for keep in mc.reanchor_keep]
+        repairs += [lambda coarse=coarse, found=found: _anchored_race(px, py, xr, yr, coarse, "limb_swap({},{})".format(*found["swap"]),
+                                                                      found, cfg, fx, fy, normals, low)
+                    for coarse, found in swapped]
     repaired = _side_by_side(repairs)
     if fuse:
         winner, fusion_figures = repaired.pop(0)
@@ -439,33 +448,42 @@ def _fuse(px, py, runs: list[_Run], winner: _Run, cfg: Config, fx, fy, normals, 
 def _reanchored_race(px, py, x, y, signatures, keep: float, cfg: Config, fx, fy, normals, schedule: list[int]) -> tuple[_Run, dict]:
     """The winner's map re-anchored on the most consistent ``keep`` of its geodesic landmarks (:mod:`.reanchor`),
     raced through the same levels from a plan that follows the re-anchored pairs where the features allow."""
-    t = time.perf_counter()
     reanchored, found = reanchored_map(signatures, keep)
-    # The source as the races see it (the caller's ``init`` applied), placed on the re-anchored partners.
-    rotation, translation = weighted_kabsch(x.vertices.double().numpy(), py.vertices[reanchored], px.mass)
-    start = Start(f"reanchored({keep:g})", rotation, translation, 0.0)
+    return _anchored_race(px, py, x, y, reanchored, f"reanchored({keep:g})", found, cfg, fx, fy, normals, schedule)
+
+
+def _anchored_race(px, py, x, y, coarse: np.ndarray, name: str, found: dict, cfg: Config, fx, fy, normals,
+                   schedule: list[int]) -> tuple[_Run, dict]:
+    """A race from the coarse map ``coarse`` (a target vertex for every source vertex: re-anchored, or with two limbs
+    exchanged), through the same levels from a plan that follows it where the features allow."""
+    t = time.perf_counter()
+    # The source as the races see it (the caller's ``init`` applied), placed on the coarse map's partners.
+    rotation, translation = weighted_kabsch(x.vertices.double().numpy(), py.vertices[coarse], px.mass)
+    start = Start(name, rotation, translation, 0.0)
     posed = posed_shape(x, start)
     with torch.no_grad():
-        plan = prior_plan(posed, y, fx, fy, py.vertices[reanchored], cfg)
+        plan = prior_plan(posed, y, fx, fy, py.vertices[coarse], cfg)
     refined = _refine_from_plan(posed, y, plan, cfg, schedule, {})
-    found["seconds"] = time.perf_counter() - t
+    found = dict(found, seconds=time.perf_counter() - t)
     return _Run(start, posed, y, refined, {}, _map_figures(px, py, fx, fy, normals, refined.map_xy)), found
 
 
 def _prefer_reanchored(winner: _Run, reanchored: list[tuple[_Run, dict]], cfg: Config, figures: dict) -> _Run:
-    """The re-anchored run that agrees best with the features, when it beats the winner (and keeps orientation, if
-    the winner does). Measured: it repairs limbs paired with the target's nearest limb instead of their own
-    (docs/global_matching.md, "Session 9: re-anchoring")."""
+    """The re-anchored or limb-swapped run that agrees best with the features, when it beats the winner (and keeps
+    orientation, if the winner does). Measured: it repairs limbs paired with the target's nearest limb instead of their
+    own (docs/global_matching.md, "Session 9: re-anchoring") and twin legs exchanged (session 28)."""
     cost = winner.figures["feature_cost"]
     upright = winner.figures["chirality"] >= UPRIGHT_CHIRALITY
     allowed = [(run, found) for run, found in reanchored if _admissible(run.figures["chirality"], upright)]
     best, _ = min(allowed, key=lambda pair: pair[0].figures["feature_cost"]) if allowed else (None, None)
     taken = best is not None and best.figures["feature_cost"] < cost * (1.0 - cfg.matching.reanchor_margin)
     figures["reanchor"] = {"taken": best.start.name if taken else None, "winner_feature_cost": cost,
-                           "candidates": [{"keep": found["keep"], "feature_cost": run.figures["feature_cost"],
+                           "candidates": [{**{k: found[k] for k in ("keep", "swap") if k in found},
+                                           "feature_cost": run.figures["feature_cost"],
                                            "chirality": run.figures["chirality"], "anchors": found["anchors"]}
                                           for run, found in reanchored],
-                           "landmark_inconsistency": reanchored[0][1]["landmark_inconsistency"]}
+                           "landmark_inconsistency": next((found["landmark_inconsistency"] for _, found in reanchored
+                                                           if "landmark_inconsistency" in found), None)}
     winner.timings["reanchor"] = max(found["seconds"] for _, found in reanchored)
     if not taken:
         return winner
