@@ -69,7 +69,8 @@ def _smal_pair(shared_data, source, target):
 
 def test_reanchoring_repairs_swapped_forelegs_on_an_animal_pair(shared_data):
     """SMAL_r lion3 -> lion6 with the animal weights: without re-anchoring both forelegs land on each other (Euclidean
-    error x100 7.9, flagged ambiguous); re-anchored 2.2, and the verdict passes (measured, session 9)."""
+    error x100 7.9, flagged ambiguous); re-anchored 2.2, and the verdict passes (measured, session 9). The limb swaps
+    (matching/limb_swap.py, session 28) repair it as well, so both are off for the map before."""
     import ds_registration as dsr
 
     ds, i, j = _smal_pair(shared_data, "lion3", "lion6")
@@ -77,7 +78,7 @@ def test_reanchoring_repairs_swapped_forelegs_on_an_animal_pair(shared_data):
     scale = np.sqrt(dsr.Shape(np.asarray(vb), np.asarray(fb)).area)
     errors = {}
     for keep in ((), (0.5, 0.7)):
-        config = dsr.load_config(None).replace(matching={"reanchor_keep": keep})
+        config = dsr.load_config(None).replace(matching={"reanchor_keep": keep, **({} if keep else {"limb_swaps": 0})})
         result = dsr.registration_deep_shells((va, fa), (vb, fb), config=config, weights="animals")
         errors[keep] = 100 * np.linalg.norm(vb[result.source_to_target[ds.gt(i)]] - vb[ds.gt(j)], axis=1).mean() / scale
     assert errors[(0.5, 0.7)] < 4.0 and errors[()] > 6.0, errors

@@ -1,0 +1,94 @@
+"""Twin limbs raced exchanged (matching/limb_swap.py) and their use in the registration."""
+
+import gzip
+
+import numpy as np
+import pytest
+import scipy.spatial
+
+from ds_registration.assets.template import load_human_template
+from ds_registration.matching.limb_swap import geodesic_extremities, swapped_limb_maps, twin_pairs
+from ds_registration.matching.reanchor import landmark_signatures, reanchored_map
+
+
+@pytest.fixture(scope="module")
+def body():
+    template = load_human_template()
+    v, f = np.asarray(template.vertices, dtype=np.float64), np.asarray(template.faces)
+    mirror = scipy.spatial.cKDTree(v).query(v * np.array([-1.0, 1.0, 1.0]))[1]  # the body is left-right symmetric in x
+    scale = np.sqrt(0.5 * np.linalg.norm(np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]]), axis=1).sum())
+    return v, f, mirror, scale
+
+
+def test_the_twin_pairs_of_a_body_are_its_hands_and_its_feet(body):
+    v, f, _, _ = body
+    tips, rows = geodesic_extremities(v, f, 8)
+    assert rows.shape == (8, len(v)) and np.allclose(rows[np.arange(8), tips], 0.0)
+    pairs = twin_pairs(rows[:, tips], 2)
+    found = {frozenset((int(tips[i]), int(tips[j]))) for i, j, _ in pairs}
+    hands = frozenset(int(k) for k in tips[np.argsort(np.abs(v[tips, 0]))[-2:]])  # the arms are held out sideways
+    feet = frozenset(int(k) for k in tips[np.argsort(v[tips, 1])[:2]])
+    assert found == {hands, feet}, (found, hands, feet)
+    assert all(delta < 0.1 for _, _, delta in pairs)
+    # Each is a left-right pair, mirror images of each other.
+    for pair in (hands, feet):
+        a, b = sorted(pair)
+        assert np.linalg.norm(v[a] * [-1.0, 1.0, 1.0] - v[b]) < 0.02
+
+
+def test_both_arms_exchanged_are_put_back(body):
+    """The identity with each arm sent onto the other (the swap that keeps the distances to the body nearly as they are):
+    the race with the hands exchanged starts from a map that puts both arms back, and the body stays."""
+    v, f, mirror, scale = body
+    arms = np.abs(v[:, 0]) > 0.22 * np.ptp(v[:, 0])
+    swapped = np.arange(len(v))
+    swapped[arms] = mirror[arms]
+    signatures = landmark_signatures(v, f, v, f, swapped)
+    maps = swapped_limb_maps(signatures, v, f, v, f, swapped, candidates=2)
+    hands = {int(k) for k in np.flatnonzero(arms)} & set(map(int, geodesic_extremities(v, f, 8)[0]))
+    by_pair = {frozenset(found["swap"]): coarse for coarse, found in maps}
+    coarse = by_pair[frozenset(hands)]
+    error = np.linalg.norm(v[coarse] - v, axis=1) / scale
+    before = np.linalg.norm(v[swapped] - v, axis=1) / scale
+    assert before[arms].mean() > 0.3
+    assert error[arms].mean() < 0.03 and error[~arms].mean() < 0.03, (error[arms].mean(), error[~arms].mean())
+    # The race with the feet exchanged starts from the legs on each other's place (and loses on the features).
+    other = next(c for pair, c in by_pair.items() if pair != frozenset(hands))
+    shins = v[:, 1] < 0.5 * v[:, 1].min()
+    assert (np.linalg.norm(v[other] - v, axis=1) / scale)[shins].mean() > 0.1
+
+
+def _smal(root, name):
+    lines = [line.strip() for line in gzip.open(root / "off_gz" / f"{name}.off.gz", "rt") if line.strip()]
+    nv, nf, _ = map(int, lines[1].split())
+    vertices = np.array([[float(x) for x in line.split()] for line in lines[2:2 + nv]])
+    faces = np.array([[int(x) for x in line.split()[1:4]] for line in lines[2 + nv:2 + nv + nf]])
+    return vertices, faces, np.loadtxt(root / "corres" / f"{name}.vts", dtype=np.int64) - 1
+
+
+def test_a_cougar_onto_a_lion_gets_its_forelegs_right(shared_data):
+    """SMAL_r cougar -> lions (within species): before the limb swaps the default call exchanged the forelegs (16.7
+    geodesic x100, flagged); the race with the forefeet exchanged wins the features and the verdict."""
+    root = shared_data / "SMAL_r_train"
+    if not (root / "off_gz" / "cougar.off.gz").is_file():
+        pytest.skip("SMAL_r_train not found under the benchmark data folder")
+    import ds_registration as dsr
+
+    vs, fs, gs = _smal(root, "cougar")
+    vt, ft, gt = _smal(root, "450-122410176-lions-natural-habitat")
+    result = dsr.registration_deep_shells((vs, fs), (vt, ft))
+    mapped = result.correspondence_set[:, 1][gs]
+    error = 100 * np.linalg.norm(vt[mapped] - vt[gt], axis=1)  # the shapes have unit area
+    assert error.mean() < 3.0 and np.mean(error > 10) < 0.02, (error.mean(), np.mean(error > 10))
+    assert result.quality.figures["global_start"].startswith("limb_swap")
+    assert result.quality.figures["weights"] == "animals"
+
+
+def test_limb_swap_settings_out_of_range_are_refused():
+    import ds_registration as dsr
+    from ds_registration.config import ConfigError
+
+    with pytest.raises(ConfigError, match="limb_swaps must be >= 0"):
+        dsr.load_config({"matching": {"limb_swaps": -1}})
+    with pytest.raises(ConfigError, match="limb_swap_weights"):
+        dsr.load_config({"matching": {"limb_swap_weights": "humans"}})
