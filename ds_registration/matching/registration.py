@@ -62,6 +62,11 @@ TURNED_HALF_TIE = 0.01
 # A completed repair may not turn more of the surface inside out than the map it replaces by more than this (rotated
 # SCAPE 69->56: the right map at 0.999, wrong completions 3-10 % cheaper at 0.892 and 0.983).
 TURNED_HALF_CHIRALITY_DROP = 0.02
+# A limb-swapped map replaces the (re-anchored) winner only if it keeps orientation on as much of the surface, to this
+# much (random SMAL_r pairs: the swaps that put twin legs right raised the chirality on five of six pairs, +0.05 to
+# +0.18; those the features preferred wrongly lowered it on four of six, -0.03 to -0.09; docs/global_matching.md,
+# session 28).
+LIMB_SWAP_CHIRALITY_DROP = 0.02
 # A map that jumps along a seam (quality.max_torn_seam) may be replaced by a completed repair without one that agrees
 # this much worse with the features at most (full-resolution SCAPE 69->56, rotated: the turned upper body 0.132 with a
 # seam, the right map 0.147, 11 % more, without; the ground truth itself scores 0.131).
@@ -469,14 +474,24 @@ def _anchored_race(px, py, x, y, coarse: np.ndarray, name: str, found: dict, cfg
 
 
 def _prefer_reanchored(winner: _Run, reanchored: list[tuple[_Run, dict]], cfg: Config, figures: dict) -> _Run:
-    """The re-anchored or limb-swapped run that agrees best with the features, when it beats the winner (and keeps
-    orientation, if the winner does). Measured: it repairs limbs paired with the target's nearest limb instead of their
-    own (docs/global_matching.md, "Session 9: re-anchoring") and twin legs exchanged (session 28)."""
+    """The re-anchored run that agrees best with the features, when it beats the winner (and keeps orientation, if the
+    winner does); then the limb-swapped run that agrees best, when it beats that map and turns no more of the surface
+    inside out (:data:`LIMB_SWAP_CHIRALITY_DROP`). Measured: the re-anchoring repairs limbs paired with the target's
+    nearest limb instead of their own (docs/global_matching.md, "Session 9: re-anchoring"), the swaps twin legs
+    exchanged (session 28)."""
     cost = winner.figures["feature_cost"]
     upright = winner.figures["chirality"] >= UPRIGHT_CHIRALITY
-    allowed = [(run, found) for run, found in reanchored if _admissible(run.figures["chirality"], upright)]
-    best, _ = min(allowed, key=lambda pair: pair[0].figures["feature_cost"]) if allowed else (None, None)
-    taken = best is not None and best.figures["feature_cost"] < cost * (1.0 - cfg.matching.reanchor_margin)
+    factor = 1.0 - cfg.matching.reanchor_margin
+    chosen = winner
+    for swapped in (False, True):
+        allowed = [run for run, found in reanchored if ("swap" in found) == swapped
+                   and _admissible(run.figures["chirality"], upright)
+                   and (not swapped or run.figures["chirality"] >= chosen.figures["chirality"] - LIMB_SWAP_CHIRALITY_DROP)]
+        best = min(allowed, key=lambda run: run.figures["feature_cost"], default=None)
+        if best is not None and best.figures["feature_cost"] < factor * chosen.figures["feature_cost"]:
+            chosen = best
+    taken = chosen is not winner
+    best = chosen
     figures["reanchor"] = {"taken": best.start.name if taken else None, "winner_feature_cost": cost,
                            "candidates": [{**{k: found[k] for k in ("keep", "swap") if k in found},
                                            "feature_cost": run.figures["feature_cost"],
