@@ -27,6 +27,20 @@ def _isolated_cache(tmp_path, monkeypatch):
     monkeypatch.setenv("DS_REGISTRATION_CACHE", str(tmp_path / "cache"))
 
 
+@pytest.fixture(scope="session")
+def symmetric_body():
+    """The shipped CC0 body (left-right symmetric in x): vertices, faces, each vertex's mirror vertex, sqrt(area)."""
+    import scipy.spatial
+
+    from ds_registration.assets.template import load_human_template
+
+    template = load_human_template()
+    v, f = np.asarray(template.vertices, dtype=np.float64), np.asarray(template.faces)
+    mirror = scipy.spatial.cKDTree(v).query(v * np.array([-1.0, 1.0, 1.0]))[1]
+    scale = np.sqrt(0.5 * np.linalg.norm(np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]]), axis=1).sum())
+    return v, f, mirror, scale
+
+
 @pytest.fixture
 def blob_mesh():
     from ds_registration.evaluation.synthetic import blob

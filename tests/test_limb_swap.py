@@ -4,24 +4,13 @@ import gzip
 
 import numpy as np
 import pytest
-import scipy.spatial
 
-from ds_registration.assets.template import load_human_template
 from ds_registration.matching.limb_swap import geodesic_extremities, swapped_limb_maps, twin_pairs
-from ds_registration.matching.reanchor import landmark_signatures, reanchored_map
+from ds_registration.matching.reanchor import landmark_signatures
 
 
-@pytest.fixture(scope="module")
-def body():
-    template = load_human_template()
-    v, f = np.asarray(template.vertices, dtype=np.float64), np.asarray(template.faces)
-    mirror = scipy.spatial.cKDTree(v).query(v * np.array([-1.0, 1.0, 1.0]))[1]  # the body is left-right symmetric in x
-    scale = np.sqrt(0.5 * np.linalg.norm(np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]]), axis=1).sum())
-    return v, f, mirror, scale
-
-
-def test_the_twin_pairs_of_a_body_are_its_hands_and_its_feet(body):
-    v, f, _, _ = body
+def test_the_twin_pairs_of_a_body_are_its_hands_and_its_feet(symmetric_body):
+    v, f, _, _ = symmetric_body
     tips, rows = geodesic_extremities(v, f, 8)
     assert rows.shape == (8, len(v)) and np.allclose(rows[np.arange(8), tips], 0.0)
     pairs = twin_pairs(rows[:, tips], 2)
@@ -36,10 +25,10 @@ def test_the_twin_pairs_of_a_body_are_its_hands_and_its_feet(body):
         assert np.linalg.norm(v[a] * [-1.0, 1.0, 1.0] - v[b]) < 0.02
 
 
-def test_both_arms_exchanged_are_put_back(body):
+def test_both_arms_exchanged_are_put_back(symmetric_body):
     """The identity with each arm sent onto the other (the swap that keeps the distances to the body nearly as they are):
     the race with the hands exchanged starts from a map that puts both arms back, and the body stays."""
-    v, f, mirror, scale = body
+    v, f, mirror, scale = symmetric_body
     arms = np.abs(v[:, 0]) > 0.22 * np.ptp(v[:, 0])
     swapped = np.arange(len(v))
     swapped[arms] = mirror[arms]

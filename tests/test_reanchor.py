@@ -2,25 +2,14 @@
 
 import numpy as np
 import pytest
-import scipy.spatial
 
-from ds_registration.assets.template import load_human_template
 from ds_registration.matching.reanchor import edge_graph, landmark_geodesics, landmark_signatures, reanchored_map
 
 
-@pytest.fixture(scope="module")
-def body():
-    template = load_human_template()
-    v, f = np.asarray(template.vertices, dtype=np.float64), np.asarray(template.faces)
-    mirror = scipy.spatial.cKDTree(v).query(v * np.array([-1.0, 1.0, 1.0]))[1]  # the body is left-right symmetric in x
-    scale = np.sqrt(0.5 * np.linalg.norm(np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]]), axis=1).sum())
-    return v, f, mirror, scale
-
-
-def test_a_limb_matched_to_its_mirror_image_is_put_back(body):
+def test_a_limb_matched_to_its_mirror_image_is_put_back(symmetric_body):
     """The identity map with one arm sent onto the other arm (the swap the refinement makes when the target's nearest
     arm is the wrong one): the landmarks on that arm are inconsistent with the rest, the anchors put it back."""
-    v, f, mirror, scale = body
+    v, f, mirror, scale = symmetric_body
     arm = v[:, 0] > 0.22 * np.ptp(v[:, 0])  # 17 % of the body: one arm
     swapped = np.arange(len(v))
     swapped[arm] = mirror[arm]
@@ -31,8 +20,8 @@ def test_a_limb_matched_to_its_mirror_image_is_put_back(body):
     assert figures["anchors"] >= 32  # at least the most consistent half (ties kept)
 
 
-def test_a_consistent_map_is_kept(body):
-    v, f, mirror, scale = body
+def test_a_consistent_map_is_kept(symmetric_body):
+    v, f, mirror, scale = symmetric_body
     repaired, figures = reanchored_map(landmark_signatures(v, f, v, f, mirror))  # the whole mirror: intrinsically an isometry
     assert (np.linalg.norm(v[repaired] - v[mirror], axis=1) / scale).mean() < 0.01
     assert figures["landmark_inconsistency"] < 0.01
@@ -51,8 +40,8 @@ def test_edge_path_distances_bound_the_straight_line():
     assert np.all(d >= euclid - 1e-9) and np.all(d <= np.sqrt(2) * euclid + 1e-9)
 
 
-def test_a_map_of_the_wrong_length_is_refused(body):
-    v, f, _, _ = body
+def test_a_map_of_the_wrong_length_is_refused(symmetric_body):
+    v, f, _, _ = symmetric_body
     with pytest.raises(ValueError, match="one target vertex for every source vertex"):
         landmark_signatures(v, f, v, f, np.arange(len(v) - 1))
     with pytest.raises(ValueError, match="outside"):

@@ -491,8 +491,15 @@ def _prefer_reanchored(winner: _Run, reanchored: list[tuple[_Run, dict]], cfg: C
         if best is not None and best.figures["feature_cost"] < factor * chosen.figures["feature_cost"]:
             chosen = best
     taken = chosen is not winner
-    best = chosen
-    figures["reanchor"] = {"taken": best.start.name if taken else None, "winner_feature_cost": cost,
+    # How close the other reading of the twin limbs came: the cheapest map that assigns them the other way (admissible).
+    chosen_swapped = "swap" in next((found for run, found in reanchored if run is chosen), {})
+    others = [run.figures["feature_cost"] for run, found in reanchored
+              if ("swap" in found) != chosen_swapped and _admissible(run.figures["chirality"], upright)]
+    if chosen_swapped:
+        others.append(cost)
+    if any("swap" in found for _, found in reanchored) and others:
+        figures["limb_swap_margin"] = float((min(others) - chosen.figures["feature_cost"]) / max(chosen.figures["feature_cost"], 1e-30))
+    figures["reanchor"] = {"taken": chosen.start.name if taken else None, "winner_feature_cost": cost,
                            "candidates": [{**{k: found[k] for k in ("keep", "swap") if k in found},
                                            "feature_cost": run.figures["feature_cost"],
                                            "chirality": run.figures["chirality"], "anchors": found["anchors"]}
@@ -502,15 +509,15 @@ def _prefer_reanchored(winner: _Run, reanchored: list[tuple[_Run, dict]], cfg: C
     winner.timings["reanchor"] = max(found["seconds"] for _, found in reanchored)
     if not taken:
         return winner
-    best.timings = winner.timings
+    chosen.timings = winner.timings
     if "runoff_margin" in figures:
         # The run-off's margin, taken again against the new map (all costs at the same level).
-        other_cost = best.figures["feature_cost"]
+        other_cost = chosen.figures["feature_cost"]
         rivals = [(c["feature_cost"], c["start"]) for c in figures.get("runoff_candidates", []) if c["start"] != winner.start.name]
         rival_cost, rival = min(rivals + [(cost, winner.start.name)])
         figures["runoff_margin"] = float((rival_cost - other_cost) / max(other_cost, 1e-30))
         figures["runoff_runner_up"] = rival
-    return best
+    return chosen
 
 
 def _refine_from_plan(x: SpectralShape, y: SpectralShape, plan, cfg: Config, schedule: list[int], timings: dict, maps=None):
