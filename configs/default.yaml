@@ -84,6 +84,7 @@ quality:                     # the verdict on every result (matching/quality.py)
   max_feature_cost_ratio: 1.65  # human set chosen by auto: the map's feature cost over the best initial plan's (right maps <= 1.61)
   min_basin_margin: 0.0      # > 0: the best start that ended in another basin must agree this much worse with the features (reported; off)
   min_rescue_margin: 0.05    # a map of the upright rescue (every start ended mirrored) must agree better with the features than the mirrored runner-up by this (relative)
+  min_limb_swap_margin: -0.01 # twin limbs exchanged (a race the chirality rule refused) may agree better with the features by at most 1 %
   min_global_margin: 0.0     # below this relative feature-cost margin of the run-off's winner over the runner-up: ambiguous pose
   min_partial_margin: 0.05   # partial scans: the winning fit's score must beat another basin's by this fraction (else: ambiguous pose)
   min_explained_fraction: 0.84  # partial scans: fraction of the scan's points the deformed template must explain

@@ -176,6 +176,7 @@ class QualityConfig:
     max_feature_cost_ratio: float = 1.65  # with the shipped human set: above, the map agrees with the features far worse than the best initial plan (right maps <= 1.61)
     min_basin_margin: float = 0.0  # > 0: the best start of another basin must end this much worse by the features (relative; off: 12 % false alarms at 2500 vertices)
     min_rescue_margin: float = 0.05  # a map of the upright rescue (every start mirrored) must beat the mirrored runner-up by this
+    min_limb_swap_margin: float = -0.01  # the other reading of twin limbs (matching/limb_swap.py) may agree better with the features by at most this (relative)
     # Partial scans (scan/partial.py): the winning fit's score must beat another basin's by this fraction, the
     # deformed template must explain this fraction of the scan's points, and (human set) its own descriptors must agree
     # with the template's within this fraction of chance.

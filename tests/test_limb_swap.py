@@ -81,3 +81,18 @@ def test_limb_swap_settings_out_of_range_are_refused():
         dsr.load_config({"matching": {"limb_swaps": -1}})
     with pytest.raises(ConfigError, match="limb_swap_weights"):
         dsr.load_config({"matching": {"limb_swap_weights": "humans"}})
+
+
+def test_the_verdict_flags_twin_limbs_that_read_better_exchanged():
+    """A map whose limb-swapped rival was refused (it turned more of the surface inside out) but agrees better with the
+    descriptors by more than 1 %: flagged; by less, or when the map is the cheaper reading: passed."""
+    import ds_registration as dsr
+    from ds_registration.matching.quality import assess_figures
+
+    cfg = dsr.load_config(None)
+    right = {"chirality": 0.95, "stretched_edge_fraction": 0.02, "cycle_error": 0.01, "largest_stretched_region": 0.02}
+    verdict = assess_figures({**right, "limb_swap_margin": -0.042}, cfg)
+    assert not verdict.ok and "twin limbs" in verdict.reasons[0] and "4.2 %" in verdict.reasons[0]
+    assert assess_figures({**right, "limb_swap_margin": -0.005}, cfg).ok
+    assert assess_figures({**right, "limb_swap_margin": 0.03}, cfg).ok
+    assert assess_figures(right, cfg).ok

@@ -27,7 +27,12 @@ at the map itself:
   :mod:`ds_registration.matching.global_stage`), and how close the best start that ended in *another basin*
   came (``basin_margin``: its map agrees with the winner's on less than 80 % of the area) — reported;
   ``quality.min_basin_margin`` can make it a reason (off: at lower resolutions right maps of people come within
-  5–15 % of another basin, docs/global_matching.md, "Session 14").
+  5–15 % of another basin, docs/global_matching.md, "Session 14");
+* **twin limbs** (``limb_swap_margin``, with the limb swaps of :mod:`ds_registration.matching.limb_swap`): how much
+  worse the cheapest map that assigns a pair of twin limbs the other way agrees with the descriptors; below
+  ``quality.min_limb_swap_margin`` (−1 %: such a map, refused for turning more of the surface inside out, agrees better)
+  the legs may be on each other's side (random SMAL_r pairs: 2 of 7 such maps wrong and otherwise unflagged, 3 right;
+  docs/global_matching.md, "Session 28").
 
 Each figure has a threshold in ``config.quality``; :class:`RegistrationQuality` lists every one that
 fails, in words, so a caller (the CLI, the pipeline nodes, the tracker) can refuse or redo the result.
@@ -306,6 +311,11 @@ def assess_figures(figures: dict, config: Config) -> RegistrationQuality:
     elif margin is not None and margin < qc.min_global_margin:
         reasons.append(f"ambiguous global pose: the start {figures.get('runoff_runner_up')!r} ends almost as close to the "
                        f"features ({100 * margin:.1f} % worse, need {100 * qc.min_global_margin:.1f} %)")
+    swap = figures.get("limb_swap_margin")
+    if swap is not None and swap < qc.min_limb_swap_margin:
+        reasons.append(f"two readings of twin limbs: the map with a pair of them exchanged agrees {-100 * swap:.1f} % better with "
+                       f"the descriptors (allowed {-100 * qc.min_limb_swap_margin:.0f} %) but turns more of the surface inside "
+                       "out: legs may be on each other's side")
     basin = figures.get("basin_margin")
     if basin is not None and basin < qc.min_basin_margin:
         rival = figures.get("basin_runner_up")
