@@ -37,7 +37,6 @@ IJCV 2010); the anchors' signatures as in :mod:`.reanchor`.
 from __future__ import annotations
 
 import numpy as np
-import scipy.sparse.csgraph
 import scipy.spatial
 
 from ds_registration.geometry.shape import Shape
@@ -82,7 +81,7 @@ def swapped_limb_maps(signatures: LandmarkSignatures, source_vertices: np.ndarra
                       target_vertices: np.ndarray, target_faces: np.ndarray, map_xy: np.ndarray, *, candidates: int = 4,
                       keep: float = 0.7, extremities: int = 8, radius: float = 0.45) -> list[tuple[np.ndarray, dict]]:
     """Coarse maps with one pair of twin limbs exchanged (the module notes), one per candidate pair:
-    ``[(map (n_source,), {"swap": [tip, tip], "delta": float, "limbs": their share of the vertices, "anchors": int})]``.
+    ``[(map (n_source,), {"swap": [tip, tip], "anchors": int})]``.
     ``signatures`` are :func:`~ds_registration.matching.reanchor.landmark_signatures` of ``map_xy``."""
     map_xy = np.asarray(map_xy, dtype=np.int64)
     tips, rows = geodesic_extremities(source_vertices, source_faces, extremities)
@@ -90,7 +89,7 @@ def swapped_limb_maps(signatures: LandmarkSignatures, source_vertices: np.ndarra
     target_graph = edge_graph(target_vertices, target_faces)
     target_scale = float(np.sqrt(Shape(target_vertices, target_faces).area))
     out = []
-    for i, j, delta in twin_pairs(between, candidates):
+    for i, j, _ in twin_pairs(between, candidates):
         limbs = (rows[i] < radius * between[i, j]) | (rows[j] < radius * between[i, j])
         body = np.flatnonzero(~limbs[signatures.landmarks])
         if len(body) < 4:
@@ -100,6 +99,5 @@ def swapped_limb_maps(signatures: LandmarkSignatures, source_vertices: np.ndarra
         source = np.c_[signatures.source[:, consistent], rows[i], rows[j]]
         target = np.c_[signatures.target[:, consistent], exchanged]
         _, coarse = scipy.spatial.cKDTree(target).query(source)
-        out.append((coarse.astype(np.int64), {"swap": [int(tips[i]), int(tips[j])], "delta": delta, "limbs": float(limbs.mean()),
-                                              "anchors": int(len(consistent) + 2)}))
+        out.append((coarse.astype(np.int64), {"swap": [int(tips[i]), int(tips[j])], "anchors": int(len(consistent) + 2)}))
     return out
