@@ -52,6 +52,7 @@ matching:
   reanchor_margin: 0.0 # a re-anchored map replaces the winner when its feature cost is lower by this (relative)
   limb_swaps: 4 # limb-swap races (matching/limb_swap.py): this many twin pairs of extremities raced exchanged; 0 = off
   limb_swap_weights: animals # "animals": with the shipped animal set only (people's limbs: the re-anchoring); "any"
+  second_feature_set: true # a shipped set with a second feature file (animals): register with each, keep the map with fewer stretched edges
   upright_rescue_weight: 60.0 # no finalist keeps orientation (features that confuse left and right): the feature-guided pose races again with this weight on the coarse geometry; 0 = off
   sigma: 0.1                 # log K = -D / (2 sigma^2), D normalised by its mean (reference)
   sinkhorn_iterations: 3     # row/column projections per OT level (reference; paper: 10)

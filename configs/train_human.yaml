@@ -14,6 +14,7 @@ train:
   init: lowpass            # start as the untrained matcher (principal directions of low-passed SHOT)
   augment_rotation_deg: 180.0  # each shape of a pair turned by its own uniformly random rotation
   augment_anisotropic: 0.0     # anisotropic copies: 0.3 is the plan, off for the first run (their preparation doubles its start-up)
+  align_poses: false          # shapes come aligned (or turned at random above): the run as it was
   validate_every: 0
   snapshot_every: 100      # snapshots/weights_step_N.pt for `evaluate --weights runs/human`
 data:

@@ -10,6 +10,7 @@ train:
   checkpoint_every: 10
   seed: 0
   init: lowpass
+  align_poses: false       # SCAPE comes aligned: the run as it was (learning/poses.py)
   validate_every: 0
   snapshot_every: 150
 data:

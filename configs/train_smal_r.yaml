@@ -9,7 +9,8 @@ train:
   checkpoint_every: 5      # steps between atomic checkpoints
   seed: 0
   init: lowpass            # start as the untrained matcher (principal directions of low-passed SHOT)
-  augment_rotation_deg: 0.0  # SMAL_r poses are aligned; the matcher's pose search handles pose at test time
+  augment_rotation_deg: 0.0  # none; the shapes' own poses (SMAL_r is not aligned: 17 of 40 random pairs face 127-179 deg apart)
+  align_poses: false         # as given (the second feature file, animals_aligned.pt: configs/train_smal_r_aligned.yaml)
   augment_anisotropic: 0.0   # off for this run (its budget); see docs/training.md
   validate_every: 0        # Euclidean-proxy errors on the labelled pairs below at the last step (geodesic: evaluate --dataset folder)
   snapshot_every: 50       # snapshots/weights_step_N.pt, for `evaluate --dataset folder --weights RUN`

@@ -123,6 +123,7 @@ class MatchingConfig:
     reanchor_margin: float = 0.0  # the re-anchored map replaces the winner when its feature cost is lower by this (relative)
     limb_swaps: int = 4  # limb-swap races (matching/limb_swap.py): this many twin pairs of extremities raced exchanged; 0 = off
     limb_swap_weights: str = "animals"  # "animals": with the shipped animal set only (people's limbs: the re-anchoring); "any"
+    second_feature_set: bool = True  # a shipped set with a second feature file (animals): register with each, keep the map with fewer stretched edges
     upright_rescue_weight: float = 60.0  # no finalist keeps orientation: the feature-guided pose races again, its coarse geometry weighted this much; 0 = off
     sigma: float = 0.1  # reference: log K = -D / (2 sigma^2) with D normalised by its mean
     sinkhorn_iterations: int = 3  # reference: 3 row/column projections (paper: 10)

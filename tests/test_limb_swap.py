@@ -57,7 +57,8 @@ def _smal(root, name):
 
 def test_a_cougar_onto_a_lion_gets_its_forelegs_right(shared_data):
     """SMAL_r cougar -> lions (within species): before the limb swaps the default call exchanged the forelegs (16.7
-    geodesic x100, flagged); the race with the forefeet exchanged wins the features and the verdict."""
+    geodesic x100, flagged); the race with the forefeet exchanged wins the features and the verdict (the animal set's
+    first feature file)."""
     root = shared_data / "SMAL_r_train"
     if not (root / "off_gz" / "cougar.off.gz").is_file():
         pytest.skip("SMAL_r_train not found under the benchmark data folder")
@@ -65,7 +66,8 @@ def test_a_cougar_onto_a_lion_gets_its_forelegs_right(shared_data):
 
     vs, fs, gs = _smal(root, "cougar")
     vt, ft, gt = _smal(root, "450-122410176-lions-natural-habitat")
-    result = dsr.registration_deep_shells((vs, fs), (vt, ft))
+    one_file = dsr.load_config(None).replace(matching={"second_feature_set": False})  # the race within one feature file
+    result = dsr.registration_deep_shells((vs, fs), (vt, ft), config=one_file)
     mapped = result.correspondence_set[:, 1][gs]
     error = 100 * np.linalg.norm(vt[mapped] - vt[gt], axis=1)  # the shapes have unit area
     assert error.mean() < 3.0 and np.mean(error > 10) < 0.02, (error.mean(), np.mean(error > 10))

@@ -251,6 +251,8 @@ def test_a_pair_whose_features_mirror_every_start_is_rescued(shared_data):
     (va, fa), (vb, fb) = smal.shape(a), smal.shape(b)
 
     def error(config):
+        # the animal set's first feature file alone (the second one maps this pair right without a rescue)
+        config = {**(config or {}), "matching": {**(config or {}).get("matching", {}), "second_feature_set": False}}
         result = registration_deep_shells((va, fa), (vb, fb), config=config, weights="animals")
         mapped = np.asarray(result.source_to_target)[smal.gt(a)]
         return 100 * metrics.geodesic_error(vb, fb, mapped, smal.gt(b)).mean(), result.quality

@@ -67,7 +67,8 @@ def test_reanchoring_repairs_swapped_forelegs_on_an_animal_pair(shared_data):
     scale = np.sqrt(dsr.Shape(np.asarray(vb), np.asarray(fb)).area)
     errors = {}
     for keep in ((), (0.5, 0.7)):
-        config = dsr.load_config(None).replace(matching={"reanchor_keep": keep, **({} if keep else {"limb_swaps": 0})})
+        config = dsr.load_config(None).replace(matching={"reanchor_keep": keep, "second_feature_set": False,
+                                                         **({} if keep else {"limb_swaps": 0})})
         result = dsr.registration_deep_shells((va, fa), (vb, fb), config=config, weights="animals")
         errors[keep] = 100 * np.linalg.norm(vb[result.source_to_target[ds.gt(i)]] - vb[ds.gt(j)], axis=1).mean() / scale
     assert errors[(0.5, 0.7)] < 4.0 and errors[()] > 6.0, errors

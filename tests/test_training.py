@@ -114,6 +114,11 @@ def test_training_config_file_is_valid_and_strict(tmp_path):
     (tmp_path / "bad3.yaml").write_text("train:\n  init: zeros\n")
     with pytest.raises(ValueError, match="train.init must be 'lowpass' or 'random'"):
         load_train_settings(tmp_path / "bad3.yaml")
+    (tmp_path / "bad4.yaml").write_text("train:\n  align_poses: 1\n")
+    with pytest.raises(ConfigError, match="train.align_poses must be true or false"):
+        load_train_settings(tmp_path / "bad4.yaml")
+    (tmp_path / "good.yaml").write_text("train:\n  align_poses: false\n")
+    assert load_train_settings(tmp_path / "good.yaml")[0].align_poses is False
 
 
 def test_train_command_on_two_faust_shapes(shared_data, tmp_path):
@@ -313,7 +318,8 @@ def _folder_settings(**kw):
 def test_folder_training_resumes_after_a_kill_to_the_same_weights(shape_folder, tmp_path, monkeypatch):
     from ds_registration.learning import train_folder
 
-    straight = train_folder(shape_folder, tmp_path / "straight", _folder_settings(), FOLDER_CONFIG, progress=False)
+    settings = _folder_settings(align_poses=True)
+    straight = train_folder(shape_folder, tmp_path / "straight", settings, FOLDER_CONFIG, progress=False)
     real = training.pair_loss
     calls = {"n": 0}
 
@@ -325,9 +331,9 @@ def test_folder_training_resumes_after_a_kill_to_the_same_weights(shape_folder, 
 
     monkeypatch.setattr(training, "pair_loss", dying)
     with pytest.raises(KeyboardInterrupt):
-        train_folder(shape_folder, tmp_path / "killed", _folder_settings(), FOLDER_CONFIG, progress=False)
+        train_folder(shape_folder, tmp_path / "killed", settings, FOLDER_CONFIG, progress=False)
     monkeypatch.setattr(training, "pair_loss", real)
-    resumed = train_folder(shape_folder, tmp_path / "killed", _folder_settings(), FOLDER_CONFIG, progress=False)
+    resumed = train_folder(shape_folder, tmp_path / "killed", settings, FOLDER_CONFIG, progress=False)
 
     from ds_registration.matching.weights import load_weights
 
@@ -337,6 +343,8 @@ def test_folder_training_resumes_after_a_kill_to_the_same_weights(shape_folder, 
     assert [json.loads(r)["step"] for r in (tmp_path / "killed" / "metrics.jsonl").read_text().splitlines()] == [1, 2, 3, 4]
     card = resumed.model_card.read_text()
     assert "4 of 4 steps" in card and "a, b, c" in card and "anisotropic copies with probability 0.5" in card
+    assert "turned onto the pose of `a`" in card  # the shapes were brought into one pose, kept with the run
+    assert json.loads((tmp_path / "killed" / "poses.json").read_text())["names"] == ["a", "b", "c"]
 
 
 def test_folder_training_validates_on_labelled_pairs_and_writes_the_card(shape_folder, tmp_path):

@@ -62,7 +62,8 @@ def write_model_card(path, *, name: str, shapes_dir, names: list, settings, meth
         f"{', '.join(str(k) for k in method.matching.schedule)}, Adam, learning rate {settings.learning_rate:g}, "
         f"{settings.pairs_per_step} pairs per step, **{steps} of {settings.steps} steps "
         f"({steps * settings.pairs_per_step} pairs)**, seed {settings.seed}, start `{settings.init}`. Augmentation: "
-        f"rotations up to {settings.augment_rotation_deg:g}°, anisotropic copies with probability {settings.augment_anisotropic:g}.",
+        f"rotations up to {settings.augment_rotation_deg:g}°, anisotropic copies with probability {settings.augment_anisotropic:g}"
+        + (f"; every shape first turned onto the pose of `{names[0]}` by the matcher (`poses.json`)." if settings.align_poses and len(names) > 1 else "."),
         "",
         f"Settings: `{json.dumps(fields)}`.",
         "",

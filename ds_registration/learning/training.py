@@ -53,6 +53,7 @@ class TrainSettings:
     augment_anisotropic: float = 0.0  # probability that a shape of a pair is its anisotropically re-sampled copy (0: off)
     validate_every: int = 0  # steps between validations on the labelled pairs, if any (0: at the end only)
     snapshot_every: int = 0  # steps between exported weight snapshots (snapshots/weights_step_N.pt; 0: none)
+    align_poses: bool = False  # train_folder: every shape first turned onto the first shape's pose by the matcher (learning/poses.py)
 
     def __post_init__(self):
         if self.init not in ("lowpass", "random"):
@@ -84,7 +85,7 @@ def load_train_settings(path: str | os.PathLike) -> tuple[TrainSettings, dict, d
     for key, value in (data.get("train") or {}).items():
         if key not in fields:
             raise ConfigError(f"{path}: unknown key 'train.{key}'; known: {sorted(fields)}")
-        values[key] = coerce_value(value, {"int": int, "float": float, "str": str}[fields[key]], f"train.{key}")
+        values[key] = coerce_value(value, {"int": int, "float": float, "str": str, "bool": bool}[fields[key]], f"train.{key}")
     data_section = dict(data.get("data") or {})
     known = ("dataset", "root", "shapes", "folder", "val_pairs", "gt", "licence")
     for key in data_section:
@@ -150,6 +151,7 @@ def train(
     device: "str | torch.device | None" = None,
     variants: "Sequence[PreparedShape | None] | None" = None,
     validate: "Callable[[SpectralConvFeatures, int], dict] | None" = None,
+    poses: "Sequence[np.ndarray] | None" = None,
 ) -> SpectralConvFeatures:
     """Train on all ordered pairs of ``shapes`` (self-pairs included, as the reference); resumable.
 
@@ -162,7 +164,8 @@ def train(
     ``settings.augment_anisotropic`` draws from. ``validate(model, step)`` (e.g. errors on labelled pairs) is
     called every ``settings.validate_every`` steps and at the end; its dict goes to ``validation.jsonl``.
     Weight snapshots (``snapshots/weights_step_N.pt``) are exported every ``settings.snapshot_every`` steps.
-    The draws of step ``s`` (pairs, samples, augmentation) depend only on ``(seed, s)``.
+    ``poses[i]`` (3 × 3) turns shape i (and its anisotropic copy) into a common pose before any augmentation
+    (:mod:`ds_registration.learning.poses`). The draws of step ``s`` (pairs, samples, augmentation) depend only on ``(seed, s)``.
     """
     from tqdm import tqdm
 
@@ -173,6 +176,8 @@ def train(
         raise ValueError("training needs at least one prepared shape")
     if settings.augment_anisotropic > 0 and (variants is None or len(variants) != len(shapes)):
         raise ValueError("train.augment_anisotropic needs an anisotropic copy of every shape (variants=...)")
+    if poses is not None and len(poses) != len(shapes):
+        raise ValueError(f"{len(poses)} poses for {len(shapes)} shapes")
     device = torch.device(device or "cpu")
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -214,6 +219,9 @@ def train(
                 rotations = None
                 if settings.augment_rotation_deg > 0:
                     rotations = tuple(random_rotations(augment_rng, 2, settings.augment_rotation_deg))
+                if poses is not None:
+                    turn = rotations or (np.eye(3), np.eye(3))
+                    rotations = (turn[0] @ poses[i], turn[1] @ poses[j])
                 jobs.append(PairJob(x, y, np.random.default_rng([settings.seed, step, 2, slot]), rotations))
             losses, grads = step_gradients(model, jobs, cfg, settings.samples, device)
             optimiser.zero_grad()
@@ -418,6 +426,7 @@ def train_folder(
     """
     from ds_registration.learning.folder import find_gt_folder, read_val_pairs, read_vts
     from ds_registration.learning.model_card import write_model_card
+    from ds_registration.learning.poses import load_or_align_poses
     from ds_registration.matching.weights import save_weights
 
     cfg = load_config(config)
@@ -432,8 +441,12 @@ def train_folder(
         gt = {n: read_vts(gt_folder / f"{n}.vts", len(raw[index[n]][0])) for n in wanted}
         validate = euclidean_validation(pairs, names, raw, gt, cfg)
     started = time.time()
+    poses = None
+    if settings.align_poses and len(prepared) > 1:
+        out.mkdir(parents=True, exist_ok=True)
+        poses = load_or_align_poses(out / "poses.json", prepared, names, cfg, progress=progress).rotations
     model = train(prepared, out, settings, cfg, progress=progress, stop_after=stop_after, device=device,
-                  variants=variants, validate=validate)
+                  variants=variants, validate=validate, poses=poses)
     steps = _count_lines(out / "metrics.jsonl")
     weights = out / "weights.pt"
     save_weights(model, weights, step=steps, data=str(shapes_dir), shapes=len(names))

@@ -45,7 +45,8 @@ from ds_registration.matching.shells import (SpectralShape, hard_maps_from_ot, o
                                              shape_neighbours)
 from ds_registration.matching.sinkhorn import flush_denormals, sinkhorn
 from ds_registration.matching.warm import prior_plan, warm_start_plan
-from ds_registration.matching.weights import DEFAULT_WEIGHTS, SHIPPED, is_auto, load_weights, resolve_weights
+from ds_registration.matching.weights import (DEFAULT_WEIGHTS, SECOND_FEATURE_SETS, SHIPPED, is_auto, load_weights, resolve_weights,
+                                              shipped_set_of)
 
 logger = logging.getLogger(__name__)
 
@@ -113,7 +114,8 @@ def registration_deep_shells(
         shipped set whose training shapes the two inputs resemble, by their Laplacian spectra
         (:mod:`~ds_registration.matching.domains`: quadrupeds, and shapes just outside the animal domain and far from the
         human one → the animal set; people and anything else → the human set; ``result.quality.figures["weights"]``
-        says which); ``"shipped"``: the trained human weights; ``"animals"``: the shipped animal set; ``None`` (or
+        says which); ``"shipped"``: the trained human weights; ``"animals"``: the shipped animal set — two feature files,
+        each registered, the map that stretches fewer edges kept (``config.matching.second_feature_set``); ``None`` (or
         ``"none"``): the untrained features.
     init : (4, 4) array, optional
         Rigid pose of the source relative to the target (source units → target units), as Open3D's
@@ -140,13 +142,43 @@ def _register_regularised(source, target, max_correspondence_distance, cfg: Conf
     remesh_seconds = time.perf_counter() - t
     if warm and (src[2] is not None or tgt[2] is not None):
         raise ValueError("init_correspondence cannot be combined with remesh.irregular_inputs on irregular inputs")
-    result = _register(src[0], tgt[0], max_correspondence_distance, cfg, weights, init, init_correspondence)
+    t = time.perf_counter()
+    px, py = prepared_input(src[0], cfg), prepared_input(tgt[0], cfg)  # once, for each feature file of the set
+    preprocess_seconds = time.perf_counter() - t
+    result = _register(px, py, max_correspondence_distance, cfg, weights, init, init_correspondence)
+    named = result.quality.figures.get("weights")
+    if named in SECOND_FEATURE_SETS and cfg.matching.second_feature_set and not warm:
+        t = time.perf_counter()
+        other = _register(px, py, max_correspondence_distance, cfg, SECOND_FEATURE_SETS[named], init)
+        if "weights_domain" in result.quality.figures:  # how "auto" chose the set holds for both files
+            other.quality.figures.setdefault("weights_domain", result.quality.figures["weights_domain"])
+        result = _least_stretched(result, other, (SHIPPED[named].name, SECOND_FEATURE_SETS[named].name), time.perf_counter() - t)
+    result.timings["preprocess"] = result.timings.get("preprocess", 0.0) + preprocess_seconds
     if src[2] is None and tgt[2] is None:
         return result
     matched = tgt[0].input_vertices if isinstance(tgt[0], PreparedShape) else mesh_arrays(tgt[0])[0]
     result = carry_back(result, matched, src[1], src[2], tgt[1], tgt[2], max_correspondence_distance)
     result.timings["remesh_irregular"] = remesh_seconds
     return result
+
+
+def _least_stretched(first: DeepShellsResult, second: DeepShellsResult, files: tuple[str, str], seconds: float) -> DeepShellsResult:
+    """Of the maps of a set's two feature files, the one whose deformation stretches fewer edges (over 2x).
+
+    Two feature sets trained on the same shapes fail on different pairs: the animal set's two files, on 76 SMAL_r pairs,
+    each put a limb pair or a half of the body elsewhere on about a quarter of them, but rarely on the same ones. Their
+    feature costs are not comparable (each measures agreement with its own features), the geometry is: a wrong basin
+    stretches the surface where the right one bends it (docs/global_matching.md, "Session 29"). ``figures["feature_sets"]``
+    lists both files' fractions and verdicts, ``figures["feature_set"]`` names the file kept; ``timings["second_feature_set"]``
+    is the second registration's time."""
+    entries = [{"file": name, "stretched_edge_fraction": r.quality.figures["stretched_edge_fraction"], "ok": r.quality.ok}
+               for name, r in zip(files, (first, second))]
+    keep_second = entries[1]["stretched_edge_fraction"] < entries[0]["stretched_edge_fraction"]
+    chosen = second if keep_second else first
+    chosen.quality.figures["feature_sets"] = entries
+    chosen.quality.figures["feature_set"] = files[1 if keep_second else 0]
+    chosen.timings["second_feature_set"] = seconds
+    return chosen
 
 
 def feature_model(weights: Any, cfg: Config, px: PreparedShape, py: PreparedShape) -> tuple[SpectralConvFeatures | None, dict]:
@@ -164,7 +196,7 @@ def feature_model(weights: Any, cfg: Config, px: PreparedShape, py: PreparedShap
             return None, figures
     path = Path(weights).resolve()
     # A shipped set named by its file: the verdict's limits measured on that set apply (quality.max_feature_cost_ratio).
-    shipped = next((name for name, file in SHIPPED.items() if file.resolve() == path), None)
+    shipped = shipped_set_of(path)
     if shipped is not None:
         figures.setdefault("weights", shipped)
     stamp = path.stat().st_mtime_ns if path.is_file() else -1  # a missing file: load_weights names it (not cached)

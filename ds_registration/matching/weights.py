@@ -13,7 +13,7 @@ import torch
 
 from ds_registration.matching.features import SpectralConvFeatures
 
-__all__ = ["WeightsError", "WEIGHTS_FORMAT", "SHIPPED_WEIGHTS", "SHIPPED", "save_weights", "load_weights", "shipped_weights",
+__all__ = ["WeightsError", "WEIGHTS_FORMAT", "SHIPPED_WEIGHTS", "SHIPPED", "SECOND_FEATURE_SETS", "shipped_set_of", "save_weights", "load_weights", "shipped_weights",
            "resolve_weights", "is_auto", "weights_option", "weights_fingerprint", "DEFAULT_WEIGHTS"]
 
 WEIGHTS_FORMAT = 1
@@ -86,6 +86,10 @@ SHIPPED = {
     "human": SHIPPED_WEIGHTS,  # FAUST_r train (MODEL_CARD.md)
     "animals": SHIPPED_WEIGHTS.with_name("animals.pt"),  # SMAL_r train (MODEL_CARD_animals.md)
 }
+#: Second feature files of a shipped set, trained on the same shapes another way: the animal set's with every shape first
+#: turned into one pose (:mod:`ds_registration.learning.poses`). The registration runs each file of the set and keeps
+#: the least distorted map (``matching.second_feature_set``; docs/global_matching.md, "Session 29").
+SECOND_FEATURE_SETS = {"animals": SHIPPED_WEIGHTS.with_name("animals_aligned.pt")}
 _ALIASES = {"faust_r": "human", "humans": "human", "animal": "animals", "smal_r": "animals"}
 
 
@@ -100,6 +104,15 @@ def shipped_weights(name: str | None = None) -> Path:
     if not path.is_file():
         raise WeightsError(f"{path}: the shipped weights {key!r} are missing from this installation")
     return path
+
+
+def shipped_set_of(path: "str | os.PathLike") -> "str | None":
+    """The name of the shipped set a weights file belongs to (its main or its second feature file), else ``None``."""
+    path = Path(path).resolve()
+    for name, file in list(SHIPPED.items()) + list(SECOND_FEATURE_SETS.items()):
+        if file.resolve() == path:
+            return name
+    return None
 
 
 DEFAULT_WEIGHTS = "auto"
@@ -149,7 +162,7 @@ def weights_fingerprint(value: "str | os.PathLike | None") -> "str | None":
     if is_auto(value):
         from ds_registration.matching.domains import DOMAINS_FILE
 
-        files = [DOMAINS_FILE] + [SHIPPED[name] for name in sorted(SHIPPED)]
+        files = [DOMAINS_FILE] + [SHIPPED[name] for name in sorted(SHIPPED)] + [SECOND_FEATURE_SETS[name] for name in sorted(SECOND_FEATURE_SETS)]
     else:
         files = [Path(value)]
     digest = hashlib.sha256()

@@ -1,0 +1,52 @@
+"""A shipped set with two feature files (the animals): both registered, the less stretched map kept."""
+
+import numpy as np
+import pytest
+
+from ds_registration.config import ConfigError, load_config
+from ds_registration.matching.weights import SECOND_FEATURE_SETS, SHIPPED, load_weights, shipped_set_of
+
+
+def test_the_animal_set_has_a_second_feature_file_of_the_same_architecture():
+    second = SECOND_FEATURE_SETS["animals"]
+    assert second.is_file() and shipped_set_of(second) == "animals" and shipped_set_of(SHIPPED["animals"]) == "animals"
+    assert shipped_set_of(SHIPPED["human"]) == "human" and "human" not in SECOND_FEATURE_SETS
+    assert load_weights(second).hyperparameters() == load_weights(SHIPPED["animals"]).hyperparameters()
+    a, b = load_weights(second).state_dict(), load_weights(SHIPPED["animals"]).state_dict()
+    assert any(not np.allclose(a[k].numpy(), b[k].numpy()) for k in a)  # another training, not a copy
+
+
+def test_second_feature_set_must_be_a_switch():
+    with pytest.raises(ConfigError, match="matching.second_feature_set must be true or false"):
+        load_config({"matching": {"second_feature_set": "yes"}})
+
+
+@pytest.mark.data
+@pytest.mark.slow
+def test_the_less_stretched_of_the_two_animal_maps_is_kept(shared_data):
+    """SMAL_r lion6 -> dog_alph: the first file's map puts a pair of legs on the wrong side (17.8 x100, flagged, measured
+    session 29); the second file's map is right (3.3) and stretches fewer edges, so the default call keeps it."""
+    import ds_registration as dsr
+    from ds_registration.evaluation import metrics
+    from ds_registration.evaluation.datasets import FolderCollection
+
+    root = shared_data / "SMAL_r_train" / "off_gz"
+    if not root.is_dir():
+        pytest.skip("SMAL_r_train not found under the benchmark data folder")
+    smal = FolderCollection(root)
+    a, b = smal.index("lion6"), smal.index("dog_alph")
+    (va, fa), (vb, fb) = smal.shape(a), smal.shape(b)
+    results = {}
+    for both in (True, False):
+        config = dsr.load_config(None).replace(matching={"second_feature_set": both})
+        result = dsr.registration_deep_shells((va, fa), (vb, fb), config=config)
+        error = 100 * metrics.geodesic_error(vb, fb, np.asarray(result.source_to_target)[smal.gt(a)], smal.gt(b)).mean()
+        results[both] = (error, result)
+    (error, result), (alone, first) = results[True], results[False]
+    figures = result.quality.figures
+    assert figures["weights"] == "animals" and figures["feature_set"] == "animals_aligned.pt"
+    assert [entry["file"] for entry in figures["feature_sets"]] == ["animals.pt", "animals_aligned.pt"]
+    fractions = [entry["stretched_edge_fraction"] for entry in figures["feature_sets"]]
+    assert fractions[1] < fractions[0] and fractions[0] == pytest.approx(first.quality.figures["stretched_edge_fraction"])
+    assert error < 5.0 and alone > 10.0 and not first.quality.ok, (error, alone)
+    assert "feature_set" not in first.quality.figures and result.timings["second_feature_set"] > 0
