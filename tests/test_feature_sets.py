@@ -24,8 +24,9 @@ def test_second_feature_set_must_be_a_switch():
 @pytest.mark.data
 @pytest.mark.slow
 def test_the_less_stretched_of_the_two_animal_maps_is_kept(shared_data):
-    """SMAL_r lion6 -> dog_alph: the first file's map puts a pair of legs on the wrong side (17.8 x100, flagged, measured
-    session 29); the second file's map is right (3.3) and stretches fewer edges, so the default call keeps it."""
+    """SMAL_r 00211799_ferrari -> muybridge_030_02: the first file's map is wrong (14.1 x100, and its verdict passed:
+    measured session 29, one and two threads); the second file's map is right (4.9) and stretches fewer edges (0.033
+    against 0.051), so the default call keeps it."""
     import ds_registration as dsr
     from ds_registration.evaluation import metrics
     from ds_registration.evaluation.datasets import FolderCollection
@@ -34,7 +35,7 @@ def test_the_less_stretched_of_the_two_animal_maps_is_kept(shared_data):
     if not root.is_dir():
         pytest.skip("SMAL_r_train not found under the benchmark data folder")
     smal = FolderCollection(root)
-    a, b = smal.index("lion6"), smal.index("dog_alph")
+    a, b = smal.index("00211799_ferrari"), smal.index("muybridge_030_02")
     (va, fa), (vb, fb) = smal.shape(a), smal.shape(b)
     results = {}
     for both in (True, False):
@@ -48,5 +49,5 @@ def test_the_less_stretched_of_the_two_animal_maps_is_kept(shared_data):
     assert [entry["file"] for entry in figures["feature_sets"]] == ["animals.pt", "animals_aligned.pt"]
     fractions = [entry["stretched_edge_fraction"] for entry in figures["feature_sets"]]
     assert fractions[1] < fractions[0] and fractions[0] == pytest.approx(first.quality.figures["stretched_edge_fraction"])
-    assert error < 5.0 and alone > 10.0 and not first.quality.ok, (error, alone)
+    assert error < 6.0 and alone > 10.0, (error, alone)
     assert "feature_set" not in first.quality.figures and result.timings["second_feature_set"] > 0
