@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from ds_registration.config import ConfigError, load_config
-from ds_registration.matching.weights import SECOND_FEATURE_SETS, SHIPPED, load_weights, shipped_set_of
+from ds_registration.matching.weights import SECOND_FEATURE_SETS, SHIPPED, load_weights, shipped_set_of, weights_fingerprint
 
 
 def test_the_animal_set_has_a_second_feature_file_of_the_same_architecture():
@@ -14,6 +14,11 @@ def test_the_animal_set_has_a_second_feature_file_of_the_same_architecture():
     assert load_weights(second).hyperparameters() == load_weights(SHIPPED["animals"]).hyperparameters()
     a, b = load_weights(second).state_dict(), load_weights(SHIPPED["animals"]).state_dict()
     assert any(not np.allclose(a[k].numpy(), b[k].numpy()) for k in a)  # another training, not a copy
+    import hashlib
+
+    alone = hashlib.sha256(SHIPPED["animals"].read_bytes()).hexdigest()
+    assert weights_fingerprint(str(SHIPPED["animals"])) != alone  # results depend on both files: so does the fingerprint
+    assert weights_fingerprint(str(SHIPPED["human"])) == hashlib.sha256(SHIPPED["human"].read_bytes()).hexdigest()
 
 
 def test_second_feature_set_must_be_a_switch():

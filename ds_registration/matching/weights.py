@@ -165,6 +165,9 @@ def weights_fingerprint(value: "str | os.PathLike | None") -> "str | None":
         files = [DOMAINS_FILE] + [SHIPPED[name] for name in sorted(SHIPPED)] + [SECOND_FEATURE_SETS[name] for name in sorted(SECOND_FEATURE_SETS)]
     else:
         files = [Path(value)]
+        named = shipped_set_of(value) if Path(value).is_file() else None
+        if named in SECOND_FEATURE_SETS:  # the registration reads the set's second file too
+            files.append(SECOND_FEATURE_SETS[named])
     digest = hashlib.sha256()
     for path in files:
         digest.update(Path(path).read_bytes())
