@@ -21,6 +21,13 @@ def test_the_animal_set_has_a_second_feature_file_of_the_same_architecture():
     assert weights_fingerprint(str(SHIPPED["human"])) == hashlib.sha256(SHIPPED["human"].read_bytes()).hexdigest()
 
 
+def test_the_second_file_named_by_its_path_runs_alone():
+    from ds_registration.matching.registration import _names_second_file
+
+    assert _names_second_file(str(SECOND_FEATURE_SETS["animals"]))  # asked for that file: not registered twice
+    assert not any(_names_second_file(w) for w in ("auto", "animals", str(SHIPPED["animals"]), None))
+
+
 def test_second_feature_set_must_be_a_switch():
     with pytest.raises(ConfigError, match="matching.second_feature_set must be true or false"):
         load_config({"matching": {"second_feature_set": "yes"}})

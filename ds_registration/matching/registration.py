@@ -17,6 +17,7 @@ import concurrent.futures
 import dataclasses
 import functools
 import logging
+import os
 import time
 from pathlib import Path
 from typing import Any
@@ -147,7 +148,7 @@ def _register_regularised(source, target, max_correspondence_distance, cfg: Conf
     preprocess_seconds = time.perf_counter() - t
     result = _register(px, py, max_correspondence_distance, cfg, weights, init, init_correspondence)
     named = result.quality.figures.get("weights")
-    if named in SECOND_FEATURE_SETS and cfg.matching.second_feature_set and not warm:
+    if named in SECOND_FEATURE_SETS and cfg.matching.second_feature_set and not warm and not _names_second_file(weights):
         t = time.perf_counter()
         other = _register(px, py, max_correspondence_distance, cfg, SECOND_FEATURE_SETS[named], init)
         if "weights_domain" in result.quality.figures:  # how "auto" chose the set holds for both files
@@ -160,6 +161,14 @@ def _register_regularised(source, target, max_correspondence_distance, cfg: Conf
     result = carry_back(result, matched, src[1], src[2], tgt[1], tgt[2], max_correspondence_distance)
     result.timings["remesh_irregular"] = remesh_seconds
     return result
+
+
+def _names_second_file(weights: Any) -> bool:
+    """Whether ``weights`` is a set's second feature file given by its path: that file alone was asked for."""
+    if not isinstance(weights, (str, os.PathLike)) or is_auto(weights):
+        return False
+    path = resolve_weights(weights)
+    return path is not None and any(path.resolve() == file.resolve() for file in SECOND_FEATURE_SETS.values())
 
 
 def _least_stretched(first: DeepShellsResult, second: DeepShellsResult, files: tuple[str, str], seconds: float) -> DeepShellsResult:
