@@ -62,4 +62,6 @@ def test_the_less_stretched_of_the_two_animal_maps_is_kept(shared_data):
     fractions = [entry["stretched_edge_fraction"] for entry in figures["feature_sets"]]
     assert fractions[1] < fractions[0] and fractions[0] == pytest.approx(first.quality.figures["stretched_edge_fraction"])
     assert error < 6.0 and alone > 10.0, (error, alone)
-    assert "feature_set" not in first.quality.figures and result.timings["second_feature_set"] > 0
+    assert "feature_set" not in first.quality.figures and result.timings["feature_sets"] > 0
+    # One map right, the other with a pair of legs elsewhere: the two files disagree on a good share of the body.
+    assert 0.3 < figures["feature_sets_agreement"] < 0.9, figures["feature_sets_agreement"]

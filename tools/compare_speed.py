@@ -1,13 +1,15 @@
 """Seconds per registration against an earlier commit, in one command (cached preprocessing, same pairs).
 
     python tools/compare_speed.py [--baseline ba90a1a] [--pairs 6] [--config YAML] [--warm]
+                                  [--smal lion3:lion6,cow_alph4:hippo5 --weights animals]
 
 The baseline commit is checked out into a temporary git worktree; each pair is registered alternately by the
 baseline and by this tree, each in a fresh Python process with the same warm preprocessing cache and the same
 shipped weights file, and the registration call alone is timed: the process's first call (imports such as
 Open3D's, weights, first-use costs: ~1 s), or with ``--warm`` a second call of the same pair, what each pair of a
 batch costs. Threads: ``OMP_NUM_THREADS`` (default 1). Prints both medians and their ratio. Research
-data (FAUST_r under ``$DS_REGISTRATION_DATA`` or ../shared/data) is read, never written.
+data (FAUST_r, or with ``--smal`` named pairs of SMAL_r_train, under ``$DS_REGISTRATION_DATA`` or ../shared/data) is
+read, never written.
 """
 
 from __future__ import annotations
@@ -30,6 +32,10 @@ import numpy as np
 spec = json.loads(sys.argv[1])
 sys.path.insert(0, spec["repo"])
 def shape(i):
+    if spec.get("smal"):
+        from ds_registration.evaluation.datasets import FolderCollection
+        shapes = FolderCollection(spec["smal"])
+        return shapes.shape(shapes.index(i))
     root = Path(spec["faust"])
     import trimesh
     m = trimesh.load(root / "off" / f"tr_reg_{i:03d}.off", process=False)
@@ -58,21 +64,25 @@ def main() -> None:
     p.add_argument("--pairs", type=int, default=6)
     p.add_argument("--config", default=None)
     p.add_argument("--warm", action="store_true", help="time a second call in the process (a batch's per-pair cost)")
+    p.add_argument("--smal", default=None, help="pairs of SMAL_r_train shapes by name, 'a:b,c:d' (instead of FAUST_r)")
+    p.add_argument("--weights", default=None, help="weights argument of the call (default: the shipped human file)")
     args = p.parse_args()
     from ds_registration.evaluation.datasets import data_root, faust_r_test_pairs
     from ds_registration.matching.weights import shipped_weights
 
     faust = data_root() / "FAUST_r"
-    weights = str(shipped_weights())
+    smal = str(data_root() / "SMAL_r_train" / "off_gz") if args.smal else None
+    weights = args.weights or str(shipped_weights())
+    pairs = [tuple(pair.split(":")) for pair in args.smal.split(",")] if args.smal else faust_r_test_pairs(args.pairs)
     with tempfile.TemporaryDirectory() as tmp:
         base = Path(tmp) / "baseline"
         subprocess.run(["git", "-C", str(REPO), "worktree", "add", "--detach", str(base), args.baseline], check=True,
                        capture_output=True)
         try:
             times: dict[str, list[float]] = {"baseline": [], "this tree": []}
-            for source, target in faust_r_test_pairs(args.pairs):
-                spec = {"faust": str(faust), "source": source, "target": target, "weights": weights, "config": args.config,
-                        "warm": args.warm}
+            for source, target in pairs:
+                spec = {"faust": str(faust), "smal": smal, "source": source, "target": target, "weights": weights,
+                        "config": args.config, "warm": args.warm}
                 run(REPO, spec)  # warms the cache for both (rigid-invariant preprocessing, same key scheme)
                 times["baseline"].append(run(base, spec))
                 times["this tree"].append(run(REPO, spec))

@@ -146,14 +146,20 @@ def _register_regularised(source, target, max_correspondence_distance, cfg: Conf
     t = time.perf_counter()
     px, py = prepared_input(src[0], cfg), prepared_input(tgt[0], cfg)  # once, for each feature file of the set
     preprocess_seconds = time.perf_counter() - t
-    result = _register(px, py, max_correspondence_distance, cfg, weights, init, init_correspondence)
-    named = result.quality.figures.get("weights")
-    if named in SECOND_FEATURE_SETS and cfg.matching.second_feature_set and not warm and not _names_second_file(weights):
+    named = None if warm or not cfg.matching.second_feature_set else feature_model(weights, cfg, px, py)[1].get("weights")
+    if named in SECOND_FEATURE_SETS and not _names_second_file(weights):
+        # The two files' registrations are independent: side by side they use two cores better than one after the other
+        # (measured 1.06-1.13x on SMAL_r pairs, the same maps).
         t = time.perf_counter()
-        other = _register(px, py, max_correspondence_distance, cfg, SECOND_FEATURE_SETS[named], init)
+        result, other = _side_by_side([
+            lambda: _register(px, py, max_correspondence_distance, cfg, weights, init),
+            lambda: _register(px, py, max_correspondence_distance, cfg, SECOND_FEATURE_SETS[named], init)])
         if "weights_domain" in result.quality.figures:  # how "auto" chose the set holds for both files
             other.quality.figures.setdefault("weights_domain", result.quality.figures["weights_domain"])
-        result = _least_stretched(result, other, (SHIPPED[named].name, SECOND_FEATURE_SETS[named].name), time.perf_counter() - t)
+        result = _least_stretched(result, other, (SHIPPED[named].name, SECOND_FEATURE_SETS[named].name), py,
+                                  time.perf_counter() - t)
+    else:
+        result = _register(px, py, max_correspondence_distance, cfg, weights, init, init_correspondence)
     result.timings["preprocess"] = result.timings.get("preprocess", 0.0) + preprocess_seconds
     if src[2] is None and tgt[2] is None:
         return result
@@ -171,22 +177,30 @@ def _names_second_file(weights: Any) -> bool:
     return path is not None and any(path.resolve() == file.resolve() for file in SECOND_FEATURE_SETS.values())
 
 
-def _least_stretched(first: DeepShellsResult, second: DeepShellsResult, files: tuple[str, str], seconds: float) -> DeepShellsResult:
-    """Of the maps of a set's two feature files, the one whose deformation stretches fewer edges (over 2x).
+def _least_stretched(first: DeepShellsResult, second: DeepShellsResult, files: tuple[str, str], target: PreparedShape,
+                     seconds: float) -> DeepShellsResult:
+    r"""Of the maps of a set's two feature files, the one whose deformation stretches fewer edges (over 2x).
 
     Two feature sets trained on the same shapes fail on different pairs: the animal set's two files, on 76 SMAL_r pairs,
     each put a limb pair or a half of the body elsewhere on about a quarter of them, but rarely on the same ones. Their
     feature costs are not comparable (each measures agreement with its own features), the geometry is: a wrong basin
     stretches the surface where the right one bends it (docs/global_matching.md, "Session 29"). ``figures["feature_sets"]``
-    lists both files' fractions and verdicts, ``figures["feature_set"]`` names the file kept; ``timings["second_feature_set"]``
-    is the second registration's time."""
+    lists both files' fractions and verdicts, ``figures["feature_set"]`` names the file kept,
+    ``figures["feature_sets_agreement"]`` is the share of the source's vertices that the two maps send within
+    :data:`~ds_registration.matching.fusion.AGREEMENT_TOLERANCE` :math:`\cdot\sqrt{\mathrm{area}}` of each other on the
+    ``target`` (reported, not a reason: where the files agree, they can agree on the same wrong legs; docs/global_matching.md,
+    "Session 30"); ``timings["feature_sets"]`` is the two registrations' time, side by side."""
     entries = [{"file": name, "stretched_edge_fraction": r.quality.figures["stretched_edge_fraction"], "ok": r.quality.ok}
                for name, r in zip(files, (first, second))]
     keep_second = entries[1]["stretched_edge_fraction"] < entries[0]["stretched_edge_fraction"]
     chosen = second if keep_second else first
     chosen.quality.figures["feature_sets"] = entries
     chosen.quality.figures["feature_set"] = files[1 if keep_second else 0]
-    chosen.timings["second_feature_set"] = seconds
+    images = target.transform.apply(target.input_vertices)  # the maps' indices are the target's input vertices
+    chosen.quality.figures["feature_sets_agreement"] = map_agreement(
+        np.asarray(first.source_to_target), np.asarray(second.source_to_target), images,
+        np.ones(len(first.source_to_target)), AGREEMENT_TOLERANCE * float(np.sqrt(target.mass.sum())))
+    chosen.timings["feature_sets"] = seconds
     return chosen
 
 
