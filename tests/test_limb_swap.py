@@ -98,3 +98,47 @@ def test_the_verdict_flags_twin_limbs_that_read_better_exchanged():
     assert assess_figures({**right, "limb_swap_margin": -0.005}, cfg).ok
     assert assess_figures({**right, "limb_swap_margin": 0.03}, cfg).ok
     assert assess_figures(right, cfg).ok
+
+
+def test_a_leg_on_its_twin_is_flagged_by_its_short_seam_with_the_animal_set():
+    """The short-jump seam (``short_seam_length``): above ``quality.max_short_seam`` with the animal set, a reason that
+    names the twin limbs; right SMAL_r maps reach 0.23; people's right maps jump as far at the hands and the neck (FAUST_r
+    up to 0.34), so the human set and a weights file of one's own are not judged by it."""
+    import ds_registration as dsr
+    from ds_registration.config import ConfigError
+    from ds_registration.matching.quality import assess_figures
+
+    cfg = dsr.load_config(None)
+    right = {"chirality": 0.95, "stretched_edge_fraction": 0.02, "cycle_error": 0.01, "weights": "animals"}
+    assert assess_figures({**right, "short_seam_length": 0.23}, cfg).ok
+    swapped = assess_figures({**right, "short_seam_length": 0.56}, cfg)
+    assert not swapped.ok and "a limb may sit on its twin" in swapped.reasons[0] and "0.56 x sqrt(area)" in swapped.reasons[0]
+    assert assess_figures({**right, "short_seam_length": 0.56, "weights": "human"}, cfg).ok
+    assert assess_figures({k: v for k, v in right.items() if k != "weights"} | {"short_seam_length": 0.56}, cfg).ok
+    with pytest.raises(ConfigError, match="max_short_seam"):
+        dsr.load_config({"quality": {"max_short_seam": 0.0}})
+
+
+@pytest.mark.data
+@pytest.mark.slow
+def test_a_fox_whose_legs_read_the_wrong_way_round_is_flagged(shared_data):
+    """SMAL_r fox-05 -> muybridge_030: both feature files exchange one pair of twin legs (the features prefer the
+    exchange by 1-4 %; 22-35 geodesic x100 with one thread or two), which orientation, stretching and the long seam all
+    passed (session 29's one unflagged animal failure); the jump around the leg's root flags it. A right map of a dog
+    onto the same fox has no such seam."""
+    root = shared_data / "SMAL_r_train"
+    if not (root / "off_gz" / "fox-05.off.gz").is_file():
+        pytest.skip("SMAL_r_train not found under the benchmark data folder")
+    import ds_registration as dsr
+
+    fox = _smal(root, "fox-05")
+    for source, target, wrong in ((fox, _smal(root, "muybridge_030_02"), True), (_smal(root, "dog2"), fox, False)):
+        (vs, fs, gs), (vt, ft, gt) = source, target
+        result = dsr.registration_deep_shells((vs, fs), (vt, ft))
+        error = 100 * np.linalg.norm(vt[result.correspondence_set[:, 1][gs]] - vt[gt], axis=1).mean()  # unit area
+        figures = result.quality.figures
+        if wrong:
+            assert error > 10.0 and not result.quality.ok, (error, result.quality)
+            assert any("a limb may sit on its twin" in reason for reason in result.quality.reasons), result.quality.reasons
+        else:
+            assert error < 5.0 and result.quality.ok and figures["short_seam_length"] < 0.1, (error, result.quality)

@@ -17,7 +17,9 @@ at the map itself:
   animal scan that every other check passed (docs/global_matching.md, "Session 19");
 * **a seam** (:func:`torn_seam_length`): a map can jump where the smooth deformation cannot tear — around the waist of
   an upper body matched turned round, at the root of a limb on another limb; right maps measured 0 (above a jump of
-  0.15 × √area), a turned upper body that every other check passed 0.21 (docs/global_matching.md, "Session 21");
+  0.15 × √area), a turned upper body that every other check passed 0.21 (docs/global_matching.md, "Session 21"); with
+  the animal set also at a shorter jump (``short_seam_length``, :data:`SHORT_SEAM_JUMP`): a leg on its twin, turned so
+  that orientation holds, jumps by the girdle's width around its root (docs/global_matching.md, "Session 30");
 * **consistency** (:func:`cycle_error`): source → target → source should come back near where it started;
 * **descriptor agreement** (``feature_cost``, ``feature_cost_ratio``: the map's over the expected one of the best
   initial transport plan of the global stage): a cost above 0.6 of chance means the descriptors cannot decide;
@@ -178,6 +180,11 @@ SEAM_JUMP = 0.15
 #: Torn edges shorter in all than this many mean edge lengths are no seam: the steps of a nearest-vertex map on a coarse
 #: mesh (a right map of the CC0 body at 1500 vertices, untrained features: 4.4 edges; the turned upper body: 21).
 SEAM_MIN_EDGES = 5
+#: With the animal set, a map also "jumps" across an edge whose image is this much longer: a leg put on its twin (turned
+#: about its axis, so orientation and distances hold) jumps by the girdle's width around the leg's root, less than
+#: :data:`SEAM_JUMP` (SMAL_r: 0.21-0.56 x sqrt(area) of such seams at this jump; right maps <= 0.23; docs/global_matching.md,
+#: "Session 30"). People's right maps jump this far at the hands and the neck (FAUST_r: up to 0.34), so not with them.
+SHORT_SEAM_JUMP = 0.10
 
 
 def torn_seam_length(source_vertices: np.ndarray, source_faces: np.ndarray, target_vertices: np.ndarray,
@@ -247,6 +254,8 @@ def assess_map(source_vertices: np.ndarray, source_faces: np.ndarray, source_wei
         "largest_stretched_region": largest_stretched_region(source_vertices, deformed_source, source_faces),
         "cycle_error": cycle_error(source_vertices, map_xy, map_yx, scale),
         "torn_seam_length": torn_seam_length(source_vertices, source_faces, target_vertices, target_faces, map_xy),
+        "short_seam_length": torn_seam_length(source_vertices, source_faces, target_vertices, target_faces, map_xy,
+                                              jump=SHORT_SEAM_JUMP),
     }
     if features is not None:
         figures["feature_cost"] = map_feature_cost(features[0], features[1], map_xy, source_weights)
@@ -291,6 +300,11 @@ def assess_figures(figures: dict, config: Config) -> RegistrationQuality:
         reasons.append(f"the map jumps along a seam: source edges {seam:.2f} x sqrt(area) long in all land more than "
                        f"{SEAM_JUMP} x sqrt(area) apart on the target (limit {qc.max_torn_seam}): a part matched turned round, "
                        "or onto another part")
+    short = figures.get("short_seam_length")
+    if short is not None and figures.get("weights") == "animals" and short > qc.max_short_seam:
+        reasons.append(f"a limb may sit on its twin: the map jumps more than {SHORT_SEAM_JUMP} x sqrt(area) across source "
+                       f"edges {short:.2f} x sqrt(area) long in all (limit {qc.max_short_seam} with the animal set), as "
+                       "around the root of a leg attached on the other side")
     if figures["cycle_error"] > qc.max_cycle_error:
         reasons.append(f"the two directions of the map disagree (cycle error {figures['cycle_error']:.3f} > {qc.max_cycle_error}): "
                        "parts slide or fold")
