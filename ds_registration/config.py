@@ -171,7 +171,7 @@ class QualityConfig:
     max_stretched_edges: float = 0.1  # above this fraction of source edges stretched > 2x: torn (wrong parts matched)
     max_cycle_error: float = 0.1  # above this mean source -> target -> source distance / sqrt(area): inconsistent maps
     max_stretched_region: float = 0.09  # above this area fraction in one connected patch of edges stretched > 1.5x: a part slid or torn (right maps: people <= 0.065, animals <= 0.059)
-    max_short_seam: float = 0.3  # animal set: above this length (over sqrt(area)) of source edges whose images land > 0.10 sqrt(area) apart: a leg on its twin (SMAL_r right maps <= 0.23, such swaps 0.21-0.56)
+    max_short_seam: float = 0.3  # animal set: above this length (over sqrt(area)) of source edges whose images land > 0.10 sqrt(area) apart: a leg on its twin (SMAL_r right maps <= 0.23, such swaps 0.21-0.56; not for point-cloud scans, whose Poisson meshes join touching parts)
     max_torn_seam: float = 0.05  # above this length (over sqrt(area)) of source edges whose images land > 0.15 sqrt(area) apart: the map jumps along a seam (a half turned round; right maps: 0, one 0.015)
     max_feature_cost: float = 0.6  # above this fraction of chance: the descriptors barely tell the parts apart, the global pose is a guess (right maps: people <= 0.27, animals <= 0.45)
     min_global_margin: float = 0.0  # below this relative feature-cost margin of the run-off's winner over the runner-up: ambiguous pose

@@ -315,9 +315,12 @@ def register_scan_mesh(
     say("Deep Shells registration" + (" (warm start)" if init_correspondence is not None else ""))
     # A point-cloud scan's Poisson mesh keeps its openings (density-trimmed where no point was: its loops reach 14-36
     # edges, and the scan benchmarks were measured with them open); a mesh given as the scan has its holes closed as
-    # the plain call does (remesh.min_hole_edges).
+    # the plain call does (remesh.min_hole_edges). Its surface also joins parts that touch, where a right map jumps
+    # by a girdle's width: the animal set's short-seam check (quality.max_short_seam) is for meshes (SMAL_r scans: a
+    # right hippo 0.54, and every scan above 10 flagged without it; docs/global_matching.md, "Session 30").
     matching = cfg if scan_mesh.report.get("input") == "mesh" else dataclasses.replace(
-        cfg, remesh=dataclasses.replace(cfg.remesh, min_hole_edges=0))
+        cfg, remesh=dataclasses.replace(cfg.remesh, min_hole_edges=0),
+        quality=dataclasses.replace(cfg.quality, max_short_seam=float("inf")))
     result = registration_deep_shells(
         template, (scan_mesh.vertices, scan_mesh.faces), config=matching, weights=weights,
         init=None if init_correspondence is not None else transform, init_correspondence=init_correspondence,
