@@ -149,7 +149,7 @@ def _register_regularised(source, target, max_correspondence_distance, cfg: Conf
     named = None if warm or not cfg.matching.second_feature_set else feature_model(weights, cfg, px, py)[1].get("weights")
     if named in SECOND_FEATURE_SETS and not _names_second_file(weights):
         # The two files' registrations are independent: side by side they use two cores better than one after the other
-        # (measured 1.06-1.13x on SMAL_r pairs, the same maps).
+        # (1.26x at two threads on four SMAL_r pairs, `tools/compare_speed.py --smal`; the same maps).
         t = time.perf_counter()
         result, other = _side_by_side([
             lambda: _register(px, py, max_correspondence_distance, cfg, weights, init),
