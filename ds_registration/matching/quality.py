@@ -203,16 +203,22 @@ def torn_seam_length(source_vertices: np.ndarray, source_faces: np.ndarray, targ
     and on 8 right maps of animals, 0.33 on the other (a hand mismatched at the seam); 0.21 on the full-resolution SCAPE
     pair 69→56 with its upper body turned round (19.7 ×100, every other check passed), 0.23–0.26 on two animal maps
     with legs on the wrong legs."""
+    return seam_lengths(source_vertices, source_faces, target_vertices, target_faces, map_xy, (jump,), min_edges)[0]
+
+
+def seam_lengths(source_vertices: np.ndarray, source_faces: np.ndarray, target_vertices: np.ndarray,
+                 target_faces: np.ndarray, map_xy: np.ndarray, jumps, min_edges: float = SEAM_MIN_EDGES) -> tuple[float, ...]:
+    """:func:`torn_seam_length` at each of ``jumps``, the edges and their images measured once."""
     v = np.asarray(source_vertices, dtype=np.float64)
     w = np.asarray(target_vertices, dtype=np.float64)
     source_scale, target_scale = np.sqrt(Shape(v, source_faces).area), np.sqrt(Shape(w, target_faces).area)
     if source_scale <= 0 or target_scale <= 0:
-        return 0.0
+        return tuple(0.0 for _ in jumps)
     edges = mesh_edges(source_faces)
     rest = np.linalg.norm(v[edges[:, 0]] - v[edges[:, 1]], axis=1) / source_scale
     image = np.linalg.norm(w[map_xy[edges[:, 0]]] - w[map_xy[edges[:, 1]]], axis=1) / target_scale
-    seam = float(rest[image - rest > jump].sum())
-    return seam if seam >= min_edges * rest.mean() else 0.0
+    seams = [float(rest[image - rest > jump].sum()) for jump in jumps]
+    return tuple(seam if seam >= min_edges * rest.mean() else 0.0 for seam in seams)
 
 
 def cycle_error(source_vertices: np.ndarray, map_xy: np.ndarray, map_yx: np.ndarray, scale: float) -> float:
@@ -248,14 +254,15 @@ def assess_map(source_vertices: np.ndarray, source_faces: np.ndarray, source_wei
     normals_x = vertex_normals(source_vertices, source_faces)
     normals_y = vertex_normals(target_vertices, target_faces)
     scale = float(np.sqrt(source_weights.sum())) if source_weights.sum() > 0 else 1.0
+    seam, short_seam = seam_lengths(source_vertices, source_faces, target_vertices, target_faces, map_xy,
+                                    (SEAM_JUMP, SHORT_SEAM_JUMP))
     figures = {
         "chirality": map_chirality(source_vertices, normals_x, target_vertices[map_xy], normals_y[map_xy], source_weights),
         "stretched_edge_fraction": stretched_edge_fraction(source_vertices, deformed_source, source_faces),
         "largest_stretched_region": largest_stretched_region(source_vertices, deformed_source, source_faces),
         "cycle_error": cycle_error(source_vertices, map_xy, map_yx, scale),
-        "torn_seam_length": torn_seam_length(source_vertices, source_faces, target_vertices, target_faces, map_xy),
-        "short_seam_length": torn_seam_length(source_vertices, source_faces, target_vertices, target_faces, map_xy,
-                                              jump=SHORT_SEAM_JUMP),
+        "torn_seam_length": seam,
+        "short_seam_length": short_seam,
     }
     if features is not None:
         figures["feature_cost"] = map_feature_cost(features[0], features[1], map_xy, source_weights)

@@ -649,8 +649,7 @@ def _seamed(figures: dict, cfg: Config) -> bool:
 
 def _only_the_seam(figures: dict, cfg: Config) -> bool:
     """Whether the seam is the only reason the verdict gives against the map."""
-    relaxed = dataclasses.replace(cfg, quality=dataclasses.replace(cfg.quality, max_torn_seam=float("inf"),
-                                                                   max_short_seam=float("inf")))
+    relaxed = dataclasses.replace(cfg, quality=dataclasses.replace(cfg.quality, max_torn_seam=float("inf")))
     return assess_figures(figures, relaxed).ok
 
 
