@@ -54,6 +54,8 @@ class TrainSettings:
     validate_every: int = 0  # steps between validations on the labelled pairs, if any (0: at the end only)
     snapshot_every: int = 0  # steps between exported weight snapshots (snapshots/weights_step_N.pt; 0: none)
     align_poses: bool = False  # train_folder: every shape first turned onto the first shape's pose by the matcher (learning/poses.py)
+    chirality: float = 0.0  # weight of the left-right term (matching/loss.chirality_loss) against the pair energy (0: off)
+    chirality_shapes: int = 2  # shapes per step whose mirror images the chirality term sees
 
     def __post_init__(self):
         if self.init not in ("lowpass", "random"):
@@ -62,7 +64,9 @@ class TrainSettings:
             raise ValueError(f"train.augment_anisotropic is a probability, got {self.augment_anisotropic!r}")
         if not 0.0 <= self.augment_rotation_deg <= 180.0:
             raise ValueError(f"train.augment_rotation_deg must be in [0, 180], got {self.augment_rotation_deg!r}")
-        for name in ("steps", "pairs_per_step", "samples", "checkpoint_every"):
+        if self.chirality < 0:
+            raise ValueError(f"train.chirality is a weight, at least 0, got {self.chirality!r}")
+        for name in ("steps", "pairs_per_step", "samples", "checkpoint_every", "chirality_shapes"):
             if getattr(self, name) < 1:
                 raise ValueError(f"train.{name} must be at least 1, got {getattr(self, name)!r}")
 
@@ -152,6 +156,7 @@ def train(
     variants: "Sequence[PreparedShape | None] | None" = None,
     validate: "Callable[[SpectralConvFeatures, int], dict] | None" = None,
     poses: "Sequence[np.ndarray] | None" = None,
+    twins: "Sequence[tuple[PreparedShape, np.ndarray]] | None" = None,
 ) -> SpectralConvFeatures:
     """Train on all ordered pairs of ``shapes`` (self-pairs included, as the reference); resumable.
 
@@ -165,7 +170,11 @@ def train(
     called every ``settings.validate_every`` steps and at the end; its dict goes to ``validation.jsonl``.
     Weight snapshots (``snapshots/weights_step_N.pt``) are exported every ``settings.snapshot_every`` steps.
     ``poses[i]`` (3 × 3) turns shape i (and its anisotropic copy) into a common pose before any augmentation
-    (:mod:`ds_registration.learning.poses`). The draws of step ``s`` (pairs, samples, augmentation) depend only on ``(seed, s)``.
+    (:mod:`ds_registration.learning.poses`). ``twins[i]`` is shape i's mirror image and its left-right twin map
+    (:mod:`ds_registration.learning.twins`), which ``settings.chirality`` needs: each step then adds that weight times
+    the mean :func:`~ds_registration.matching.loss.chirality_loss` of ``settings.chirality_shapes`` shapes to the
+    loss (logged as ``chirality``; ``loss`` stays the pairs' OT-shells energy).
+    The draws of step ``s`` (pairs, samples, augmentation) depend only on ``(seed, s)``.
     """
     from tqdm import tqdm
 
@@ -178,6 +187,8 @@ def train(
         raise ValueError("train.augment_anisotropic needs an anisotropic copy of every shape (variants=...)")
     if poses is not None and len(poses) != len(shapes):
         raise ValueError(f"{len(poses)} poses for {len(shapes)} shapes")
+    if settings.chirality > 0 and (twins is None or len(twins) != len(shapes)):
+        raise ValueError("train.chirality needs every shape's mirror image and twin map (twins=...)")
     device = torch.device(device or "cpu")
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -224,12 +235,16 @@ def train(
                     rotations = (turn[0] @ poses[i], turn[1] @ poses[j])
                 jobs.append(PairJob(x, y, np.random.default_rng([settings.seed, step, 2, slot]), rotations))
             losses, grads = step_gradients(model, jobs, cfg, settings.samples, device)
+            extra = {}
+            if settings.chirality > 0:
+                extra["chirality"] = _add_chirality(model, grads, shapes, twins, settings, cfg, step, device)
             optimiser.zero_grad()
             for param, grad in zip(model.parameters(), grads):
                 param.grad = grad
             total = float(sum(losses))
             optimiser.step()
-            log.write(json.dumps({"step": step + 1, "loss": total / len(chosen), "seconds": time.perf_counter() - t}) + "\n")
+            log.write(json.dumps({"step": step + 1, "loss": total / len(chosen), **extra,
+                                  "seconds": time.perf_counter() - t}) + "\n")
             log.flush()
             bar.set_postfix(loss=f"{total / len(chosen):.4g}")
             done = step + 1
@@ -241,6 +256,20 @@ def train(
             if done % settings.checkpoint_every == 0 or done == end:
                 _save_checkpoint(ckpt_path, done, model, optimiser, _count_lines(metrics_path), _count_lines(val_path))
     return _cpu_copy(model).eval()
+
+
+def _add_chirality(model, grads, shapes, twins, settings: TrainSettings, cfg, step: int, device) -> float:
+    """Adds ``settings.chirality`` × the gradient of the mean chirality loss of the step's shapes to ``grads``."""
+    from ds_registration.matching.loss import chirality_loss
+
+    rng = np.random.default_rng([settings.seed, step, 3])
+    chosen = rng.choice(len(shapes), size=min(settings.chirality_shapes, len(shapes)), replace=False)
+    with torch.enable_grad():
+        loss = sum(chirality_loss(model, shapes[i], twins[i][0], twins[i][1], cfg, np.random.default_rng([settings.seed, step, 4, int(i)]),
+                                  settings.samples, device=device) for i in chosen) / len(chosen)
+        for total, g in zip(grads, torch.autograd.grad(settings.chirality * loss, list(model.parameters()))):
+            total += g
+    return float(loss.detach())
 
 
 @dataclasses.dataclass(frozen=True)
@@ -445,8 +474,15 @@ def train_folder(
     if settings.align_poses and len(prepared) > 1:
         out.mkdir(parents=True, exist_ok=True)
         poses = load_or_align_poses(out / "poses.json", prepared, names, cfg, progress=progress).rotations
+    twins = None
+    if settings.chirality > 0:
+        from ds_registration.learning.twins import load_or_find_twins, mirrored_shapes
+
+        out.mkdir(parents=True, exist_ok=True)
+        mirrors = mirrored_shapes(prepared, cfg)
+        twins = list(zip(mirrors, load_or_find_twins(out / "twins.npz", prepared, mirrors, names, cfg, progress=progress)))
     model = train(prepared, out, settings, cfg, progress=progress, stop_after=stop_after, device=device,
-                  variants=variants, validate=validate, poses=poses)
+                  variants=variants, validate=validate, poses=poses, twins=twins)
     steps = _count_lines(out / "metrics.jsonl")
     weights = out / "weights.pt"
     save_weights(model, weights, step=steps, data=str(shapes_dir), shapes=len(names))

@@ -20,7 +20,7 @@ from ds_registration.matching.features import SpectralConvFeatures, spectral_low
 from ds_registration.matching.shells import SpectralShape, ot_shells, shell_weights, solve_deformation, vertex_normals_torch
 from ds_registration.matching.sinkhorn import AbsorptionNeeded, sinkhorn, sinkhorn_readouts, squared_distances
 
-__all__ = ["pair_loss", "pair_loss_reference", "sampled_spectral_shape", "lowpass_principal_directions"]
+__all__ = ["pair_loss", "pair_loss_reference", "chirality_loss", "sampled_spectral_shape", "lowpass_principal_directions"]
 
 
 def lowpass_principal_directions(shapes: Sequence[PreparedShape], out_channels: int, num_eigenpairs: int) -> np.ndarray:
@@ -113,6 +113,49 @@ def pair_loss(model: SpectralConvFeatures, x: PreparedShape, y: PreparedShape, c
             raise RuntimeError("a Sinkhorn scaling needs absorbing, which only the CPU path does; train on the CPU") from None
         replay = _Replay([sample_x, sample_y])
         return pair_loss_reference(model, x, y, config, replay, samples, rotations)
+
+
+def chirality_loss(model: SpectralConvFeatures, x: PreparedShape, mirror: PreparedShape, twin: np.ndarray, config: Config,
+                   rng: np.random.Generator, samples: int, device: "str | torch.device | None" = None,
+                   lateral: float = 0.1) -> torch.Tensor:
+    r"""How much the features confuse a shape's left with its right: a two-way choice per lateral vertex.
+
+    ``mirror`` is :math:`X^m`, the mirror image of :math:`x` vertex for vertex, and ``twin`` the map
+    :math:`\sigma` from :math:`X` to :math:`X^m` that keeps each point at its place of the body
+    (:mod:`ds_registration.learning.twins`); the identity :math:`v \mapsto v` is the mirrored map (vertex :math:`v` of
+    :math:`X^m` is the reflection of :math:`v`, so it sits where :math:`v`'s twin on the other side does). With the
+    features :math:`G` and the matcher's normalised cost :math:`c(v, w) = \lVert G_X(v) - G_{X^m}(w)\rVert^2 / \bar c`
+    (:math:`\bar c` its mean over the samples, held constant), a Sinkhorn plan at :math:`\varepsilon = 2\sigma^2`
+    weighs the two readings of :math:`v` by :math:`e^{-c/\varepsilon}`, so the loss is the cross-entropy of choosing
+    the right one,
+
+    .. math::
+        L = \frac{1}{|S|} \sum_{v \in S} \log\bigl(1 + e^{(c(v, \sigma(v)) - c(v, v)) / \varepsilon}\bigr),
+
+    over the ``samples`` vertices drawn by ``rng`` that lie farther than ``lateral`` :math:`\sqrt{\text{area}}` from
+    their twin (on the midline both readings are right). It is :math:`\log 2` for features blind to orientation and
+    tends to 0 as they tell the sides apart. SHOT carries the orientation (its local frame is right-handed); the
+    spectral convolution decides whether the features keep it.
+    """
+    mc, fc = config.matching, config.features
+    k = max(max(mc.schedule) + 8, fc.num_eigenpairs)
+    device = torch.device(device) if device is not None else model.filter.weight.device
+    twin = np.asarray(twin, dtype=np.int64)
+    if twin.shape != (x.n_vertices,) or mirror.n_vertices != x.n_vertices:
+        raise ValueError(f"the twin map must give one vertex of the {x.n_vertices}-vertex mirror image per vertex")
+    sample = np.sort(rng.choice(x.n_vertices, size=min(samples, x.n_vertices), replace=False))
+    away = np.linalg.norm(x.vertices[sample] - x.vertices[twin[sample]], axis=1) > lateral * np.sqrt(x.mass.sum())
+    cx, cm = _constants(x, k, fc.num_eigenpairs, device), _constants(mirror, k, fc.num_eigenpairs, device)
+    if not away.any():
+        return model.filter.bias.sum() * 0.0
+    idx = lambda a: torch.as_tensor(a, dtype=torch.long, device=device)
+    g = _features_at(model, cx, idx(sample[away]), fc.num_eigenpairs)
+    g_place = _features_at(model, cm, idx(twin[sample[away]]), fc.num_eigenpairs)
+    g_mirror = _features_at(model, cm, idx(sample[away]), fc.num_eigenpairs)
+    scale = squared_distances(g, _features_at(model, cm, idx(sample), fc.num_eigenpairs)).mean().detach().clamp_min(1e-30)
+    eps = 2.0 * mc.sigma**2
+    margin = (((g - g_place) ** 2).sum(1) - ((g - g_mirror) ** 2).sum(1)) / (scale * eps)
+    return torch.nn.functional.softplus(margin).mean()
 
 
 class _Replay:
