@@ -63,7 +63,9 @@ def write_model_card(path, *, name: str, shapes_dir, names: list, settings, meth
         f"{settings.pairs_per_step} pairs per step, **{steps} of {settings.steps} steps "
         f"({steps * settings.pairs_per_step} pairs)**, seed {settings.seed}, start `{settings.init}`. Augmentation: "
         f"rotations up to {settings.augment_rotation_deg:g}°, anisotropic copies with probability {settings.augment_anisotropic:g}"
-        + (f"; every shape first turned onto the pose of `{names[0]}` by the matcher (`poses.json`)." if settings.align_poses and len(names) > 1 else "."),
+        + (f"; every shape first turned onto the pose of `{names[0]}` by the matcher (`poses.json`)." if settings.align_poses and len(names) > 1 else ".")
+        + (f" Left-right term weighted {settings.chirality:g}: {settings.chirality_shapes} shapes a step against their own mirror "
+           "images, each vertex's place on the mirror image found by the matcher (`twins.npz`; no labels)." if settings.chirality > 0 else ""),
         "",
         f"Settings: `{json.dumps(fields)}`.",
         "",
