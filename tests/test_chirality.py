@@ -2,6 +2,8 @@
 mirror image found without labels, features that learn to tell a body's sides apart (and keep it on a pose they have
 not seen), the term's bad settings refused."""
 
+import dataclasses
+
 import numpy as np
 import pytest
 import torch
@@ -90,11 +92,33 @@ def test_features_learn_the_sides_of_a_body_and_keep_them_on_an_unseen_pose(pose
     assert after[1] < 0.7 * before[1]  # the pose it never saw
 
 
-def test_the_chirality_term_needs_its_twins_and_a_weight_of_at_least_zero(posed_bodies, tmp_path):
+def test_training_with_the_term_finds_the_twins_once_and_logs_the_term(posed_bodies, tmp_path, monkeypatch):
+    import json
+
+    from ds_registration.learning import twins as twins_module
+
     shapes, _ = posed_bodies
+    settings = TrainSettings(steps=2, pairs_per_step=2, samples=400, chirality=1.0, chirality_shapes=2, checkpoint_every=1)
+    train(shapes, tmp_path, settings, progress=False)
+    assert (tmp_path / "twins.npz").is_file()
+    rows = [json.loads(line) for line in (tmp_path / "metrics.jsonl").read_text().splitlines()]
+    assert [r["step"] for r in rows] == [1, 2] and all(0.0 < r["chirality"] < 50.0 for r in rows)
+
+    def no_registration(*args, **kwargs):
+        raise AssertionError("the twins are in the run folder: nothing to register on resume")
+
+    monkeypatch.setattr(twins_module, "left_right_twins", no_registration)
+    train(shapes, tmp_path, dataclasses.replace(settings, steps=3), progress=False)  # resumes at step 2
+    assert len((tmp_path / "metrics.jsonl").read_text().splitlines()) == 3
+
+
+def test_the_chirality_term_refuses_bad_settings(posed_bodies, tmp_path):
+    shapes, mirrors = posed_bodies
     with pytest.raises(ValueError, match="train.chirality is a weight"):
         TrainSettings(chirality=-1.0)
     with pytest.raises(ValueError, match="train.chirality_shapes must be at least 1"):
         TrainSettings(chirality=1.0, chirality_shapes=0)
-    with pytest.raises(ValueError, match="needs every shape's mirror image and twin map"):
-        train(shapes, tmp_path, TrainSettings(steps=1, chirality=1.0), progress=False)
+    with pytest.raises(ValueError, match="1 twin maps for 2 shapes"):
+        train(shapes, tmp_path, TrainSettings(steps=1, chirality=1.0), progress=False, twins=[(mirrors[0], np.arange(3))])
+    with pytest.raises(ValueError, match="one vertex of the"):
+        chirality_loss(SpectralConvFeatures(), shapes[0], mirrors[0], np.arange(3), load_config(None), np.random.default_rng(0), 100)

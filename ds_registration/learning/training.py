@@ -171,7 +171,8 @@ def train(
     Weight snapshots (``snapshots/weights_step_N.pt``) are exported every ``settings.snapshot_every`` steps.
     ``poses[i]`` (3 × 3) turns shape i (and its anisotropic copy) into a common pose before any augmentation
     (:mod:`ds_registration.learning.poses`). ``twins[i]`` is shape i's mirror image and its left-right twin map
-    (:mod:`ds_registration.learning.twins`), which ``settings.chirality`` needs: each step then adds that weight times
+    (:mod:`ds_registration.learning.twins`; found and kept in ``out_dir/twins.npz`` when not given), which
+    ``settings.chirality`` needs: each step then adds that weight times
     the mean :func:`~ds_registration.matching.loss.chirality_loss` of ``settings.chirality_shapes`` shapes to the
     loss (logged as ``chirality``; ``loss`` stays the pairs' OT-shells energy).
     The draws of step ``s`` (pairs, samples, augmentation) depend only on ``(seed, s)``.
@@ -187,12 +188,14 @@ def train(
         raise ValueError("train.augment_anisotropic needs an anisotropic copy of every shape (variants=...)")
     if poses is not None and len(poses) != len(shapes):
         raise ValueError(f"{len(poses)} poses for {len(shapes)} shapes")
-    if settings.chirality > 0 and (twins is None or len(twins) != len(shapes)):
-        raise ValueError("train.chirality needs every shape's mirror image and twin map (twins=...)")
+    if twins is not None and len(twins) != len(shapes):
+        raise ValueError(f"{len(twins)} twin maps for {len(shapes)} shapes")
     device = torch.device(device or "cpu")
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     ckpt_path, metrics_path, val_path = out / "checkpoint.pt", out / "metrics.jsonl", out / "validation.jsonl"
+    if settings.chirality > 0 and twins is None:
+        twins = _find_twins(shapes, out / "twins.npz", cfg, progress)
     fc = cfg.features
     torch.manual_seed(settings.seed)
     model = SpectralConvFeatures(352, fc.out_channels, fc.num_cosines, fc.frequency_range, fc.nonlinearity)
@@ -256,6 +259,17 @@ def train(
             if done % settings.checkpoint_every == 0 or done == end:
                 _save_checkpoint(ckpt_path, done, model, optimiser, _count_lines(metrics_path), _count_lines(val_path))
     return _cpu_copy(model).eval()
+
+
+def _find_twins(shapes, path: Path, cfg, progress: bool):
+    """Each shape's mirror image and left-right twin map (learning/twins.py), kept in ``path`` for a resumed run."""
+    import hashlib
+
+    from ds_registration.learning.twins import load_or_find_twins, mirrored_shapes
+
+    keys = [hashlib.sha1(np.ascontiguousarray(p.vertices).tobytes()).hexdigest()[:16] for p in shapes]  # which shapes
+    mirrors = mirrored_shapes(shapes, cfg)
+    return list(zip(mirrors, load_or_find_twins(path, shapes, mirrors, keys, cfg, progress=progress)))
 
 
 def _add_chirality(model, grads, shapes, twins, settings: TrainSettings, cfg, step: int, device) -> float:
@@ -474,15 +488,8 @@ def train_folder(
     if settings.align_poses and len(prepared) > 1:
         out.mkdir(parents=True, exist_ok=True)
         poses = load_or_align_poses(out / "poses.json", prepared, names, cfg, progress=progress).rotations
-    twins = None
-    if settings.chirality > 0:
-        from ds_registration.learning.twins import load_or_find_twins, mirrored_shapes
-
-        out.mkdir(parents=True, exist_ok=True)
-        mirrors = mirrored_shapes(prepared, cfg)
-        twins = list(zip(mirrors, load_or_find_twins(out / "twins.npz", prepared, mirrors, names, cfg, progress=progress)))
     model = train(prepared, out, settings, cfg, progress=progress, stop_after=stop_after, device=device,
-                  variants=variants, validate=validate, poses=poses, twins=twins)
+                  variants=variants, validate=validate, poses=poses)
     steps = _count_lines(out / "metrics.jsonl")
     weights = out / "weights.pt"
     save_weights(model, weights, step=steps, data=str(shapes_dir), shapes=len(names))
