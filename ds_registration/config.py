@@ -121,6 +121,7 @@ class MatchingConfig:
     reanchor_landmarks: int = 64  # farthest-point landmarks of the re-anchoring
     reanchor_points: int = 1000  # the re-anchored races' plan and OT level run on this many farthest points (refinement: all)
     reanchor_margin: float = 0.0  # the re-anchored map replaces the winner when its feature cost is lower by this (relative)
+    reanchor_judge: str = "features"  # the repairs' maps compared by the learned features, or by the low-passed SHOT ("descriptors": session 31)
     limb_swaps: int = 4  # limb-swap races (matching/limb_swap.py): this many twin pairs of extremities raced exchanged; 0 = off
     limb_swap_weights: str = "animals"  # "animals": with the shipped animal set only (people's limbs: the re-anchoring); "any"
     second_feature_set: bool = True  # a shipped set with a second feature file (animals): register with each, keep the map with fewer stretched edges
@@ -153,6 +154,7 @@ class MatchingConfig:
         _choice(self, "limb_swap_weights", ("animals", "any"))
         if self.reanchor_points < 100:
             raise ConfigError(f"matching.reanchor_points must be at least 100, got {self.reanchor_points}")
+        _choice(self, "reanchor_judge", ("features", "descriptors"))
         if any(not 0.0 < keep <= 1.0 for keep in self.reanchor_keep) or self.reanchor_margin < 0.0 or self.reanchor_landmarks < 4:
             raise ConfigError(f"matching.reanchor_keep must list fractions in (0, 1], matching.reanchor_margin be >= 0 and "
                               f"matching.reanchor_landmarks >= 4, got {list(self.reanchor_keep)}, {self.reanchor_margin} "

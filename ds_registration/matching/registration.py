@@ -30,7 +30,7 @@ from ds_registration.geometry.preprocess import PreparedShape
 from ds_registration.geometry.rigid import check_rigid_transform, weighted_kabsch
 from ds_registration.geometry.shape import mesh_arrays
 from ds_registration.matching.adaptation import adapt_features
-from ds_registration.matching.features import SpectralConvFeatures
+from ds_registration.matching.features import SpectralConvFeatures, spectral_lowpass
 from ds_registration.matching.global_stage import Start, choose_start, initial_cost, posed_shape
 from ds_registration.matching.inputs import eigenpairs_needed, prepared_input, resampled_shape, shape_features, spectral_shape
 from ds_registration.matching.remeshed_inputs import carry_back, regularise_input
@@ -352,7 +352,7 @@ def _register(source: Any, target: Any, max_correspondence_distance: float | Non
         winner, fusion_figures = repaired.pop(0)
         figures.update(fusion_figures)
     if repaired:
-        winner = _prefer_reanchored(winner, repaired, cfg, figures)
+        winner = _prefer_reanchored(winner, repaired, cfg, figures, _repair_judge(px, py, cfg))
         winner.timings["reanchor"] += landmark_seconds
     if len(runs) > 1:
         figures.update(_basin_figures(runs, winner, py.vertices, float(np.sqrt(py.mass.sum())), cfg))
@@ -528,13 +528,33 @@ def _anchored_race(px, py, x, y, coarse: np.ndarray, name: str, found: dict, cfg
     return _Run(start, posed, y, refined, {}, _map_figures(px, py, fx, fy, normals, refined.map_xy)), found
 
 
-def _prefer_reanchored(winner: _Run, reanchored: list[tuple[_Run, dict]], cfg: Config, figures: dict) -> _Run:
-    """The re-anchored run that agrees best with the features, when it beats the winner (and keeps orientation, if the
-    winner does); then the limb-swapped run that agrees best, when it beats that map and turns no more of the surface
+def _repair_judge(px, py, cfg: Config):
+    """How the repairs' maps are compared (``matching.reanchor_judge``): by their agreement with the learned features
+    (the run's ``feature_cost``), or with the low-passed SHOT, which keeps the side of the body that the trained
+    features lose (docs/training.md, "Session 31")."""
+    if cfg.matching.reanchor_judge == "features":
+        return lambda run: run.figures["feature_cost"]
+    k = cfg.features.num_eigenpairs
+    dx, dy = (spectral_lowpass(p.shot, p.evecs[:, :k], p.mass) for p in (px, py))
+    costs: dict = {}
+
+    def cost(run: _Run) -> float:
+        if id(run) not in costs:
+            costs[id(run)] = map_feature_cost(dx, dy, run.refined.map_xy, px.mass)
+        return costs[id(run)]
+
+    return cost
+
+
+def _prefer_reanchored(winner: _Run, reanchored: list[tuple[_Run, dict]], cfg: Config, figures: dict,
+                       judge=lambda run: run.figures["feature_cost"]) -> _Run:
+    """The re-anchored run that agrees best with the features (``judge``: the run's cost, lower is better; see
+    :func:`_repair_judge`), when it beats the winner (and keeps orientation, if the winner does); then the limb-swapped
+    run that agrees best, when it beats that map and turns no more of the surface
     inside out (:data:`LIMB_SWAP_CHIRALITY_DROP`). Measured: the re-anchoring repairs limbs paired with the target's
     nearest limb instead of their own (docs/global_matching.md, "Session 9: re-anchoring"), the swaps twin legs
     exchanged (session 28)."""
-    cost = winner.figures["feature_cost"]
+    cost = judge(winner)
     upright = winner.figures["chirality"] >= UPRIGHT_CHIRALITY
     factor = 1.0 - cfg.matching.reanchor_margin
     chosen = winner
@@ -542,19 +562,19 @@ def _prefer_reanchored(winner: _Run, reanchored: list[tuple[_Run, dict]], cfg: C
         allowed = [run for run, found in reanchored if ("swap" in found) == swapped
                    and _admissible(run.figures["chirality"], upright)
                    and (not swapped or run.figures["chirality"] >= chosen.figures["chirality"] - LIMB_SWAP_CHIRALITY_DROP)]
-        best = min(allowed, key=lambda run: run.figures["feature_cost"], default=None)
-        if best is not None and best.figures["feature_cost"] < factor * chosen.figures["feature_cost"]:
+        best = min(allowed, key=judge, default=None)
+        if best is not None and judge(best) < factor * judge(chosen):
             chosen = best
     taken = chosen is not winner
     # How close the other reading of the twin limbs came: the cheapest map that assigns them the other way (admissible).
     chosen_swapped = "swap" in next((found for run, found in reanchored if run is chosen), {})
-    others = [run.figures["feature_cost"] for run, found in reanchored
+    others = [judge(run) for run, found in reanchored
               if ("swap" in found) != chosen_swapped and _admissible(run.figures["chirality"], upright)]
     if chosen_swapped:
         others.append(cost)
     if any("swap" in found for _, found in reanchored) and others:
-        figures["limb_swap_margin"] = float((min(others) - chosen.figures["feature_cost"]) / max(chosen.figures["feature_cost"], 1e-30))
-    figures["reanchor"] = {"taken": chosen.start.name if taken else None, "winner_feature_cost": cost,
+        figures["limb_swap_margin"] = float((min(others) - judge(chosen)) / max(judge(chosen), 1e-30))
+    figures["reanchor"] = {"taken": chosen.start.name if taken else None, "winner_feature_cost": cost, "judge": cfg.matching.reanchor_judge,
                            "candidates": [{**{k: found[k] for k in ("keep", "swap") if k in found},
                                            "feature_cost": run.figures["feature_cost"],
                                            "chirality": run.figures["chirality"], "anchors": found["anchors"]}
