@@ -83,6 +83,8 @@ def test_limb_swap_settings_out_of_range_are_refused():
         dsr.load_config({"matching": {"limb_swaps": -1}})
     with pytest.raises(ConfigError, match="limb_swap_weights"):
         dsr.load_config({"matching": {"limb_swap_weights": "humans"}})
+    with pytest.raises(ConfigError, match=r"matching.reanchor_judge must be one of \['features', 'descriptors'\]"):
+        dsr.load_config({"matching": {"reanchor_judge": "shot"}})
 
 
 def test_the_verdict_flags_twin_limbs_that_read_better_exchanged():
