@@ -151,8 +151,9 @@ def chirality_loss(model: SpectralConvFeatures, x: PreparedShape, mirror: Prepar
     idx = lambda a: torch.as_tensor(a, dtype=torch.long, device=device)
     g = _features_at(model, cx, idx(sample[away]), fc.num_eigenpairs)
     g_place = _features_at(model, cm, idx(twin[sample[away]]), fc.num_eigenpairs)
-    g_mirror = _features_at(model, cm, idx(sample[away]), fc.num_eigenpairs)
-    scale = squared_distances(g, _features_at(model, cm, idx(sample), fc.num_eigenpairs)).mean().detach().clamp_min(1e-30)
+    g_mirror_sample = _features_at(model, cm, idx(sample), fc.num_eigenpairs)
+    g_mirror = g_mirror_sample[torch.as_tensor(away, device=device)]
+    scale = squared_distances(g, g_mirror_sample).mean().detach().clamp_min(1e-30)
     eps = 2.0 * mc.sigma**2
     margin = (((g - g_place) ** 2).sum(1) - ((g - g_mirror) ** 2).sum(1)) / (scale * eps)
     return torch.nn.functional.softplus(margin).mean()
