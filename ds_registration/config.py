@@ -176,7 +176,7 @@ class QualityConfig:
     max_short_seam: float = 0.3  # animal set: above this length (over sqrt(area)) of source edges whose images land > 0.10 sqrt(area) apart: a leg on its twin (SMAL_r right maps <= 0.23, such swaps 0.21-0.56; not for point-cloud scans, whose Poisson meshes join touching parts)
     max_torn_seam: float = 0.05  # above this length (over sqrt(area)) of source edges whose images land > 0.15 sqrt(area) apart: the map jumps along a seam (a half turned round; right maps: 0, one 0.015)
     max_feature_cost: float = 0.6  # above this fraction of chance: the descriptors barely tell the parts apart, the global pose is a guess (right maps: people <= 0.27, animals <= 0.45)
-    min_global_margin: float = 0.0  # below this relative feature-cost margin of the run-off's winner over the runner-up: ambiguous pose
+    min_global_margin: float = 0.0  # below this relative feature-cost margin of the map over the best other start that keeps orientation as it does: ambiguous pose
     max_feature_cost_ratio: float = 1.65  # with the shipped human set: above, the map agrees with the features far worse than the best initial plan (right maps <= 1.61)
     min_basin_margin: float = 0.0  # > 0: the best start of another basin must end this much worse by the features (relative; off: 12 % false alarms at 2500 vertices)
     min_rescue_margin: float = 0.05  # a map of the upright rescue (every start mirrored) must beat the mirrored runner-up by this

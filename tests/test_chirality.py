@@ -12,7 +12,8 @@ from ds_registration import preprocess
 from ds_registration.assets.template import load_human_template, pose_template, random_pose
 from ds_registration.config import load_config
 from ds_registration.learning.training import TrainSettings, train
-from ds_registration.learning.twins import left_right_twins, load_or_find_twins, mirror_image, mirrored_shapes
+from ds_registration.geometry.shape import mirror_image
+from ds_registration.learning.twins import left_right_twins, load_or_find_twins, mirrored_shapes
 from ds_registration.matching.features import SpectralConvFeatures
 from ds_registration.matching.loss import chirality_loss, lowpass_principal_directions
 

@@ -198,3 +198,29 @@ def test_decimated_variant_retriangulates_every_shape_by_edge_collapse_and_carri
     assert np.linalg.norm(dv[dec.gt(80)] - v[plain.gt(80)], axis=1).max() < 0.05 * np.sqrt(Shape(v, f).area)
     assert abs(Shape(dv, df).area / Shape(v, f).area - 1) < 0.05  # the same surface (Loop shrinks a coarse sphere a little)
     assert np.array_equal(dec.shape(80)[0], evaluation_dataset("faust_r_decimated", tmp_path / "data").shape(80)[0])
+
+
+def test_mirrored_targets_are_scored_against_the_orientation_preserving_truth(shared_data):
+    """``faust_r_mirrored``: every target reflected (faces rewound), sources as they are; the right map onto a mirror
+    image keeps orientation, so the target's ground truth is the symmetric one (``.sym.vts``) and the map to the plain
+    labels turns every triangle inside out."""
+    from ds_registration.evaluation.datasets import evaluation_dataset
+    from ds_registration.geometry.shape import Shape, vertex_normals
+    from ds_registration.matching.quality import map_chirality
+
+    plain, mirrored = (evaluation_dataset(name, shared_data) for name in ("faust_r", "faust_r_mirrored"))
+    vs, fs = (np.asarray(a) for a in mirrored.source_shape(80))
+    vt, ft = (np.asarray(a) for a in mirrored.shape(84))
+    assert mirrored.name == "faust_r_mirrored" and np.array_equal(vs, plain.shape(80)[0])
+    assert np.allclose(vt * [-1, 1, 1], plain.shape(84)[0])
+    assert np.linalg.det(vt[ft]).sum() > 0  # signed volume: the normals still point out
+    source, ns, nt, mass = plain.gt(80), vertex_normals(vs, fs), vertex_normals(vt, ft), Shape(vs, fs).vertex_areas
+    for truth, sign in ((mirrored.target_gt(84), 1), (mirrored.target_gt_sym(84), -1)):
+        partner = np.full(len(vs), -1)
+        partner[source] = truth
+        keep = partner >= 0
+        chirality = map_chirality(vs[keep], ns[keep], vt[partner[keep]], nt[partner[keep]], mass[keep])
+        assert sign * chirality > 0.7, (sign, chirality)
+    assert np.array_equal(mirrored.target_gt(84), plain.gt_sym(84)) and np.array_equal(mirrored.target_gt_sym(84), plain.gt(84))
+    with pytest.raises(ValueError, match="does not have"):
+        evaluation_dataset("scape_rotated").__class__(shared_data, mirrored=True)

@@ -18,7 +18,7 @@ def test_evaluation_datasets_pair_lists_without_data(tmp_path):
     for name in (n for n in EVALUATION_DATASETS if n != "folder"):
         ds = evaluation_dataset(name, tmp_path / "missing")  # lazy: no data read yet
         assert ds.name == name and ds.anisotropic == ("_anisotropic" in name) and ds.rotated == name.endswith("_rotated")
-        assert ds.graded == ("_graded" in name) and ds.decimated == ("_decimated" in name)
+        assert ds.graded == ("_graded" in name) and ds.decimated == ("_decimated" in name) and ds.mirrored == ("_mirrored" in name)
         pairs = ds.test_pairs()
         assert len(pairs) == 24 == len(set(pairs)) and pairs == ds.test_pairs(24)
         assert all(a in ds.test_ids and b in ds.test_ids and a != b for a, b in pairs)

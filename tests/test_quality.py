@@ -383,3 +383,30 @@ def test_a_shipped_set_named_by_hand_is_judged_as_that_set():
     assert feature_model("shipped", cfg, None, None)[1] == {"weights": "human"}
     assert feature_model(str(shipped_weights("animals")), cfg, None, None)[1] == {"weights": "animals"}
     assert feature_model(None, cfg, None, None)[1] == {}
+
+
+def test_an_ambiguous_pose_is_one_that_keeps_orientation():
+    """A mirrored rival cheaper by the (side-blind) features is no other pose: the upright winner is not flagged for it
+    (7 of the 15 animal false alarms, session 32); an upright rival as cheap is, and so is any rival of a mirrored map."""
+    from types import SimpleNamespace
+
+    from ds_registration.matching.quality import assess_figures
+    from ds_registration.matching.registration import _pose_margin
+
+    def run(name, cost, chirality):
+        return SimpleNamespace(start=SimpleNamespace(name=name), figures={"feature_cost": cost, "chirality": chirality})
+
+    cost = lambda r: r.figures["feature_cost"]  # noqa: E731
+    winner = run("features", 0.20, 0.95)
+    mirrored, upright = run("features+turn_major", 0.18, -0.6), run("intrinsic", 0.19, 0.8)
+    assert _pose_margin(winner, [mirrored], cost) == {"pose_margin": None, "pose_runner_up": None}
+    found = _pose_margin(winner, [mirrored, upright], cost)
+    assert found["pose_runner_up"] == "intrinsic" and found["pose_margin"] == pytest.approx(-0.05)
+    assert _pose_margin(run("intrinsic", 0.20, 0.1), [mirrored], cost)["pose_runner_up"] == "features+turn_major"
+
+    cfg = load_config(None)
+    right = {"chirality": 0.95, "stretched_edge_fraction": 0.01, "cycle_error": 0.01, "runoff_margin": -0.1,
+             "runoff_runner_up": "features+turn_major"}
+    assert assess_figures({**right, "pose_margin": None}, cfg).ok
+    flagged = assess_figures({**right, **found}, cfg)
+    assert not flagged.ok and flagged.reasons[0].startswith("ambiguous global pose: the start 'intrinsic'")

@@ -552,14 +552,14 @@ def _score_pair(ds: EvaluationDataset, a: int, b: int, run: dict, geodesics: "ev
     """Errors and MIPS of one registered pair: writes ``errors/``, ``mips/`` and returns the pair's record."""
     key = _pair_key(a, b)
     (va, fa), (vb, fb) = ds.source_shape(a), ds.shape(b)
-    gta, gtb = ds.gt(a), ds.gt(b)
+    gta, gtb = ds.gt(a), ds.target_gt(b)
     s2t, nn = run["source_to_target"], nearest_neighbour_xyz(va, vb)
     errors = ev.geodesic_error(vb, fb, s2t[gta], gtb, geodesics=geodesics)
     nn_errors = ev.geodesic_error(vb, fb, nn[gta], gtb, geodesics=geodesics)
     sym = None
     if ds.has_gt_sym:
         try:  # error against the mirrored ground truth: low when the map is a left-right flip
-            sym = float(100 * ev.geodesic_error(vb, fb, s2t[gta], ds.gt_sym(b), geodesics=geodesics).mean())
+            sym = float(100 * ev.geodesic_error(vb, fb, s2t[gta], ds.target_gt_sym(b), geodesics=geodesics).mean())
         except (OSError, ValueError):
             pass
     mips = ev.mips_distortion(va, fa, vb[s2t])

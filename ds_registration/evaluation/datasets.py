@@ -393,13 +393,16 @@ class EvaluationDataset:
     ``name``
         The dataset's name (``faust_r``, ``scape``, ``faust_r_anisotropic``, ``scape_anisotropic``, ``faust_r_graded``,
         ``scape_graded``, ``faust_r_decimated``, ``scape_decimated``, ``scape_original`` (the published 12,500-vertex
-        meshes), and each of them with ``_rotated``: every source turned by a uniformly random rotation, seeded by its id).
+        meshes), and each of them with ``_rotated``: every source turned by a uniformly random rotation, seeded by its id);
+        ``faust_r_mirrored[_rotated]``: every target reflected (:func:`~ds_registration.geometry.shape.mirror_image`).
     ``shape(i) -> (V, F)``
         Shape ``i`` as a target: the plain shape, or for the ``*_graded`` variants another triangulation of it whose
         density varies smoothly across the body (:func:`ds_registration.evaluation.synthetic.graded_remesh`, seeded by
         ``i``; 5000–7000 vertices), or for the ``*_decimated`` variants by an edge collapser
         (:func:`ds_registration.evaluation.synthetic.decimated_remesh`, 5000 vertices, density following curvature):
         every shape, source or target, is re-sampled on its own, and :meth:`gt` follows it.
+        For the ``*_mirrored`` variants the target is reflected in a plane, faces rewound: a mirrored body is a body,
+        whose left side is where the original's right side was.
     ``source_shape(i) -> (V, F)``
         Shape ``i`` as a source: the target shape, or for the ``*_anisotropic`` variants
         ``refine_region(V, F, rounds=1)`` (:func:`ds_registration.evaluation.synthetic.refine_region`: the faces on
@@ -416,6 +419,10 @@ class EvaluationDataset:
         ``"intra"`` / ``"inter"`` subject where that means something (FAUST_r), else ``None``.
     ``gt_sym(i)`` (optional: ``has_gt_sym``)
         Like :meth:`gt` at the left-right mirrored template point.
+    ``target_gt(i)``, ``target_gt_sym(i)``
+        The ground truth on shape ``i`` as a target: :meth:`gt` and :meth:`gt_sym`, exchanged for the ``*_mirrored``
+        variants — the right map onto a mirror image keeps orientation (the source's left hand onto the hand that is a
+        left hand on the mirrored body: ``gt_sym``), and the map to ``gt`` is the mirrored one.
 
     Construction is cheap and never reads data: the underlying collection is opened on first use
     (:attr:`base`; a missing data folder then raises :class:`FileNotFoundError`), and refined sources
@@ -427,23 +434,28 @@ class EvaluationDataset:
     has_gt_sym: bool = False
 
     def __init__(self, root: "str | os.PathLike | None" = None, anisotropic: bool = False, rotated: bool = False,
-                 graded: bool = False, decimated: bool = False):
+                 graded: bool = False, decimated: bool = False, mirrored: bool = False):
         if sum((bool(anisotropic), bool(graded), bool(decimated))) > 1:
             raise ValueError("a dataset is at most one of anisotropic (sources refined on one half), graded or decimated "
                              "(every shape re-sampled)")
+        if mirrored and not self.has_gt_sym:
+            raise ValueError(f"a mirrored target is scored against the left-right symmetric ground truth (.sym.vts), "
+                             f"which {self.base_name} does not have")
+        self.mirrored = bool(mirrored)
         self._root = root
         self.anisotropic = bool(anisotropic)
         self.rotated = bool(rotated)
         self.graded = bool(graded)
         self.decimated = bool(decimated)
         self.name = (self.base_name + ("_anisotropic" if self.anisotropic else "") + ("_graded" if self.graded else "")
-                     + ("_decimated" if self.decimated else "") + ("_rotated" if self.rotated else ""))
+                     + ("_decimated" if self.decimated else "") + ("_mirrored" if self.mirrored else "")
+                     + ("_rotated" if self.rotated else ""))
         self._sources: dict[int, tuple[np.ndarray, np.ndarray]] = {}
         self._resampled: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
 
     def __repr__(self) -> str:
         return (f"{type(self).__name__}(root={self._root!r}, anisotropic={self.anisotropic}, rotated={self.rotated}, "
-                f"graded={self.graded}, decimated={self.decimated})")
+                f"graded={self.graded}, decimated={self.decimated}, mirrored={self.mirrored})")
 
     def _open(self):
         raise NotImplementedError
@@ -464,6 +476,14 @@ class EvaluationDataset:
         return self.graded or self.decimated
 
     def shape(self, i: int) -> tuple[np.ndarray, np.ndarray]:
+        if self.mirrored:
+            from ds_registration.geometry.shape import mirror_image
+
+            return mirror_image(*self._served_shape(i))
+        return self._served_shape(i)
+
+    def _served_shape(self, i: int) -> tuple[np.ndarray, np.ndarray]:
+        """Shape ``i`` before any mirroring (the source's geometry)."""
         if self._retriangulated:
             return self._resampled_shape(int(i))[:2]
         return self.base.shape(int(i))
@@ -489,9 +509,9 @@ class EvaluationDataset:
 
     def source_shape(self, i: int) -> tuple[np.ndarray, np.ndarray]:
         if not (self.anisotropic or self.rotated):
-            return self.shape(i)
+            return self._served_shape(i)
         if int(i) not in self._sources:
-            v, f = self.shape(i)
+            v, f = self._served_shape(i)
             if self.anisotropic:
                 from ds_registration.evaluation.synthetic import refine_region
 
@@ -508,6 +528,12 @@ class EvaluationDataset:
 
     def gt(self, i: int) -> np.ndarray:
         return self._carry(i, self.base.gt(int(i)))
+
+    def target_gt(self, i: int) -> np.ndarray:
+        return self.gt_sym(i) if self.mirrored else self.gt(i)
+
+    def target_gt_sym(self, i: int) -> np.ndarray:
+        return self.gt(i) if self.mirrored else self.gt_sym(i)
 
     def fixed_pairs(self) -> list[tuple[int, int]]:
         raise NotImplementedError
@@ -666,7 +692,7 @@ EVALUATION_DATASETS: tuple[str, ...] = (
     "faust_r_rotated", "scape_rotated", "faust_r_anisotropic_rotated", "scape_anisotropic_rotated",
     "faust_r_graded_rotated", "scape_graded_rotated", "faust_r_decimated", "scape_decimated",
     "faust_r_decimated_rotated", "scape_decimated_rotated", "scape_original", "scape_original_rotated",
-    "folder",
+    "faust_r_mirrored", "faust_r_mirrored_rotated", "folder",
 )
 
 
@@ -678,10 +704,12 @@ def evaluation_dataset(name: str, root: "str | os.PathLike | None" = None) -> Ev
         return FolderEvaluation(root)
     rotated = name.endswith("_rotated")
     plain = name.removesuffix("_rotated")
+    mirrored = plain.endswith("_mirrored")
+    plain = plain.removesuffix("_mirrored")
     base = plain.removesuffix("_anisotropic").removesuffix("_graded").removesuffix("_decimated")
     kind = {"faust_r": FaustREvaluation, "scape": ScapeEvaluation, "scape_original": ScapeOriginalEvaluation}[base]
     return kind(root, anisotropic=plain.endswith("_anisotropic"), rotated=rotated, graded=plain.endswith("_graded"),
-                decimated=plain.endswith("_decimated"))
+                decimated=plain.endswith("_decimated"), mirrored=mirrored)
 
 
 #: (subject, template) FAUST_r pairs of the scan benchmarks (``tools/scan_bench.py``, ``tools/partial_bench.py``):

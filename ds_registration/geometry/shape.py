@@ -32,6 +32,7 @@ __all__ = [
     "normalise",
     "face_normals",
     "vertex_normals",
+    "mirror_image",
 ]
 
 
@@ -197,6 +198,11 @@ def vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
         acc[:, c] = np.bincount(idx, weights=np.repeat(cross[:, c], 3), minlength=n)
     norm = np.linalg.norm(acc, axis=1, keepdims=True)
     return np.divide(acc, norm, out=np.zeros_like(acc), where=norm > 0)
+
+
+def mirror_image(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The mesh reflected in the plane :math:`x_1 = 0`, faces rewound (outward normals stay outward)."""
+    return np.asarray(vertices, dtype=np.float64) * np.array([-1.0, 1.0, 1.0]), np.ascontiguousarray(np.asarray(faces)[:, ::-1])
 
 
 def mesh_arrays(obj: Any) -> tuple[np.ndarray, np.ndarray]:

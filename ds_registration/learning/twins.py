@@ -28,15 +28,11 @@ from typing import Any, Sequence
 import numpy as np
 
 from ds_registration.geometry.preprocess import PreparedShape, preprocess
+from ds_registration.geometry.shape import mirror_image
 
 logger = logging.getLogger(__name__)
 
-__all__ = ["mirror_image", "mirrored_shapes", "left_right_twins", "load_or_find_twins"]
-
-
-def mirror_image(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """The mesh reflected in the plane :math:`x_1 = 0`, faces rewound (outward normals stay outward)."""
-    return np.asarray(vertices, dtype=np.float64) * np.array([-1.0, 1.0, 1.0]), np.ascontiguousarray(np.asarray(faces)[:, ::-1])
+__all__ = ["mirrored_shapes", "left_right_twins", "load_or_find_twins"]
 
 
 def mirrored_shapes(shapes: Sequence[PreparedShape], config=None) -> list[PreparedShape]:

@@ -285,7 +285,7 @@ def feature_cost_ratio_exceeded(figures: dict, limit: float) -> bool:
 
 
 def assess_figures(figures: dict, config: Config) -> RegistrationQuality:
-    """The verdict from the figures of :func:`assess_map` (plus ``runoff_margin`` when several starts were
+    """The verdict from the figures of :func:`assess_map` (plus ``runoff_margin`` and ``pose_margin`` when several starts were
     run to the end): every check of ``config.quality`` that fails becomes a reason in words."""
     qc = config.quality
     reasons = []
@@ -329,9 +329,9 @@ def assess_figures(figures: dict, config: Config) -> RegistrationQuality:
         reasons.append(f"orientation rescued: every start ended mirrored (descriptors that confuse left and right), and the "
                        f"upright map agrees only {100 * margin:.1f} % better with them than the mirrored "
                        f"{figures.get('runoff_runner_up')!r} (need {100 * qc.min_rescue_margin:.1f} %)")
-    elif margin is not None and margin < qc.min_global_margin:
-        reasons.append(f"ambiguous global pose: the start {figures.get('runoff_runner_up')!r} ends almost as close to the "
-                       f"features ({100 * margin:.1f} % worse, need {100 * qc.min_global_margin:.1f} %)")
+    elif figures.get("pose_margin") is not None and figures["pose_margin"] < qc.min_global_margin:
+        reasons.append(f"ambiguous global pose: the start {figures.get('pose_runner_up')!r} ends almost as close to the "
+                       f"features ({100 * figures['pose_margin']:.1f} % worse, need {100 * qc.min_global_margin:.1f} %)")
     swap = figures.get("limb_swap_margin")
     if swap is not None and swap < qc.min_limb_swap_margin:
         reasons.append(f"two readings of twin limbs: the map with a pair of them exchanged agrees {-100 * swap:.1f} % better with "

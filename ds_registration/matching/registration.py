@@ -352,7 +352,7 @@ def _register(source: Any, target: Any, max_correspondence_distance: float | Non
         winner, fusion_figures = repaired.pop(0)
         figures.update(fusion_figures)
     if repaired:
-        winner = _prefer_reanchored(winner, repaired, cfg, figures, _repair_judge(px, py, cfg))
+        winner = _prefer_reanchored(winner, repaired, cfg, figures, _repair_judge(px, py, cfg), runs)
         winner.timings["reanchor"] += landmark_seconds
     if len(runs) > 1:
         figures.update(_basin_figures(runs, winner, py.vertices, float(np.sqrt(py.mass.sum())), cfg))
@@ -460,7 +460,21 @@ def _run_off(runs: list[_Run], cfg: Config) -> tuple[_Run, dict]:
         best.timings[f"runoff.{key}"] = sum(r.timings.get(key, 0.0) for r in runs if r is not best)
     return best, {"runoff_margin": float((second.figures["feature_cost"] - cost) / max(cost, 1e-30)),
                   "runoff_runner_up": second.start.name if second.start is not None else None,
-                  "runoff_candidates": [{"start": r.start.name, **r.figures} for r in runs if r.start is not None]}
+                  "runoff_candidates": [{"start": r.start.name, **r.figures} for r in runs if r.start is not None],
+                  **_pose_margin(best, [r for r in runs if r is not best], lambda r: r.figures["feature_cost"])}
+
+
+def _pose_margin(chosen: _Run, rivals: list[_Run], cost) -> dict:
+    """How much better ``chosen`` agrees with the descriptors (``cost``, lower is better) than the best rival start that
+    keeps orientation when it does: ``pose_margin`` (None without such a rival), the verdict's "ambiguous global pose".
+    A mirrored rival is no other pose (a rigid start cannot mirror); side-blind features often prefer one (measured
+    with the animal set: 7 of the 15 false alarms on 76 SMAL_r pairs, docs/global_matching.md, "Session 32")."""
+    upright = chosen.figures["chirality"] >= UPRIGHT_CHIRALITY
+    allowed = [r for r in rivals if r.start is not None and _admissible(r.figures["chirality"], upright)]
+    rival = min(allowed, key=cost, default=None)
+    if rival is None:
+        return {"pose_margin": None, "pose_runner_up": None}
+    return {"pose_margin": float((cost(rival) - cost(chosen)) / max(cost(chosen), 1e-30)), "pose_runner_up": rival.start.name}
 
 
 def _basin_figures(runs: list[_Run], winner: _Run, target_vertices: np.ndarray, scale: float, cfg: Config) -> dict:
@@ -547,7 +561,7 @@ def _repair_judge(px, py, cfg: Config):
 
 
 def _prefer_reanchored(winner: _Run, reanchored: list[tuple[_Run, dict]], cfg: Config, figures: dict,
-                       judge=lambda run: run.figures["feature_cost"]) -> _Run:
+                       judge=lambda run: run.figures["feature_cost"], runs: "list[_Run] | None" = None) -> _Run:
     """The re-anchored run that agrees best with the features (``judge``: the run's cost, lower is better; see
     :func:`_repair_judge`), when it beats the winner (and keeps orientation, if the winner does); then the limb-swapped
     run that agrees best, when it beats that map and turns no more of the surface
@@ -592,6 +606,9 @@ def _prefer_reanchored(winner: _Run, reanchored: list[tuple[_Run, dict]], cfg: C
         rival_cost, rival = min(rivals + [(cost, winner.start.name)])
         figures["runoff_margin"] = float((rival_cost - other_cost) / max(other_cost, 1e-30))
         figures["runoff_runner_up"] = rival
+    if runs:
+        # The repair's own origin is the same pose; the other starts are weighed in the cost that chose the repair.
+        figures.update(_pose_margin(chosen, [r for r in runs if r is not winner and r.start.name != winner.start.name], judge))
     return chosen
 
 
