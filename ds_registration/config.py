@@ -172,7 +172,8 @@ class QualityConfig:
     min_chirality: float = 0.75  # below: the map reverses orientation on over 12 % of the surface (mirrored body or limbs)
     max_stretched_edges: float = 0.1  # above this fraction of source edges stretched > 2x: torn (wrong parts matched)
     max_cycle_error: float = 0.1  # above this mean source -> target -> source distance / sqrt(area): inconsistent maps
-    max_stretched_region: float = 0.09  # above this area fraction in one connected patch of edges stretched > 1.5x: a part slid or torn (right maps: people <= 0.065, animals <= 0.059)
+    max_stretched_region: float = 0.09  # above this area fraction in one connected patch of edges stretched > 1.5x: a part slid or torn (right maps: people <= 0.065, SMAL_r validation pairs <= 0.059)
+    max_animal_stretched_region: float = 0.2  # the same with the animal set: species' proportions differ (76 SMAL_r pairs: right maps <= 0.16; no failure above 10 flagged by it alone)
     max_short_seam: float = 0.3  # animal set: above this length (over sqrt(area)) of source edges whose images land > 0.10 sqrt(area) apart: a leg on its twin (SMAL_r right maps <= 0.23, such swaps 0.21-0.56; not for point-cloud scans, whose Poisson meshes join touching parts)
     max_torn_seam: float = 0.05  # above this length (over sqrt(area)) of source edges whose images land > 0.15 sqrt(area) apart: the map jumps along a seam (a half turned round; right maps: 0, one 0.015)
     max_feature_cost: float = 0.6  # above this fraction of chance: the descriptors barely tell the parts apart, the global pose is a guess (right maps: people <= 0.27, animals <= 0.45)
@@ -189,7 +190,7 @@ class QualityConfig:
     max_partial_feature_cost: float = 0.20
 
     def validate(self):
-        _positive(self, "max_stretched_edges", "max_stretched_region", "max_torn_seam", "max_short_seam", "max_cycle_error", "max_feature_cost",
+        _positive(self, "max_stretched_edges", "max_stretched_region", "max_animal_stretched_region", "max_torn_seam", "max_short_seam", "max_cycle_error", "max_feature_cost",
                   "max_feature_cost_ratio")
         if not -1.0 <= self.min_chirality <= 1.0:
             raise ConfigError(f"quality.min_chirality must lie in [-1, 1], got {self.min_chirality}")

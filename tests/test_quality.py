@@ -71,6 +71,11 @@ def test_a_stretched_patch_is_measured_by_its_area_whatever_the_size_and_pose(bl
     verdict = assess_figures(figures, cfg)
     assert not verdict.ok and "slid along the target" in verdict.reasons[0]
     assert assess_figures({**figures, "largest_stretched_region": 0.03}, cfg).ok
+    # Across species the proportions differ: the animal set's right maps reach 0.16 (76 SMAL_r pairs, session 32).
+    across = {**figures, "largest_stretched_region": 0.15}
+    assert not assess_figures({**across, "weights": "human"}, cfg).ok and assess_figures({**across, "weights": "animals"}, cfg).ok
+    slid = assess_figures({**across, "weights": "animals", "largest_stretched_region": 0.25}, cfg)
+    assert not slid.ok and "(limit 20 % with the animal set)" in slid.reasons[0]
 
 
 def test_verdict_flags_a_mirrored_map_and_passes_the_right_one(blob):

@@ -298,9 +298,11 @@ def assess_figures(figures: dict, config: Config) -> RegistrationQuality:
         reasons.append(f"the deformed source is torn: {100 * figures['stretched_edge_fraction']:.1f} % of its edges stretched "
                        f"or shrunk more than 2x (limit {100 * qc.max_stretched_edges:.1f} %): parts matched to the wrong parts")
     region = figures.get("largest_stretched_region")
-    if region is not None and region > qc.max_stretched_region:
+    animals = figures.get("weights") == "animals"
+    region_limit = qc.max_animal_stretched_region if animals else qc.max_stretched_region
+    if region is not None and region > region_limit:
         reasons.append(f"one region of {100 * region:.0f} % of the surface is stretched or shrunk more than 1.5x "
-                       f"(limit {100 * qc.max_stretched_region:.0f} %): a part slid along the target or was matched onto "
+                       f"(limit {100 * region_limit:.0f} %{' with the animal set' if animals else ''}): a part slid along the target or was matched onto "
                        "another part")
     seam = figures.get("torn_seam_length")
     if seam is not None and seam > qc.max_torn_seam:
@@ -308,7 +310,7 @@ def assess_figures(figures: dict, config: Config) -> RegistrationQuality:
                        f"{SEAM_JUMP} x sqrt(area) apart on the target (limit {qc.max_torn_seam}): a part matched turned round, "
                        "or onto another part")
     short = figures.get("short_seam_length")
-    if short is not None and figures.get("weights") == "animals" and short > qc.max_short_seam:
+    if short is not None and animals and short > qc.max_short_seam:
         reasons.append(f"a limb may sit on its twin: the map jumps more than {SHORT_SEAM_JUMP} x sqrt(area) across source "
                        f"edges {short:.2f} x sqrt(area) long in all (limit {qc.max_short_seam} with the animal set), as "
                        "around the root of a leg attached on the other side")
