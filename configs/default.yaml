@@ -50,7 +50,7 @@ matching:
   reanchor_landmarks: 64 # farthest-point landmarks of the re-anchoring
   reanchor_points: 1000  # the re-anchored races' plan and OT level run on this many farthest points (refinement: all)
   reanchor_margin: 0.0 # a re-anchored map replaces the winner when its feature cost is lower by this (relative)
-  reanchor_judge: features # the repairs' maps compared by the learned features, or by the low-passed SHOT ("descriptors")
+  reanchor_judge: descriptors # the repairs' maps compared by the low-passed SHOT, which keeps the side the trained features lose, or by the learned features ("features")
   limb_swaps: 4 # limb-swap races (matching/limb_swap.py): this many twin pairs of extremities raced exchanged; 0 = off
   limb_swap_weights: animals # "animals": with the shipped animal set only (people's limbs: the re-anchoring); "any"
   second_feature_set: true # a shipped set with a second feature file (animals): register with each, keep the map with fewer stretched edges

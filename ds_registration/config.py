@@ -121,7 +121,7 @@ class MatchingConfig:
     reanchor_landmarks: int = 64  # farthest-point landmarks of the re-anchoring
     reanchor_points: int = 1000  # the re-anchored races' plan and OT level run on this many farthest points (refinement: all)
     reanchor_margin: float = 0.0  # the re-anchored map replaces the winner when its feature cost is lower by this (relative)
-    reanchor_judge: str = "features"  # the repairs' maps compared by the learned features, or by the low-passed SHOT ("descriptors": session 31)
+    reanchor_judge: str = "descriptors"  # the repairs' maps compared by the low-passed SHOT (sessions 31-32: it keeps the side the trained features lose), or by the learned features ("features")
     limb_swaps: int = 4  # limb-swap races (matching/limb_swap.py): this many twin pairs of extremities raced exchanged; 0 = off
     limb_swap_weights: str = "animals"  # "animals": with the shipped animal set only (people's limbs: the re-anchoring); "any"
     second_feature_set: bool = True  # a shipped set with a second feature file (animals): register with each, keep the map with fewer stretched edges
