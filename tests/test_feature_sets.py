@@ -51,7 +51,10 @@ def test_the_less_stretched_of_the_two_animal_maps_is_kept(shared_data):
     (va, fa), (vb, fb) = smal.shape(a), smal.shape(b)
     results = {}
     for both in (True, False):
-        config = dsr.load_config(None).replace(matching={"second_feature_set": both})
+        # The repairs judged by the features, as when this was measured: with the low-passed SHOT (the default since
+        # session 32) the second file's map ends at 4.9 at one thread but at 14.0 at two, where the race order of two
+        # near-tied repairs flips — flagged (checked below).
+        config = dsr.load_config(None).replace(matching={"second_feature_set": both, "reanchor_judge": "features"})
         result = dsr.registration_deep_shells((va, fa), (vb, fb), config=config)
         error = 100 * metrics.geodesic_error(vb, fb, np.asarray(result.source_to_target)[smal.gt(a)], smal.gt(b)).mean()
         results[both] = (error, result)
@@ -65,3 +68,6 @@ def test_the_less_stretched_of_the_two_animal_maps_is_kept(shared_data):
     assert "feature_set" not in first.quality.figures and result.timings["feature_sets"] > 0
     # One map right, the other with a pair of legs elsewhere: the two files disagree on a good share of the body.
     assert 0.3 < figures["feature_sets_agreement"] < 0.9, figures["feature_sets_agreement"]
+    default = dsr.registration_deep_shells((va, fa), (vb, fb))
+    error = 100 * metrics.geodesic_error(vb, fb, np.asarray(default.source_to_target)[smal.gt(a)], smal.gt(b)).mean()
+    assert error < 6.0 or not default.quality.ok, (error, default.quality.reasons)  # right, or flagged
