@@ -404,7 +404,7 @@ class EvaluationDataset:
         For the ``*_mirrored`` variants the target is reflected in a plane, faces rewound: a mirrored body is a body,
         whose left side is where the original's right side was.
     ``source_shape(i) -> (V, F)``
-        Shape ``i`` as a source: the target shape, or for the ``*_anisotropic`` variants
+        Shape ``i`` as a source: the target shape (not mirrored), or for the ``*_anisotropic`` variants
         ``refine_region(V, F, rounds=1)`` (:func:`ds_registration.evaluation.synthetic.refine_region`: the faces on
         the +x half subdivided 1→4, same surface, ~2.5× the vertices). Original vertices keep their
         indices, so :meth:`gt` holds for both.
@@ -451,6 +451,7 @@ class EvaluationDataset:
                      + ("_decimated" if self.decimated else "") + ("_mirrored" if self.mirrored else "")
                      + ("_rotated" if self.rotated else ""))
         self._sources: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+        self._mirrored: dict[int, tuple[np.ndarray, np.ndarray]] = {}
         self._resampled: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
 
     def __repr__(self) -> str:
@@ -476,11 +477,16 @@ class EvaluationDataset:
         return self.graded or self.decimated
 
     def shape(self, i: int) -> tuple[np.ndarray, np.ndarray]:
-        if self.mirrored:
+        if not self.mirrored:
+            return self._served_shape(i)
+        if int(i) not in self._mirrored:
             from ds_registration.geometry.shape import mirror_image
 
-            return mirror_image(*self._served_shape(i))
-        return self._served_shape(i)
+            v, f = mirror_image(*self._served_shape(i))
+            for a in (v, f):
+                a.setflags(write=False)
+            self._mirrored[int(i)] = (v, f)
+        return self._mirrored[int(i)]
 
     def _served_shape(self, i: int) -> tuple[np.ndarray, np.ndarray]:
         """Shape ``i`` before any mirroring (the source's geometry)."""
